@@ -1,0 +1,256 @@
+"""Evaluation and synthesis with a trained run (gradient-free physics throughout).
+
+    evaluate_windows(model, cfg, dataset, physics) -> per-window and per-marker RMSE (cm)
+    finalize(run_dir, ...)       the end of training: metrics.json, plots, reconstructions
+    evaluate_run(run_dir, paths) `gaitdrake evaluate`: any readable trial files
+    synthesize(run_dir, n, ...)  `gaitdrake synthesize`: prior samples -> .npz Rollouts and C3D
+
+RMSE of a window: sqrt(mean over valid (frame, marker) of ‖x̂ − x‖²) in cm (3-D distance),
+reconstructing from the posterior mean μ; summary = mean ± sd over windows.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .errors import DivergenceError
+from .loss import rmse_cm, rmse_cm_per_marker
+from .skeleton import MARKERS
+
+
+@torch.no_grad()
+def evaluate_windows(model, cfg, dataset, physics, *, keep: int = 0, progress: bool = False) -> dict:
+    """Reconstruct every window of `dataset` from its posterior mean.
+
+    Returns dict(rmse_cm [N] list, per_marker_cm [N, M] list (NaN = never measured), windows
+    [N] (trial index, start frame), failed (windows whose simulation diverged), rollouts: the
+    first `keep` reconstructions as gaitdrake.records.Rollout (physics) or dicts (baseline)).
+    """
+    from tqdm import tqdm
+
+    from .train import collate
+
+    B = cfg.train.batch_size
+    out = {"rmse_cm": [], "per_marker_cm": [], "windows": [], "failed": 0, "rollouts": []}
+    starts = range(0, len(dataset), B)
+    for k in tqdm(starts, desc="evaluate", unit="batch", disable=not progress, leave=False):
+        items = [dataset[i] for i in range(k, min(k + B, len(dataset)))]
+        batch = collate(items)
+        try:
+            dec, _, _ = model(batch, physics, sample=False)
+        except DivergenceError:
+            out["failed"] += len(items)
+            continue
+        out["rmse_cm"] += rmse_cm(batch["x"], dec.x_hat, batch["mask"]).tolist()
+        out["per_marker_cm"] += rmse_cm_per_marker(batch["x"], dec.x_hat, batch["mask"]).tolist()
+        out["windows"] += [(int(it.get("trial", -1)), int(it.get("start", -1))) for it in items]
+        need = keep - len(out["rollouts"])
+        if need > 0:
+            out["rollouts"] += _reconstructions(model, physics, batch, dec, need)
+    return out
+
+
+def _reconstructions(model, physics, batch, dec, n: int) -> list:
+    """Rollouts (with `measured`, markers = scaled reconstruction) of the first n windows."""
+    n = min(n, dec.x_hat.shape[0])
+    measured = torch.where(batch["mask"][..., None], batch["x"], torch.nan)[:n].numpy()
+    if dec.state is None:
+        return [{"x_hat": dec.x_hat[b].numpy(), "measured": measured[b]} for b in range(n)]
+    # replaying the recorded torques open loop reproduces the rollout exactly (deterministic
+    # step) and yields the contact forces the batched rollout did not keep
+    rolls = physics.simulate(dec.state[:n, 0].numpy(), dec.u[:n].numpy())
+    return [replace(r, markers=dec.x_hat[b].numpy(), measured=measured[b])
+            for b, r in enumerate(rolls)]
+
+
+def summary(ev: dict) -> dict:
+    """mean ± sd over windows and the per-marker mean (cm)."""
+    r = np.asarray(ev["rmse_cm"], float)
+    pm = np.asarray(ev["per_marker_cm"], float).reshape(-1, len(MARKERS))
+    with np.errstate(all="ignore"):
+        per_marker = np.nanmean(pm, axis=0) if len(pm) else np.full(len(MARKERS), np.nan)
+    return {"rmse_cm_mean": float(r.mean()) if r.size else math.nan,
+            "rmse_cm_sd": float(r.std()) if r.size else math.nan,
+            "n_windows": int(r.size), "failed_windows": int(ev["failed"]),
+            "per_marker_rmse_cm": {m: (None if not np.isfinite(v) else float(v))
+                                   for m, v in zip(MARKERS, per_marker)}}
+
+
+def finalize(run_dir: Path, model, cfg, test_set, physics, pos) -> dict:
+    """Final test evaluation of a run; writes metrics.json, plots, reconstructions (+ .rrd and
+    the audit report when gaitdrake.recording / gaitdrake.audit are installed)."""
+    from .train import windows
+
+    run_dir = Path(run_dir)
+    model.eval()
+    ds = windows(test_set, cfg.train.eval_length, cfg, cfg.train.test_windows, cfg.seed)
+    ev = evaluate_windows(model, cfg, ds, physics, keep=4, progress=True)
+    s = summary(ev)
+    metrics = {"test_rmse_cm_mean": s["rmse_cm_mean"], "test_rmse_cm_sd": s["rmse_cm_sd"],
+               "test_windows": s["n_windows"], "test_failed_windows": s["failed_windows"],
+               "test_subjects": sorted({p.subject for p in test_set}),
+               "per_marker_rmse_cm": s["per_marker_rmse_cm"],
+               "eval_length_frames": cfg.train.eval_length, "model": cfg.model.kind,
+               "controller": cfg.model.controller if cfg.model.kind == "physics" else None,
+               "best_val_rmse_cm": pos.best_val_rmse_cm,
+               "budget": {"iterations": pos.iteration, "seconds": round(pos.seconds, 1),
+                          "epochs": pos.global_epoch, "skipped_iterations": pos.skipped,
+                          "batch_size": cfg.train.batch_size,
+                          "stages": [[st.length, st.epochs] for st in cfg.train.stages]}}
+    rec_dir = run_dir / "reconstructions"
+    rec_dir.mkdir(exist_ok=True)
+    for i, r in enumerate(ev["rollouts"]):
+        if isinstance(r, dict):
+            np.savez_compressed(rec_dir / f"test_{i:02d}.npz", **r, dt=cfg.model.dt)
+        else:
+            r.save(rec_dir / f"test_{i:02d}.npz")
+    plot_run(run_dir, ev["rollouts"][:1], cfg.model.dt)
+    try:
+        metrics["extras"] = _extras(run_dir, [r for r in ev["rollouts"] if not isinstance(r, dict)])
+    except Exception as e:  # noqa: BLE001 - optional outputs must not lose a finished run
+        metrics["extras"] = {"error": f"{type(e).__name__}: {e}"}
+        print(f"warning: recording/audit of the reconstructions failed: {e}")
+    (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    return metrics
+
+
+def _extras(run_dir: Path, rollouts: list) -> dict:
+    """The Rerun recording and the physics audit, when those modules exist."""
+    done = {}
+    if not rollouts:
+        return done
+    try:
+        from .recording import record_rollouts
+    except ImportError:
+        record_rollouts = None
+    if record_rollouts is not None:
+        done["recording"] = str(record_rollouts(run_dir / "reconstructions.rrd", rollouts,
+                                                [f"test_{i:02d}" for i in range(len(rollouts))]))
+    try:
+        from .audit import audit_rollout, write_report
+    except ImportError:
+        audit_rollout = None
+    if audit_rollout is not None:
+        write_report(run_dir / "audit", [audit_rollout(r) for r in rollouts])
+        done["audit"] = str(run_dir / "audit")
+    return done
+
+
+def plot_run(run_dir: Path, recon: list, dt: float) -> None:
+    """loss.png (training loss, validation RMSE) and markers.png (measured vs reconstructed
+    marker trajectories of one test window)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    recs = [json.loads(ln) for ln in (run_dir / "metrics.jsonl").read_text().splitlines() if ln]
+    tr = [r for r in recs if r["kind"] == "train" and "loss" in r]
+    va = [r for r in recs if r["kind"] == "val"]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
+    ax[0].plot([r["iteration"] for r in tr], [r["loss"] for r in tr], lw=0.8)
+    ax[0].set(xlabel="iteration", ylabel="loss (−ELBO per datum + reg.)", yscale="symlog")
+    ax[1].plot([r["iteration"] for r in tr], [r["rmse_cm"] for r in tr], lw=0.8, label="train (sampled z)")
+    ax[1].plot([r["iteration"] for r in va], [r["val_rmse_cm"] for r in va], "o-", label="validation (μ)")
+    ax[1].set(xlabel="iteration", ylabel="marker RMSE (cm)", yscale="log")
+    ax[1].legend()
+    fig.tight_layout()
+    fig.savefig(run_dir / "loss.png", dpi=110)
+    plt.close(fig)
+    if not recon:
+        return
+    r = recon[0]
+    x_hat = r["x_hat"] if isinstance(r, dict) else r.markers
+    meas = r["measured"] if isinstance(r, dict) else r.measured
+    t = np.arange(x_hat.shape[0]) * dt
+    show = [MARKERS.index(m) for m in ("LASI", "LKNE", "LANK", "RHEE", "RTOE", "C7")]
+    fig, ax = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
+    for a, axis in enumerate("xyz"):
+        for j, col in zip(show, plt.cm.tab10.colors):
+            ax[a].plot(t, meas[:, j, a], color=col, lw=2, alpha=0.5)
+            ax[a].plot(t, x_hat[:, j, a], "--", color=col, lw=1, label=MARKERS[j] if a == 0 else None)
+        ax[a].set_ylabel(f"{axis} (m)")
+    ax[0].legend(ncol=6, fontsize=7, title="thick: measured, dashed: reconstructed", title_fontsize=7)
+    ax[-1].set_xlabel("time (s)")
+    fig.tight_layout()
+    fig.savefig(run_dir / "markers.png", dpi=110)
+    plt.close(fig)
+
+
+def evaluate_run(run_dir, paths: list, *, physics=None, progress: bool = True) -> dict:
+    """`gaitdrake evaluate`: RMSE of a trained run on the trials in `paths` (any format
+    gaitdrake.mocap reads). Windows of the run's eval_length frames (shorter trials: one window
+    of their own length). Returns summary() plus per_sequence: [{source, start, rmse_cm}]."""
+    from .dataset import WindowDataset, prepare
+    from .errors import DataError
+    from .mocap import read_trials
+    from .train import load_model, make_physics, Dist
+
+    model, cfg, _ = load_model(run_dir)
+    trials = [t for p in paths for t in read_trials(p)]
+    prepared = prepare(trials, dt=cfg.model.dt)
+    length = min(cfg.train.eval_length, min(p.num_frames for p in prepared))
+    if length < 3:
+        raise DataError(f"{paths}: trials are too short to evaluate ({length} frames)")
+    ds = WindowDataset(prepared, length, length)
+    own = physics is None
+    physics = make_physics(cfg, Dist()) if own else physics
+    try:
+        ev = evaluate_windows(model, cfg, ds, physics, progress=progress)
+    finally:
+        if own and physics is not None:
+            physics.close()
+    s = summary(ev)
+    s["per_sequence"] = [{"source": prepared[k].trial.source or prepared[k].subject, "start": st,
+                          "rmse_cm": r} for (k, st), r in zip(ev["windows"], ev["rmse_cm"])]
+    s["window_frames"] = length
+    return s
+
+
+@torch.no_grad()
+def synthesize(run_dir, n: int, out_dir, *, condition: dict | None = None, frames: int | None = None,
+               seed: int = 0, physics=None) -> list[Path]:
+    """`gaitdrake synthesize`: n prior samples (optionally conditioned, e.g. {"cadence": 110})
+    of `frames` frames (default the run's eval_length) rolled out through the physics without
+    gradients; each written as OUT/sample_XX.npz (Rollout) and OUT/sample_XX.c3d. Returns paths."""
+    from .errors import ConfigError
+    from .records import Trial
+    from .train import load_model, make_physics, Dist
+
+    model, cfg, _ = load_model(run_dir)
+    if cfg.model.kind != "physics":
+        raise ConfigError(f"{run_dir}: synthesis needs a physics model (this run is {cfg.model.kind!r})")
+    if n < 1:
+        raise ValueError(f"--n must be >= 1, got {n}")
+    frames = frames or cfg.train.eval_length
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    own = physics is None
+    physics = make_physics(cfg, Dist()) if own else physics
+    try:
+        g = torch.Generator().manual_seed(seed)
+        dec = model.sample(n, frames, physics, condition, generator=g)
+        rolls = physics.simulate(dec.state[:, 0].numpy(), dec.u.numpy())
+    finally:
+        if own:
+            physics.close()
+    paths = []
+    try:
+        from .mocap import write_c3d
+    except ImportError:
+        write_c3d = None
+    for i, r in enumerate(rolls):
+        r = replace(r, meta={"condition": condition or {}, "seed": seed})
+        p = r.save(out_dir / f"sample_{i:02d}.npz")
+        paths.append(p)
+        if write_c3d is not None:
+            trial = Trial(marker_names=MARKERS, p_WM=r.markers, mask=np.ones(r.markers.shape[:2], bool),
+                          rate_hz=1.0 / r.dt, height_m=r.height_m, mass_kg=r.mass_kg,
+                          subject=f"sample_{i:02d}", source=str(p))
+            paths.append(Path(write_c3d(out_dir / f"sample_{i:02d}.c3d", trial) or out_dir / f"sample_{i:02d}.c3d"))
+    return paths
