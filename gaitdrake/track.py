@@ -1,0 +1,487 @@
+"""Trajectory-optimization tracking: the initial state and torques whose simulation best fits a trial.
+
+Direct shooting through the differentiable contact simulator (`gaitdrake.physics.Physics.step`,
+exact VJP): over a window of W steps from state s₀ we optimise
+
+    s₀ = s_ik + b ⊙ tanh(a)          (bounded around the inverse-kinematics guess; first window only)
+    u_k = τ_max ⊙ tanh(w_k)          (always within the torque limits, gradients stay smooth)
+
+to minimise, with x̂ the simulated markers after the linear scaling of `gaitdrake.scaling`,
+
+    w_marker · mean‖x̂ − x‖² / (1 cm)²  +  w_torque · mean (u/τ_max)²
+    + w_power · mean |u ⊙ q̇_joint| / τ_max  +  w_smooth · mean (Δu/τ_max)²
+    + w_limits · mean (joint-limit violation in rad)²,
+
+by L-BFGS (strong Wolfe line search) or Adam. Long trials are tracked as a sequence of windows,
+each starting from the state the previous one committed; a window optimises `overlap` extra steps
+it does not commit, so that its last committed velocities are chosen with their consequences in
+view. The torques start from an explicit PD controller toward the IK joint trajectory, which on its
+own usually lands within a few centimetres.
+
+Multiple shooting with Drake's MathematicalProgram lives in `gaitdrake.track_ms`; both return a
+`TrackResult`.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import ConfigError, DataError, DivergenceError
+from .records import Rollout, Trial
+from .skeleton import MARKERS, MarkerKinematics, Skeleton
+
+METHODS = ("shooting", "multiple-shooting")
+MIN_FIRST_FRAME_MARKERS = 7  # 7 markers x 3 coordinates >= 21 DoF: the initial pose is determined
+CM2 = 1e-4  # (1 cm)² in m²: marker errors are measured in cm² so the loss is O(1)
+
+
+@dataclass(frozen=True)
+class TrackConfig:
+    """How to track a trial.
+
+    method: "shooting" (windowed direct shooting, torch) or "multiple-shooting" (Drake
+        MathematicalProgram with defect constraints, gaitdrake.track_ms).
+    iterations: optimizer iterations per window (L-BFGS outer iterations or Adam steps).
+    window: steps per shooting window; overlap: extra look-ahead steps optimised but not committed.
+    w_*: loss weights (see the module docstring for the normalisation of each term).
+    s0_q_bound: max |q₀ − q_ik| (rad for angles, m for the pelvis position);
+    s0_v_bound: max |v₀ − v_ik| (rad/s, m/s).
+    kp: gain of the PD warm start (N m/rad); the model's implicit joint damping supplies the D term.
+    fit_scaling: fit the per-axis scaling (α, β, γ) of gaitdrake.scaling inside the loss; False
+        compares raw simulated markers (right for data made by our own simulator).
+    optimizer: "lbfgs" or "adam"; lr: Adam's learning rate (L-BFGS uses lr 1 with line search).
+    ftol: a window has converged when an iteration lowers its loss by less than ftol (relative).
+    """
+
+    method: str = "shooting"
+    iterations: int = 25
+    window: int = 40
+    overlap: int = 10
+    w_marker: float = 1.0
+    w_torque: float = 1e-3
+    w_power: float = 1e-4
+    w_smooth: float = 1e-2
+    w_limits: float = 1e3
+    s0_q_bound: float = 0.05
+    s0_v_bound: float = 0.5
+    kp: float = 2000.0
+    fit_scaling: bool = True
+    optimizer: str = "lbfgs"
+    lr: float = 0.05
+    ftol: float = 1e-4
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ConfigError(f"track method {self.method!r}: expected one of {METHODS}")
+        if self.optimizer not in ("lbfgs", "adam"):
+            raise ConfigError(f"track optimizer {self.optimizer!r}: expected 'lbfgs' or 'adam'")
+        if self.iterations < 0 or self.window < 1 or self.overlap < 0:
+            raise ConfigError("track iterations must be >= 0, window >= 1 and overlap >= 0")
+        for name in ("w_marker", "w_torque", "w_power", "w_smooth", "w_limits", "s0_q_bound",
+                     "s0_v_bound", "kp", "lr", "ftol"):
+            if not getattr(self, name) >= 0:
+                raise ConfigError(f"track {name} = {getattr(self, name)} must be >= 0")
+
+
+@dataclass(frozen=True)
+class TrackResult:
+    """A tracked trial.
+
+    rollout: the simulated trajectory (Rollout; markers scaled, `measured` = the data, NaN where
+        masked); marker_rmse_m: RMS over measured (frame, marker) pairs of the 3-D distance between
+        simulated and measured markers (m); converged: every window's optimizer stopped on `ftol`
+        before its iteration cap; seconds: wall time; scaling: (α, β, γ) [3] each;
+    initial_rmse_m: the same RMSE of the PD warm start before optimisation;
+    history: per window, the loss after each iteration; method: which method made it.
+    """
+
+    rollout: Rollout
+    marker_rmse_m: float
+    converged: bool
+    seconds: float
+    scaling: tuple[np.ndarray, np.ndarray, np.ndarray]
+    initial_rmse_m: float
+    method: str
+    history: list = field(default_factory=list)
+
+
+# ---------------------------------------------------------------------------------- input checks
+
+def check_markers(p_WM: np.ndarray, mask: np.ndarray, marker_names) -> tuple[np.ndarray, np.ndarray]:
+    """Validate tracking input; returns p_WM [T+1, M, 3] (m, 0 where masked) and mask [T+1, M] bool.
+
+    Raises DataError naming what is wrong: shapes, unknown marker names, too few frames, a first
+    frame with too few markers to pose the skeleton, non-finite measured values.
+    """
+    p_WM = np.asarray(p_WM, dtype=np.float64)
+    mask = np.asarray(mask, dtype=bool)
+    if p_WM.ndim != 3 or p_WM.shape[2] != 3:
+        raise DataError(f"track: markers must be [T, M, 3], got shape {p_WM.shape}")
+    if mask.shape != p_WM.shape[:2]:
+        raise DataError(f"track: mask shape {mask.shape} != markers shape {p_WM.shape[:2]}")
+    if len(marker_names) != p_WM.shape[1]:
+        raise DataError(f"track: {len(marker_names)} marker names for {p_WM.shape[1]} markers")
+    unknown = [n for n in marker_names if n not in MARKERS]
+    if unknown:
+        raise DataError(f"track: marker(s) {unknown} are not on the model (known: {MARKERS})")
+    if len(set(marker_names)) != len(marker_names):
+        raise DataError("track: duplicate marker names")
+    if p_WM.shape[0] < 2:
+        raise DataError(f"track: need at least 2 frames (one step), got {p_WM.shape[0]}")
+    if not mask.any():
+        raise DataError("track: every marker is masked in every frame; nothing to track")
+    if mask[0].sum() < MIN_FIRST_FRAME_MARKERS:
+        raise DataError(f"track: the first frame has {int(mask[0].sum())} measured markers; "
+                        f"posing the initial state needs at least {MIN_FIRST_FRAME_MARKERS}")
+    if not np.isfinite(p_WM[mask]).all():
+        bad = np.argwhere(mask & ~np.isfinite(p_WM).all(axis=2))[0]
+        raise DataError(f"track: non-finite position of measured marker {marker_names[bad[1]]} "
+                        f"at frame {bad[0]}")
+    return np.where(mask[..., None], p_WM, 0.0), mask
+
+
+# ------------------------------------------------------------------------ initial guess
+
+def ik_states(skeleton: Skeleton, p_WM: np.ndarray, mask: np.ndarray, marker_names) -> np.ndarray:
+    """Initial guess from gaitdrake.ik: p_WM [T, M, 3] (m), mask [T, M] at the physics rate ->
+    x_ik [T, 42] = [q, v] (smoothed IK angles and their generalized velocities)."""
+    from .ik import solve_ik
+
+    res = solve_ik(np.where(mask[..., None], p_WM, np.nan), mask, 1.0 / skeleton.dt, skeleton,
+                   marker_names=tuple(marker_names))
+    return np.concatenate([res.q, res.v], axis=1)
+
+
+def joint_damping(skeleton: Skeleton) -> np.ndarray:
+    """[15] viscous damping of each actuated joint (N m s/rad), JOINTS order."""
+    from .skeleton import JOINTS
+
+    return np.array([skeleton.plant.GetJointByName(n).default_damping() for n in JOINTS])
+
+
+# ------------------------------------------------------------------------------ the shooting
+
+def pd_warm_start(physics, x0: np.ndarray, x_ref: np.ndarray, kp: float) -> np.ndarray:
+    """Explicit PD toward a reference. x0 [42], x_ref [W+1, 42] -> u [W, 15] (N m, clipped).
+
+    u_k = kp (q_ref,k+1 − q_k) + d q̇_ref,k: aiming at the next frame removes one step of lag, and
+    the feed-forward d q̇_ref cancels the model's implicit joint damping d, which otherwise drags
+    the joints behind a moving reference.
+    """
+    import torch
+
+    sk = physics.skeleton
+    L = sk.layout
+    d = joint_damping(sk)
+    x = x0.copy()
+    us = []
+    with torch.no_grad():
+        for k in range(len(x_ref) - 1):
+            u = kp * (x_ref[k + 1, L.joint_q] - x[L.joint_q]) + d * x_ref[k, L.nq + L.joint_v]
+            u = np.clip(u, -0.95 * sk.torque_limit, 0.95 * sk.torque_limit)
+            x = physics.step(torch.from_numpy(x[None]), torch.from_numpy(u[None]))[0].numpy()
+            if not np.isfinite(x).all():
+                raise DivergenceError(f"track: PD warm start diverged at step {k}")
+            us.append(u)
+    return np.array(us).reshape(-1, L.nu)
+
+
+class _Scaler:
+    """Scaling inside the loss: identity, or gaitdrake.scaling.fit over all frames so far."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled
+        if enabled:
+            from . import scaling
+            self.scaling = scaling
+
+    def __call__(self, p_sim, p_fb, meas, mask):
+        """p_sim [T, M, 3], p_fb [T, 3], meas [T, M, 3], mask [T, M] (tensors) -> x̂, (α, β, γ)."""
+        import torch
+
+        if not self.enabled:
+            one = torch.ones(3, dtype=p_sim.dtype)
+            return p_sim, (one, one, torch.zeros(3, dtype=p_sim.dtype))
+        a, b, g = self.scaling.fit(p_sim[None], p_fb[None], meas[None], mask[None])
+        x_hat = self.scaling.apply(p_sim[None], p_fb[None], a, b, g)[0]
+        return x_hat, (a[0], b[0], g[0])
+
+
+def _shoot_window(physics, config: TrackConfig, x_start, u_init, meas, mask, idx, scaler,
+                  prev, free_s0: bool, u_before):
+    """Optimise one window. x_start [42], u_init [W, 15], meas [W+1, M, 3] (frame 0 = x_start's),
+    mask [W+1, M], idx [M] model indices of the trial's markers, prev = (p_sim, p_fb, meas, mask)
+    tensors of committed frames (scaling context), u_before [15] or None (smoothness across the
+    window seam). Returns (x [W+1, 42], u [W, 15], loss history, converged).
+    """
+    import torch
+
+    sk = physics.skeleton
+    L = sk.layout
+    lim = torch.from_numpy(sk.torque_limit)
+    lo, hi = torch.from_numpy(sk.joint_lower), torch.from_numpy(sk.joint_upper)
+    bound = torch.from_numpy(np.concatenate([np.full(L.nq, config.s0_q_bound),
+                                             np.full(L.nv, config.s0_v_bound)]))
+    xs0 = torch.from_numpy(x_start)
+    w = torch.atanh(torch.from_numpy(np.clip(u_init / sk.torque_limit, -0.99, 0.99))).requires_grad_()
+    a = torch.zeros(L.nx, dtype=torch.float64, requires_grad=free_s0)
+    meas_t, mask_t = torch.from_numpy(meas), torch.from_numpy(mask)
+    jq = torch.from_numpy(L.joint_q)
+    jv = torch.from_numpy(L.nq + L.joint_v)
+    u_prev = None if u_before is None else torch.from_numpy(u_before)
+
+    def rollout():
+        x = xs0 + bound * torch.tanh(a) if free_s0 else xs0
+        u = lim * torch.tanh(w)
+        xs = [x]
+        for k in range(u.shape[0]):
+            xs.append(physics.step(xs[-1][None], u[k][None], t=k)[0])
+        return torch.stack(xs), u
+
+    def loss_fn():
+        X, U = rollout()
+        p = physics.markers(X[:, :L.nq])[:, idx]
+        fb = X[:, L.base_xyz_q]
+        rows = slice(0 if free_s0 else 1, None)  # a fixed start state's markers are not ours to fit
+        ps, fbs, ms, mk = p[rows], fb[rows], meas_t[rows], mask_t[rows]
+        if prev is not None:
+            ps, fbs = torch.cat([prev[0], ps]), torch.cat([prev[1], fbs])
+            ms, mk = torch.cat([prev[2], ms]), torch.cat([prev[3], mk])
+        x_hat, _ = scaler(ps, fbs, ms, mk)
+        x_hat = x_hat[-(X.shape[0] - rows.start):]
+        m = mask_t[rows].to(torch.float64)
+        err = ((x_hat - meas_t[rows]) ** 2).sum(-1)
+        marker = (err * m).sum() / m.sum().clamp(min=1.0) / CM2
+        un = U / lim
+        du = un[1:] - un[:-1]
+        if u_prev is not None:
+            du = torch.cat([(un[:1] - u_prev / lim), du])
+        qj = X[:, jq]
+        viol = torch.relu(qj - hi) + torch.relu(lo - qj)
+        loss = (config.w_marker * marker + config.w_torque * (un ** 2).mean()
+                + config.w_power * (un * X[1:, jv]).abs().mean()
+                + config.w_limits * (viol ** 2).mean())
+        if du.shape[0]:
+            loss = loss + config.w_smooth * (du ** 2).mean()
+        return loss, X, U
+
+    params = [w, a] if free_s0 else [w]
+    history, converged = [], config.iterations == 0
+    if config.iterations:
+        def closure():
+            opt.zero_grad()
+            loss = loss_fn()[0]
+            if not torch.isfinite(loss):
+                raise DivergenceError("track: the loss became non-finite during optimisation")
+            loss.backward()
+            history.append(float(loss.detach()))
+            return loss
+
+        if config.optimizer == "lbfgs":
+            # step() runs up to `chunk` L-BFGS iterations (its line search needs the evaluation
+            # budget of one call; the curvature memory persists across calls). Converged = a
+            # chunk lowered the loss by less than ftol relative; the iteration cap is not.
+            chunk = min(5, config.iterations)
+            opt = torch.optim.LBFGS(params, lr=1.0, max_iter=chunk, max_eval=3 * chunk,
+                                    history_size=20, line_search_fn="strong_wolfe",
+                                    tolerance_grad=1e-12, tolerance_change=1e-14)
+            done = 0
+            while done < config.iterations:
+                before = history[-1] if history else None
+                opt.step(closure)
+                done += chunk
+                after = min(history)
+                if before is not None and before - after <= config.ftol * abs(before):
+                    converged = True
+                    break
+        else:
+            opt = torch.optim.Adam(params, lr=config.lr)
+            for _ in range(config.iterations):
+                opt.step(closure)
+                if len(history) > 1 and abs(history[-2] - history[-1]) < config.ftol * history[0]:
+                    converged = True
+                    break
+    with torch.no_grad():
+        final, X, U = loss_fn()
+    history.append(float(final))
+    return X.numpy(), U.numpy(), history, converged
+
+
+def track_shooting(physics, p_WM: np.ndarray, mask: np.ndarray, marker_names,
+                   config: TrackConfig = TrackConfig(), x_ik: np.ndarray | None = None) -> TrackResult:
+    """Track markers by windowed direct shooting.
+
+    p_WM: [T+1, M, 3] marker positions (m), one frame per physics step (rate 1/physics dt);
+    mask: [T+1, M] True = measured; marker_names: [M] names from gaitdrake.skeleton.MARKERS;
+    x_ik: optional [T+1, 42] IK states (computed here from the markers when None).
+    """
+    import torch
+
+    t_start = time.perf_counter()
+    meas, mask = check_markers(p_WM, mask, marker_names)
+    sk = physics.skeleton
+    L = sk.layout
+    idx = torch.from_numpy(np.array([MARKERS.index(n) for n in marker_names]))
+    if x_ik is None:
+        x_ik = ik_states(sk, meas, mask, marker_names)
+    T = meas.shape[0] - 1
+    scaler = _Scaler(config.fit_scaling)
+    x_all, u_all = [x_ik[0].copy()], []
+    u_pd_all = []
+    history, converged = [], True
+    committed = None  # (p_sim, p_fb, meas, mask) tensors of committed frames
+    k0 = 0
+    while k0 < T:
+        commit = min(config.window, T - k0)
+        W = min(commit + config.overlap, T - k0)
+        sl = slice(k0, k0 + W + 1)
+        u_init = pd_warm_start(physics, x_all[-1], x_ik[sl], config.kp)
+        u_pd_all.append(u_init[:commit])
+        X, U, hist, conv = _shoot_window(physics, config, x_all[-1], u_init, meas[sl], mask[sl],
+                                         idx, scaler, committed, free_s0=(k0 == 0),
+                                         u_before=u_all[-1] if u_all else None)
+        history.append(hist)
+        converged &= conv
+        if k0 == 0:
+            x_all[0] = X[0]
+        x_all.extend(X[1:commit + 1])
+        u_all.extend(U[:commit])
+        with torch.no_grad():
+            Xc = torch.from_numpy(np.array(x_all))
+            p = physics.markers(Xc[:, :L.nq])[:, idx]
+            committed = (p, Xc[:, L.base_xyz_q], torch.from_numpy(meas[:len(x_all)]),
+                         torch.from_numpy(mask[:len(x_all)]))
+        k0 += commit
+    u = np.array(u_all)
+    rollout, rmse, scale = finish(physics, x_all[0], u, meas, mask, marker_names, scaler,
+                                  {"method": "shooting"})
+    pd = physics.simulate(x_ik[0][None], np.concatenate(u_pd_all)[None])[0]
+    init_rmse = marker_rmse(_scaled(physics, pd.x, idx, meas, mask, scaler)[0], meas, mask)
+    return TrackResult(rollout=rollout, marker_rmse_m=rmse, converged=bool(converged),
+                       seconds=time.perf_counter() - t_start, scaling=scale,
+                       initial_rmse_m=init_rmse, method="shooting", history=history)
+
+
+def marker_rmse(x_hat: np.ndarray, meas: np.ndarray, mask: np.ndarray) -> float:
+    """RMS 3-D marker distance (m) over measured entries. x_hat, meas [T, M, 3]; mask [T, M]."""
+    d2 = ((x_hat - meas) ** 2).sum(-1)[mask]
+    return float(math.sqrt(d2.mean()))
+
+
+def _scaled(physics, x: np.ndarray, idx, meas, mask, scaler):
+    import torch
+
+    with torch.no_grad():
+        X = torch.from_numpy(np.asarray(x))
+        p = physics.markers(X[:, :physics.skeleton.layout.nq])[:, torch.as_tensor(idx)]
+        x_hat, abg = scaler(p, X[:, physics.skeleton.layout.base_xyz_q],
+                            torch.from_numpy(meas), torch.from_numpy(mask))
+    return x_hat.numpy(), tuple(np.asarray(v, dtype=np.float64).copy() for v in abg)
+
+
+def finish(physics, x0: np.ndarray, u: np.ndarray, meas, mask, marker_names, scaler, meta):
+    """Re-simulate (x0 [42], u [T, 15]) from scratch and build the tracked Rollout.
+
+    Re-simulating guarantees the returned trajectory is exactly what the physics produces from
+    the returned initial state and torques (no window seam can hide in it). Returns
+    (Rollout, marker RMSE (m), (α, β, γ)).
+    """
+    idx = np.array([MARKERS.index(n) for n in marker_names])
+    ro = physics.simulate(np.asarray(x0)[None], np.asarray(u)[None])[0]
+    if not np.isfinite(ro.x).all():
+        raise DivergenceError("track: the tracked torques make the simulation diverge")
+    x_hat, abg = _scaled(physics, ro.x, idx, meas, mask, scaler)
+    sk = physics.skeleton
+    measured = np.where(mask[..., None], meas, np.nan)
+    rollout = Rollout(x=ro.x, u=ro.u, contact_force=ro.contact_force,
+                      contact_point=ro.contact_point, markers=x_hat, dt=sk.dt,
+                      height_m=sk.subject.height_m, mass_kg=sk.subject.mass_kg,
+                      marker_names=tuple(marker_names), measured=measured, meta=dict(meta))
+    return rollout, marker_rmse(x_hat, meas, mask), abg
+
+
+# ------------------------------------------------------------------------------ entry points
+
+def track_markers(p_WM: np.ndarray, mask: np.ndarray, marker_names, *, physics=None,
+                  config: TrackConfig = TrackConfig(), x_ik: np.ndarray | None = None) -> TrackResult:
+    """Track markers sampled at the physics rate with `config.method`.
+
+    p_WM [T+1, M, 3] (m), mask [T+1, M], marker_names [M]; physics: a gaitdrake.physics.Physics
+    (a default in-process one for the reference subject when None); x_ik: optional IK states
+    [T+1, 42].
+    """
+    own = physics is None
+    if own:
+        from .physics import Physics
+        physics = Physics(workers=0)
+    try:
+        if config.method == "multiple-shooting":
+            from .track_ms import track_multiple_shooting
+            return track_multiple_shooting(physics, p_WM, mask, marker_names, config, x_ik=x_ik)
+        return track_shooting(physics, p_WM, mask, marker_names, config, x_ik=x_ik)
+    finally:
+        if own:
+            physics.close()
+
+
+def track_trial(trial: Trial, *, physics=None, config: TrackConfig = TrackConfig(),
+                cycles: int | None = None) -> TrackResult:
+    """Track a measured Trial: resample to the physics time step, keep the first `cycles` gait
+    cycles (all frames when None), and fit.
+
+    physics: a gaitdrake.physics.Physics for the trial's subject (built from trial.height_m /
+    trial.mass_kg, or the reference subject, when None). The result's rollout.meta records the
+    frame range used.
+    """
+    from .skeleton import Subject
+
+    if trial.num_frames == 0:
+        raise DataError(f"{trial.source or 'trial'}: no frames")
+    own = physics is None
+    if own:
+        from .physics import Physics
+        subject = Subject(height_m=trial.height_m or Subject().height_m,
+                          mass_kg=trial.mass_kg or Subject().mass_kg)
+        physics = Physics(subject, workers=0)
+    try:
+        dt = physics.skeleton.dt
+        if abs(trial.rate_hz * dt - 1.0) > 1e-9:
+            from .cycles import resample
+            trial = resample(trial, dt)
+        first, last = 0, trial.num_frames - 1
+        if cycles is not None:
+            first, last = cycle_frames(trial, cycles)
+        sl = slice(first, last + 1)
+        result = track_markers(trial.p_WM[sl], trial.mask[sl], trial.marker_names,
+                               physics=physics, config=config)
+        result.rollout.meta.update({"first_frame": first, "last_frame": last,
+                                    "source": trial.source})
+        return result
+    finally:
+        if own:
+            physics.close()
+
+
+def cycle_frames(trial: Trial, cycles: int) -> tuple[int, int]:
+    """First and last frame spanning the first `cycles` gait cycles of `trial`.
+
+    A gait cycle is a stride of gaitdrake.cycles.detect_cycles; consecutive strides of the side
+    that strikes first are taken, so N cycles are N back-to-back strides of one foot. Raises
+    DataError when the trial has fewer.
+    """
+    from .cycles import detect_cycles
+
+    if cycles < 1:
+        raise DataError(f"track: the number of cycles must be >= 1, got {cycles}")
+    found = detect_cycles(trial)
+    side = found[0].side if found else None
+    same = [c for c in found if c.side == side]
+    if len(same) < cycles:
+        raise DataError(f"{trial.source or 'trial'}: asked for {cycles} gait cycle(s), found "
+                        f"{len(same)} complete stride(s) of one foot")
+    first = int(math.floor(same[0].start_s * trial.rate_hz + 1e-9))
+    last = int(math.ceil(same[cycles - 1].end_s * trial.rate_hz - 1e-9))
+    return max(0, first), min(trial.num_frames - 1, last)

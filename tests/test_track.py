@@ -1,0 +1,187 @@
+"""Tracking (gaitdrake.track): recovering markers our own simulator produced, and clear errors.
+
+The known truth is a rollout of the physics itself: a PD-driven squat-and-lift motion from the
+standing pose, torques well inside the limits, so an exact fit exists (zero marker error).
+"""
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from gaitdrake.errors import ConfigError, DataError
+from gaitdrake.records import Rollout, Trial
+from gaitdrake.skeleton import MARKERS
+from gaitdrake import track as TR
+
+STEPS = 20
+
+
+@pytest.fixture(scope="module")
+def physics():
+    from gaitdrake.physics import Physics
+
+    with Physics(workers=0) as p:
+        yield p
+
+
+def pd_motion(physics, steps: int) -> Rollout:
+    """Simulated truth: joint PD (kp 1500) toward a smooth ramp of left hip and knee flexion."""
+    sk = physics.skeleton
+    L = sk.layout
+    x = sk.standing_x()
+    q_ref0 = x[L.joint_q]
+    knee, hip = (list(L.joint_q).index(L.q_index(n)) for n in ("knee_flexion_l", "hip_flexion_l"))
+    us = []
+    with torch.no_grad():
+        for k in range(steps):
+            s = 0.5 - 0.5 * np.cos(np.pi * min(1.0, k / 20))
+            target = q_ref0.copy()
+            target[knee] += 0.3 * s
+            target[hip] += 0.2 * s
+            u = np.clip(1500 * (target - x[L.joint_q]), -sk.torque_limit, sk.torque_limit)
+            x = physics.step(torch.from_numpy(x[None]), torch.from_numpy(u[None]))[0].numpy()
+            us.append(u)
+    return physics.simulate(sk.standing_x()[None], np.array(us)[None])[0]
+
+
+@pytest.fixture(scope="module")
+def truth(physics):
+    ro = pd_motion(physics, STEPS)
+    assert np.abs(ro.u / physics.skeleton.torque_limit).max() < 0.6  # tanh can reach it
+    assert np.abs(ro.markers - ro.markers[0]).max() > 0.03  # it really moves (> 3 cm)
+    return ro
+
+
+def test_recovers_own_rollout_from_perturbed_start(physics, truth):
+    """Perturbed initial state (q ±2 cm/rad, v ±0.2) and torques without the PD warm start
+    (kp = 0 leaves only the damping feed-forward): the fit must still reach ≤ 2 mm."""
+    rng = np.random.default_rng(0)
+    x_guess = truth.x.copy()
+    x_guess[0, :21] += rng.uniform(-0.02, 0.02, 21)
+    x_guess[0, 21:] += rng.uniform(-0.2, 0.2, 21)
+    config = TR.TrackConfig(fit_scaling=False, kp=0.0, iterations=60, window=STEPS, overlap=0)
+    mask = np.ones(truth.markers.shape[:2], bool)
+    res = TR.track_markers(truth.markers, mask, MARKERS, physics=physics, config=config,
+                           x_ik=x_guess)
+    assert res.initial_rmse_m > 0.01  # the start is genuinely off (> 1 cm)
+    assert res.marker_rmse_m <= 2e-3
+    ro = res.rollout
+    assert ro.x.shape == truth.x.shape and ro.u.shape == truth.u.shape
+    assert np.all(np.abs(ro.u) <= physics.skeleton.torque_limit)
+    np.testing.assert_array_equal(ro.measured, truth.markers)
+    # the reported RMSE is the distance between the returned markers and the data
+    d = np.linalg.norm(ro.markers - truth.markers, axis=2)
+    assert res.marker_rmse_m == pytest.approx(np.sqrt((d ** 2).mean()), rel=1e-12)
+    # the returned trajectory is the physics' own simulation of the returned s0 and torques
+    again = physics.simulate(ro.x[:1], ro.u[None])[0]
+    np.testing.assert_allclose(again.x, ro.x, atol=1e-12)
+    # the start state was moved only within its bounds around the guess
+    dq = np.abs(ro.x[0, :21] - x_guess[0, :21])
+    assert dq.max() <= config.s0_q_bound + 1e-12
+
+
+def test_default_pipeline_ik_warm_start_windows_and_scaling(physics, truth):
+    """IK initial guess + PD warm start + scaling inside the loss, over two windows with a seam."""
+    config = TR.TrackConfig(iterations=15, window=10, overlap=4)
+    mask = np.ones(truth.markers.shape[:2], bool)
+    mask[5:8, MARKERS.index("LTOE")] = False  # a gap: masked frames must not count
+    p = np.where(mask[..., None], truth.markers, np.nan)
+    res = TR.track_markers(p, mask, MARKERS, physics=physics, config=config)
+    assert len(res.history) == 2  # 20 steps in windows of 10
+    assert res.marker_rmse_m <= 2e-3
+    assert res.marker_rmse_m <= res.initial_rmse_m
+    alpha, beta, gamma = res.scaling
+    np.testing.assert_allclose(alpha, 1.0, atol=0.05)  # the truth has no scaling
+    assert np.isnan(res.rollout.measured[5:8, MARKERS.index("LTOE")]).all()
+
+
+def test_marker_subset_in_file_order(physics, truth):
+    """A trial with fewer markers, in its own order, is matched by name."""
+    names = ("RTOE", "LASI", "RASI", "LPSI", "RPSI", "LKNE", "RKNE", "LANK", "RANK", "LTOE")
+    idx = [MARKERS.index(n) for n in names]
+    p = truth.markers[:11, idx]
+    mask = np.ones(p.shape[:2], bool)
+    config = TR.TrackConfig(fit_scaling=False, iterations=0)
+    res = TR.track_markers(p, mask, names, physics=physics, config=config, x_ik=truth.x[:11])
+    # from the true state, the PD warm start stays close but is not the truth
+    assert res.rollout.marker_names == names
+    np.testing.assert_allclose(res.rollout.markers[0], p[0], atol=1e-9)
+    assert res.marker_rmse_m < 0.01
+
+
+@pytest.mark.parametrize("case, message", [
+    ("empty", "at least 2 frames"),
+    ("all_masked", "every marker is masked"),
+    ("bad_shape", r"\[T, M, 3\]"),
+    ("mask_shape", "mask shape"),
+    ("unknown", "not on the model"),
+    ("nonfinite", "non-finite position of measured marker LKNE at frame 3"),
+    ("few_first", "first frame has 5 measured markers"),
+])
+def test_bad_input_is_a_clear_data_error(physics, truth, case, message):
+    p = truth.markers[:6].copy()
+    mask = np.ones(p.shape[:2], bool)
+    names = MARKERS
+    if case == "empty":
+        p, mask = p[:0], mask[:0]
+    elif case == "all_masked":
+        mask[:] = False
+    elif case == "bad_shape":
+        p = p[..., :2]
+    elif case == "mask_shape":
+        mask = mask[:, :3]
+    elif case == "unknown":
+        names = MARKERS[:-1] + ("ELBOW",)
+    elif case == "nonfinite":
+        p[3, MARKERS.index("LKNE"), 1] = np.inf
+    elif case == "few_first":
+        mask[0, 5:] = False
+    with pytest.raises(DataError, match=message):
+        TR.track_markers(p, mask, names, physics=physics, config=TR.TrackConfig(iterations=1))
+
+
+def test_config_is_validated():
+    with pytest.raises(ConfigError, match="method"):
+        TR.TrackConfig(method="collocation")
+    with pytest.raises(ConfigError, match="w_torque"):
+        TR.TrackConfig(w_torque=-1.0)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        TR.TrackConfig().iterations = 3
+
+
+def test_track_trial_empty_trial(physics):
+    empty = Trial(marker_names=MARKERS, p_WM=np.zeros((0, 20, 3)), mask=np.zeros((0, 20), bool),
+                  rate_hz=200.0, source="empty.c3d")
+    with pytest.raises(DataError, match="empty.c3d: no frames"):
+        TR.track_trial(empty, physics=physics)
+
+
+def test_cli_tracks_a_rollout_file_and_rejects_bad_input(physics, truth, tmp_path, capsys):
+    from gaitdrake.cli import main
+
+    short = Rollout(x=truth.x[:11], u=truth.u[:10], contact_force=truth.contact_force[:10],
+                    contact_point=truth.contact_point[:10], markers=truth.markers[:11],
+                    dt=truth.dt, marker_names=MARKERS)
+    src = short.save(tmp_path / "truth.npz")
+    out = tmp_path / "out"
+    rc = main(["track", str(src), "--out", str(out), "--json", "--iterations", "3",
+               "--no-scaling"])
+    assert rc == 0
+    info = json.loads(capsys.readouterr().out)
+    assert set(info) >= {"marker_rmse_cm", "cycles", "seconds", "converged"}
+    assert json.loads((out / "track.json").read_text()) == info
+    tracked = Rollout.load(out / "tracked.npz")
+    np.testing.assert_allclose(tracked.measured, short.markers)
+    d = np.linalg.norm(tracked.markers - short.markers, axis=2)
+    assert info["marker_rmse_cm"] == pytest.approx(100 * np.sqrt((d ** 2).mean()), rel=1e-9)
+    assert info["marker_rmse_cm"] < 1.0
+    assert (out / "tracked.rrd").stat().st_size > 0
+
+    assert main(["track", str(tmp_path / "missing.c3d"), "--out", str(out)]) == 2
+    assert "missing.c3d: no such file" in capsys.readouterr().err
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    assert main(["track", str(tmp_path / "junk.npz"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "junk.npz" in err and "Traceback" not in err
