@@ -1,0 +1,219 @@
+"""The Drake↔torch bridge: the skeleton's discrete SAP contact dynamics as batched torch ops.
+
+`Physics.step(x [B, 42], u [B, 15]) -> x_next [B, 42]` is one time step of Drake's discrete
+MultibodyPlant (SAP, point contact, dt = 5 ms by default) in float64. Its backward is the exact
+vector-Jacobian product gᵀ[A, Bu] with A = ∂x_next/∂x, Bu = ∂x_next/∂u from AutoDiffXd, computed
+in the forward pass only when a gradient is needed (otherwise the cheaper double path runs).
+
+How the Jacobian is made cheap while staying exact (measured in benchmarks/step.py):
+- Drake's C++ BatchEvalUniquePeriodicDiscreteUpdate evaluates the AutoDiffXd step for the whole
+  chunk in one call (no per-element Python in the AutoDiff path).
+- The pelvis x, y and yaw columns are not seeded: a flat, isotropic ground makes the dynamics
+  invariant to horizontal translation and equivariant to yaw, so those columns follow exactly
+  from the others (gaitdrake.pool.Engine._complete_jacobian).
+- The batch is split over persistent worker processes (gaitdrake.pool.WorkerPool).
+
+Divergence (non-finite values, penetration > 5 cm, joint rates > 50 rad/s, pelvis speed
+> 20 m/s or pelvis angular speed > 50 rad/s) raises DivergenceError("step t, batch element b:
+…"); the bounds are documented in gaitdrake.pool.
+
+State and torque layout: gaitdrake.skeleton (x = [q (21), v (21)], u in JOINTS order).
+"""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import torch
+
+from .pool import Engine, WorkerPool
+from .records import Rollout
+from .skeleton import GRAVITY, MARKERS, Subject, load
+
+
+class _StepFunction(torch.autograd.Function):
+    """x [B, 42], u [B, 15] (float64) -> x_next [B, 42]; backward from saved A, Bu."""
+
+    @staticmethod
+    def forward(ctx, x, u, physics, t):
+        x_next, A, Bu = physics._run_jacobians(x.detach().numpy(), u.detach().numpy(), t)
+        ctx.save_for_backward(torch.from_numpy(A), torch.from_numpy(Bu))
+        return torch.from_numpy(x_next)
+
+    @staticmethod
+    def backward(ctx, g):
+        A, Bu = ctx.saved_tensors
+        gx = torch.einsum("bi,bij->bj", g, A) if ctx.needs_input_grad[0] else None
+        gu = torch.einsum("bi,bij->bj", g, Bu) if ctx.needs_input_grad[1] else None
+        return gx, gu, None, None
+
+
+class _MarkerFunction(torch.autograd.Function):
+    """q [B, 21] -> p_WM [B, 20, 3]; backward from the analytic Jacobian [B, 20, 3, 21]."""
+
+    @staticmethod
+    def forward(ctx, q, engine):
+        p, J = engine.markers(q.detach().numpy(), True)
+        ctx.save_for_backward(torch.from_numpy(J))
+        return torch.from_numpy(p)
+
+    @staticmethod
+    def backward(ctx, g):
+        (J,) = ctx.saved_tensors
+        return torch.einsum("bmk,bmkj->bj", g, J), None
+
+
+def _as_batch(a, width: int, name: str) -> np.ndarray:
+    a = np.asarray(a, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != width:
+        raise ValueError(f"{name} must have shape [B, {width}], got {list(a.shape)}")
+    return np.ascontiguousarray(a)
+
+
+class Physics:
+    """Drake discrete SAP plant of one subject as torch ops (float64).
+
+    subject, dt (s): the simulated body and time step. workers: None = one worker process per
+    core; 0 or 1 = in-process (no subprocesses). gravity_m_s2: magnitude of gravity along −z
+    (default Drake's 9.81; tests of conservation laws set 0). seeding: "reduced" (default, the
+    exact fast Jacobian) or "full" (AutoDiffXd seeded on all 57 inputs, the naive baseline).
+    threads: C++ threads per process for the AutoDiffXd batch (BatchEvalUniquePeriodicDiscreteUpdate).
+    `skeleton` is the double-precision skeleton (gaitdrake.skeleton.load(subject, dt)); it always
+    has standard gravity.
+    Use as a context manager or call close(); workers also stop at garbage collection and exit.
+    """
+
+    def __init__(self, subject: Subject = Subject(), dt: float = 0.005, workers: int | None = None,
+                 *, gravity_m_s2: float = GRAVITY, seeding: str = "reduced", threads: int = 1):
+        self.skeleton = load(subject, dt)
+        self.subject, self.dt = subject, dt
+        n = (os.cpu_count() or 1) if workers is None else int(workers)
+        if n < 0:
+            raise ValueError(f"workers must be None or >= 0, got {workers}")
+        args = (subject.height_m, subject.mass_kg, dt, float(gravity_m_s2), seeding, int(threads))
+        self._local = Engine(*args)  # in-process: markers, and the whole step when n <= 1
+        self._pool = WorkerPool(n, args) if n > 1 else None
+        self.workers = n if n > 1 else 1
+        self._closed = False
+
+    # ------------------------------------------------------------------ lifecycle
+    @property
+    def worker_pids(self) -> list[int]:
+        """PIDs of the worker processes ([] when in-process)."""
+        return list(self._pool.pids) if self._pool is not None else []
+
+    def close(self) -> None:
+        """Stop the worker processes (idempotent)."""
+        if self._pool is not None:
+            self._pool.close()
+            self._pool = None
+        self._closed = True
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+    def __del__(self):
+        pool = getattr(self, "_pool", None)
+        if pool is not None:
+            pool.close()
+
+    # ------------------------------------------------------------------ dispatch
+    def _run_jacobians(self, x: np.ndarray, u: np.ndarray, t: int, contacts: bool = False):
+        x = _as_batch(x, self._local.layout.nx, "x")
+        u = _as_batch(u, self._local.layout.nu, "u")
+        if x.shape[0] != u.shape[0]:
+            raise ValueError(f"x has {x.shape[0]} batch elements but u has {u.shape[0]}")
+        return self._run_engine("jacobians", x, u, t, contacts)
+
+    def _run_engine(self, method, x, u, t, contacts):
+        if self._closed:
+            raise RuntimeError("Physics is closed")
+        B = x.shape[0]
+        if self._pool is None or B <= 1:
+            return getattr(self._local, method)(x, u, t, 0, contacts)
+        bounds = np.linspace(0, B, min(self._pool.size, B) + 1).round().astype(int)
+        chunks = [(x[lo:hi], u[lo:hi], t, int(lo), contacts) for lo, hi in zip(bounds[:-1], bounds[1:])]
+        parts = self._pool.map(method, chunks)
+        if isinstance(parts[0], tuple):
+            return tuple(np.concatenate([p[i] for p in parts]) for i in range(len(parts[0])))
+        return np.concatenate(parts)
+
+    def _tensors(self, x, u):
+        x = torch.as_tensor(x, dtype=torch.float64)
+        u = torch.as_tensor(u, dtype=torch.float64)
+        L = self._local.layout
+        if x.ndim != 2 or x.shape[1] != L.nx:
+            raise ValueError(f"x must have shape [B, {L.nx}], got {list(x.shape)}")
+        if u.ndim != 2 or u.shape[1] != L.nu or u.shape[0] != x.shape[0]:
+            raise ValueError(f"u must have shape [{x.shape[0]}, {L.nu}], got {list(u.shape)}")
+        return x, u
+
+    # ------------------------------------------------------------------ public API
+    def step(self, x: torch.Tensor, u: torch.Tensor, *, t: int = 0) -> torch.Tensor:
+        """x: [B, 42] state, u: [B, 15] torques (N m) -> x_next [B, 42] (float64).
+
+        Differentiable: backward is the exact VJP from AutoDiffXd Jacobians (computed in forward
+        only when grad is needed; the gradient-free double path otherwise). Inputs of another
+        float dtype are cast to float64. Raises DivergenceError naming step t and element b."""
+        x, u = self._tensors(x, u)
+        if torch.is_grad_enabled() and (x.requires_grad or u.requires_grad):
+            return _StepFunction.apply(x, u, self, t)
+        return torch.from_numpy(self._run_engine("step", x.detach().numpy(), u.detach().numpy(), t, False))
+
+    def step_with_contacts(self, x: torch.Tensor, u: torch.Tensor, *, t: int = 0
+                           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Same as step, plus contact_force [B, 8, 3] (N, on each foot sphere from the ground,
+        world frame) and contact_point [B, 8, 3] (m, NaN when not in contact), detached.
+        Sphere order = skeleton.foot_spheres. The contacts are those of this step (from x, u)."""
+        x, u = self._tensors(x, u)
+        xn, un = x.detach().numpy(), u.detach().numpy()
+        if torch.is_grad_enabled() and (x.requires_grad or u.requires_grad):
+            x_next = _StepFunction.apply(x, u, self, t)
+            _, force, point = self._run_engine("step", xn, un, t, True)
+        else:
+            x_next, force, point = self._run_engine("step", xn, un, t, True)
+            x_next = torch.from_numpy(x_next)
+        return x_next, torch.from_numpy(force), torch.from_numpy(point)
+
+    def markers(self, q: torch.Tensor) -> torch.Tensor:
+        """q: [B, 21] -> p_WM [B, 20, 3] (m), MARKERS order, exact gradient (analytic Jacobian)."""
+        q = torch.as_tensor(q, dtype=torch.float64)
+        nq = self._local.layout.nq
+        if q.ndim != 2 or q.shape[1] != nq:
+            raise ValueError(f"q must have shape [B, {nq}], got {list(q.shape)}")
+        if not torch.isfinite(q).all():
+            b = int(torch.nonzero(~torch.isfinite(q))[0, 0])
+            raise ValueError(f"markers: non-finite q in batch element {b}")
+        if torch.is_grad_enabled() and q.requires_grad:
+            return _MarkerFunction.apply(q, self._local)
+        return torch.from_numpy(self._local.markers(q.numpy(), False))
+
+    def step_jacobians(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """x [B, 42], u [B, 15] -> (x_next [B, 42], A = ∂x_next/∂x [B, 42, 42],
+        Bu = ∂x_next/∂u [B, 42, 15])."""
+        return self._run_jacobians(x, u, 0)
+
+    def simulate(self, x0: np.ndarray, u: np.ndarray) -> list[Rollout]:
+        """Gradient-free: x0 [B, 42], u [B, T, 15] (N m) -> one Rollout per element (states,
+        torques, contact forces/points, markers p_WM, dt, subject). One round trip per worker."""
+        L = self._local.layout
+        x0 = _as_batch(x0, L.nx, "x0")
+        u = np.ascontiguousarray(np.asarray(u, dtype=np.float64))
+        if u.ndim != 3 or u.shape[0] != x0.shape[0] or u.shape[2] != L.nu:
+            raise ValueError(f"u must have shape [{x0.shape[0]}, T, {L.nu}], got {list(u.shape)}")
+        B = x0.shape[0]
+        if self._pool is None or B <= 1:
+            xs, force, point, markers = self._local.simulate(x0, u, 0)
+        else:
+            bounds = np.linspace(0, B, min(self._pool.size, B) + 1).round().astype(int)
+            parts = self._pool.map("simulate", [(x0[lo:hi], u[lo:hi], int(lo))
+                                                for lo, hi in zip(bounds[:-1], bounds[1:])])
+            xs, force, point, markers = (np.concatenate([p[i] for p in parts]) for i in range(4))
+        return [Rollout(x=xs[b], u=u[b].copy(), contact_force=force[b], contact_point=point[b],
+                        markers=markers[b], dt=self.dt, height_m=self.subject.height_m,
+                        mass_kg=self.subject.mass_kg, marker_names=MARKERS)
+                for b in range(B)]

@@ -1,0 +1,414 @@
+"""The Drake side of the physics bridge: a per-process `Engine` and a pool of worker processes.
+
+This module imports neither torch nor (at import time) pydrake, so spawned workers start fast.
+An `Engine` owns one double diagram and one AutoDiffXd diagram of the skeleton (plant + scene
+graph, actuation exported as input port 0) and their contexts, built once and reused. A
+`WorkerPool` runs one Engine per process and splits each batch into contiguous chunks; every
+batch element is computed by exactly the same code whatever the chunking, so results are
+bit-identical for any number of workers.
+
+Divergence bounds (checked on every next state; x, u are also checked for finiteness):
+    MAX_PENETRATION_M        0.05 m   any foot sphere deeper than this below the ground
+    MAX_JOINT_RATE_RAD_S     50 rad/s any joint rate (fastest human joint motions, e.g. knee
+                                      extension in sprinting or kicking, stay below ~30 rad/s)
+    MAX_PELVIS_SPEED_M_S     20 m/s   pelvis linear speed (sprinting peaks at ~12 m/s)
+    MAX_PELVIS_RATE_RAD_S    50 rad/s pelvis angular speed
+A violation raises DivergenceError("step t, batch element b: <what>"); so does an exception
+thrown by Drake's SAP solver for that element.
+"""
+from __future__ import annotations
+
+import atexit
+import os
+import signal
+import traceback
+import weakref
+
+import numpy as np
+
+from .errors import DivergenceError
+
+MAX_PENETRATION_M = 0.05
+MAX_JOINT_RATE_RAD_S = 50.0
+MAX_PELVIS_SPEED_M_S = 20.0
+MAX_PELVIS_RATE_RAD_S = 50.0
+
+
+def build_diagram(subject, dt: float, gravity_m_s2: float):
+    """A fresh double diagram like `skeleton.load`'s, with gravity (m/s², along −z) set.
+
+    Returns (diagram, plant, scene_graph)."""
+    from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
+    from pydrake.systems.framework import DiagramBuilder
+
+    from .skeleton import add_skeleton
+
+    builder = DiagramBuilder()
+    config = MultibodyPlantConfig(time_step=dt, discrete_contact_approximation="sap",
+                                  contact_model="point", use_sampled_output_ports=False)
+    plant, scene_graph = AddMultibodyPlant(config, builder)
+    add_skeleton(plant, subject)
+    plant.mutable_gravity_field().set_gravity_vector([0.0, 0.0, -gravity_m_s2])
+    plant.Finalize()
+    builder.ExportInput(plant.get_actuation_input_port(), "actuation")
+    return builder.Build(), plant, scene_graph
+
+
+class Engine:
+    """One process's Drake plant(s) and contexts for a subject; not thread-safe.
+
+    seeding: "reduced" seeds AutoDiffXd on every input except pelvis x, y and yaw, whose
+    Jacobian columns follow exactly from the ground's translation and yaw invariance (see
+    `_complete_jacobian`); "full" seeds all 42 + 15 inputs (the naive baseline).
+    threads: C++ threads of BatchEvalUniquePeriodicDiscreteUpdate for the AutoDiffXd batch.
+    """
+
+    def __init__(self, height_m: float, mass_kg: float, dt: float, gravity_m_s2: float,
+                 seeding: str = "reduced", threads: int = 1):
+        from .skeleton import GRAVITY, Subject, load, make_layout
+
+        if seeding not in ("reduced", "full"):
+            raise ValueError(f"seeding must be 'reduced' or 'full', not {seeding!r}")
+        subject = Subject(height_m, mass_kg)
+        self.skeleton = load(subject, dt)
+        if gravity_m_s2 == GRAVITY:
+            self.diagram, self.plant = self.skeleton.diagram, self.skeleton.plant
+        else:
+            self.diagram, self.plant, _ = build_diagram(subject, dt, gravity_m_s2)
+        self.layout = make_layout(self.plant)
+        self.dt = dt
+        self.seeding = seeding
+        self.threads = threads
+        self.context = self.diagram.CreateDefaultContext()
+        self.plant_context = self.plant.GetMyContextFromRoot(self.context)
+        self.port = self.diagram.get_input_port(0)
+        self.kin_context = self.plant.CreateDefaultContext()
+        self.diagram_ad = self.diagram.ToAutoDiffXd()
+        self.context_ad = self.diagram_ad.CreateDefaultContext()
+        self.port.FixValue(self.context, np.zeros(self.layout.nu))
+        self._setup_contacts()
+        self._setup_seeding()
+
+    # ----------------------------------------------------------------- set-up
+    def _setup_contacts(self):
+        sk, plant = self.skeleton, self.plant
+        self.sphere_of_geometry = {s.geometry_id: i for i, s in enumerate(sk.foot_spheres)}
+        self.foot_bodies = [plant.get_body(s.body_index) for s in sk.foot_spheres]
+        self.p_BS = np.array([s.p_BS for s in sk.foot_spheres])  # [8, 3] m
+        self.radius = np.array([s.radius for s in sk.foot_spheres])  # [8] m
+        L = self.layout
+        self.joint_v = L.joint_v
+        self.base_w_v, self.base_v_v = L.base_w_v, L.base_v_v
+
+    def _setup_seeding(self):
+        L = self.layout
+        nz = L.nx + L.nu
+        derived = [L.base_xyz_q[0], L.base_xyz_q[1], L.base_rpy_q[2]]
+        self.seeded = np.arange(nz) if self.seeding == "full" else np.setdiff1d(np.arange(nz), derived)
+        self.seed_matrix = np.eye(nz)[:, self.seeded]  # [57, k]
+        # K: the infinitesimal yaw rotation acting on v (world-frame ω and pelvis velocity).
+        ez = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+        self.K = np.zeros((L.nv, L.nv))
+        self.K_w = np.zeros((L.nv, L.nv))
+        self.K[np.ix_(L.base_w_v, L.base_w_v)] = ez
+        self.K[np.ix_(L.base_v_v, L.base_v_v)] = ez
+        self.K_w[np.ix_(L.base_w_v, L.base_w_v)] = ez
+
+    # ----------------------------------------------------------------- checks
+    def check_inputs(self, x: np.ndarray, u: np.ndarray, t: int, offset: int):
+        """x [B, 42], u [B, 15]: raise DivergenceError on the first element that is non-finite
+        or moves faster than the bounds (penetration is checked on next states only)."""
+        for name, a in (("state x", x), ("torque u", u)):
+            bad = ~np.isfinite(a)
+            if bad.any():
+                b, i = np.argwhere(bad)[0]
+                raise DivergenceError(f"step {t}, batch element {b + offset}: non-finite {name}"
+                                      f"[{i}] = {a[b, i]}")
+        for b in range(x.shape[0]):
+            self._check_speeds(x[b], f"step {t}, batch element {b + offset}", "state")
+
+    def sphere_centres(self, q: np.ndarray) -> np.ndarray:
+        """q [21] -> p_WS [8, 3] foot-sphere centres (m)."""
+        plant, ctx = self.plant, self.kin_context
+        plant.SetPositions(ctx, q)
+        return np.array([plant.EvalBodyPoseInWorld(ctx, body).multiply(p)
+                         for body, p in zip(self.foot_bodies, self.p_BS)])
+
+    def _check_speeds(self, x: np.ndarray, where: str, what: str):
+        L = self.layout
+        v = x[L.nq:]
+        rates = np.abs(v[self.joint_v])
+        if rates.max() > MAX_JOINT_RATE_RAD_S:
+            j = int(rates.argmax())
+            raise DivergenceError(f"{where}: {what} joint rate {L.v_names[self.joint_v[j]]} = "
+                                  f"{v[self.joint_v[j]]:.1f} rad/s exceeds {MAX_JOINT_RATE_RAD_S:g}")
+        speed = float(np.linalg.norm(v[self.base_v_v]))
+        if speed > MAX_PELVIS_SPEED_M_S:
+            raise DivergenceError(f"{where}: {what} pelvis speed {speed:.1f} m/s exceeds "
+                                  f"{MAX_PELVIS_SPEED_M_S:g}")
+        spin = float(np.linalg.norm(v[self.base_w_v]))
+        if spin > MAX_PELVIS_RATE_RAD_S:
+            raise DivergenceError(f"{where}: {what} pelvis angular speed {spin:.1f} rad/s exceeds "
+                                  f"{MAX_PELVIS_RATE_RAD_S:g}")
+
+    def check_next(self, x_next: np.ndarray, t: int, b: int):
+        """x_next [42] of element b after step t: raise DivergenceError outside the bounds."""
+        L = self.layout
+        where = f"step {t}, batch element {b}"
+        if not np.all(np.isfinite(x_next)):
+            i = int(np.flatnonzero(~np.isfinite(x_next))[0])
+            name = L.q_names[i] if i < L.nq else L.v_names[i - L.nq]
+            raise DivergenceError(f"{where}: non-finite next state x[{i}] ({name})")
+        self._check_speeds(x_next, where, "next state")
+        depth = self.radius - self.sphere_centres(x_next[:L.nq])[:, 2]
+        if depth.max() > MAX_PENETRATION_M:
+            s = int(depth.argmax())
+            raise DivergenceError(f"{where}: foot sphere {self.skeleton.foot_spheres[s].name} "
+                                  f"penetrates the ground by {depth[s] * 100:.1f} cm "
+                                  f"(> {MAX_PENETRATION_M * 100:g} cm)")
+
+    # ----------------------------------------------------------------- double path
+    def _double_update(self, x: np.ndarray, u: np.ndarray, t: int, b: int) -> np.ndarray:
+        self.context.SetDiscreteState(x)
+        self.port.FixValue(self.context, u)
+        try:
+            return self.diagram.EvalUniquePeriodicDiscreteUpdate(self.context).get_vector().value().copy()
+        except RuntimeError as e:
+            raise DivergenceError(f"step {t}, batch element {b}: Drake step failed ({e})") from None
+
+    def contacts(self) -> tuple[np.ndarray, np.ndarray]:
+        """Contact results of the step last evaluated: force [8, 3] (N, on each sphere from the
+        ground, world) and point [8, 3] (m, NaN when not in contact)."""
+        force = np.zeros((len(self.radius), 3))
+        point = np.full((len(self.radius), 3), np.nan)
+        results = self.plant.get_contact_results_output_port().Eval(self.plant_context)
+        for i in range(results.num_point_pair_contacts()):
+            info = results.point_pair_contact_info(i)
+            pair = info.point_pair()
+            # contact_force() acts on body B; the sphere may be either geometry of the pair.
+            if pair.id_B in self.sphere_of_geometry:
+                s, sign = self.sphere_of_geometry[pair.id_B], 1.0
+            else:
+                s, sign = self.sphere_of_geometry[pair.id_A], -1.0
+            force[s] += sign * info.contact_force()
+            point[s] = info.contact_point()
+        return force, point
+
+    def step(self, x: np.ndarray, u: np.ndarray, t: int = 0, offset: int = 0,
+             contacts: bool = False):
+        """x [B, 42], u [B, 15] -> x_next [B, 42] (+ force [B, 8, 3] N, point [B, 8, 3] m)."""
+        self.check_inputs(x, u, t, offset)
+        B = x.shape[0]
+        out = np.empty_like(x)
+        force = np.zeros((B, len(self.radius), 3))
+        point = np.full((B, len(self.radius), 3), np.nan)
+        for b in range(B):
+            out[b] = self._double_update(x[b], u[b], t, b + offset)
+            if contacts:
+                force[b], point[b] = self.contacts()
+            self.check_next(out[b], t, b + offset)
+        return (out, force, point) if contacts else out
+
+    def simulate(self, x0: np.ndarray, u: np.ndarray, offset: int = 0):
+        """x0 [B, 42], u [B, T, 15] -> x [B, T+1, 42], force/point [B, T, 8, 3], markers
+        [B, T+1, 20, 3] (m)."""
+        from .skeleton import MarkerKinematics
+
+        mk = MarkerKinematics(self.skeleton)
+        B, T = u.shape[:2]
+        xs = np.empty((B, T + 1, x0.shape[1]))
+        xs[:, 0] = x0
+        force = np.zeros((B, T, len(self.radius), 3))
+        point = np.full((B, T, len(self.radius), 3), np.nan)
+        for t in range(T):
+            xs[:, t + 1], force[:, t], point[:, t] = self.step(xs[:, t], u[:, t], t, offset, True)
+        nq = self.layout.nq
+        markers = np.array([[mk.positions(xs[b, k, :nq]) for k in range(T + 1)] for b in range(B)])
+        return xs, force, point, markers
+
+    # ----------------------------------------------------------------- Jacobians
+    def jacobians(self, x: np.ndarray, u: np.ndarray, t: int = 0, offset: int = 0,
+                  contacts: bool = False):
+        """x [B, 42], u [B, 15] -> x_next [B, 42], A = ∂x_next/∂x [B, 42, 42],
+        Bu = ∂x_next/∂u [B, 42, 15] (+ contact force/point [B, 8, 3] when `contacts`)."""
+        from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
+        from pydrake.common import Parallelism
+        from pydrake.systems.analysis import BatchEvalUniquePeriodicDiscreteUpdate
+
+        self.check_inputs(x, u, t, offset)
+        L = self.layout
+        B = x.shape[0]
+        z = np.concatenate([x, u], axis=1)
+        z_ad = np.empty((z.shape[1], B), dtype=object)
+        for b in range(B):
+            z_ad[:, b] = InitializeAutoDiff(z[b][:, None], self.seed_matrix)[:, 0]
+        try:
+            r = BatchEvalUniquePeriodicDiscreteUpdate(
+                self.diagram_ad, self.context_ad, np.zeros((1, B)),
+                np.asfortranarray(z_ad[:L.nx]), np.asfortranarray(z_ad[L.nx:]),
+                parallelize=Parallelism(self.threads))
+        except RuntimeError:
+            # Batch evaluation does not say which element failed: the double path does.
+            self.step(x, u, t, offset)
+            raise
+        x_next = np.empty_like(x)
+        J = np.empty((B, L.nx, L.nx + L.nu))
+        for b in range(B):
+            x_next[b] = ExtractValue(r[:, b])[:, 0]
+            J[b] = self._complete_jacobian(x[b], x_next[b], ExtractGradient(r[:, b]))
+            self.check_next(x_next[b], t, b + offset)
+        out = (x_next, J[:, :, :L.nx].copy(), J[:, :, L.nx:].copy())
+        if contacts:
+            _, force, point = self.step(x, u, t, offset, True)
+            out = out + (force, point)
+        return out
+
+    def _complete_jacobian(self, x, x_next, G):
+        """x, x_next [42]; G [42, k] seeded columns -> ∂x_next/∂[x, u] [42, 57].
+
+        The flat, isotropic ground makes v_next = f(q, v, u) invariant to pelvis x, y:
+        ∂v_next/∂(x, y) = 0, and equivariant to yaw about world z: f(R q, R v) = R f(q, v) for
+        the world-frame base velocities, so ∂v_next/∂yaw = K v_next − (∂v_next/∂v) K v. The
+        q rows follow from SAP's update q_next = q + dt N(q) v_next, with N(q) K_w = −∂N/∂yaw
+        on the RPY block (N(p, y + δ) = N(p, y) Rz(−δ))."""
+        L = self.layout
+        nq, nx = L.nq, L.nx
+        J = np.zeros((nx, nx + L.nu))
+        J[:, self.seeded] = G
+        if self.seeding == "full":
+            return J
+        ix, iy = L.base_xyz_q[0], L.base_xyz_q[1]
+        iyaw = L.base_rpy_q[2]
+        J[ix, ix] = J[iy, iy] = 1.0
+        v, v_next = x[nq:], x_next[nq:]
+        dv_dyaw = self.K @ v_next - J[nq:, nq:nx] @ (self.K @ v)
+        self.plant.SetPositions(self.kin_context, x[:nq])
+        N_dv = self.plant.MapVelocityToQDot(self.kin_context, dv_dyaw - self.K_w @ v_next)
+        J[nq:, iyaw] = dv_dyaw
+        J[:nq, iyaw] = self.dt * N_dv
+        J[iyaw, iyaw] += 1.0
+        return J
+
+    def markers(self, q: np.ndarray, jacobian: bool):
+        """q [B, 21] -> p_WM [B, 20, 3] (m) (+ ∂p_WM/∂q [B, 20, 3, 21])."""
+        from .skeleton import MarkerKinematics
+
+        if not hasattr(self, "_mk"):
+            self._mk = MarkerKinematics(self.skeleton)
+        if jacobian:
+            pj = [self._mk.positions_and_jacobian(qb) for qb in q]
+            return np.array([p for p, _ in pj]), np.array([j for _, j in pj])
+        return np.array([self._mk.positions(qb) for qb in q])
+
+
+# --------------------------------------------------------------------- worker processes
+def _worker_main(conn, engine_args: tuple):
+    # Ctrl-C reaches the whole process group: the parent handles it and shuts us down.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        engine = Engine(*engine_args)
+        conn.send(("ready", os.getpid()))
+    except BaseException as e:  # report construction failures instead of dying silently
+        conn.send(("error", type(e).__name__, f"{e}\n{traceback.format_exc()}"))
+        return
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):  # parent gone
+            return
+        if msg is None:
+            return
+        method, args = msg
+        try:
+            conn.send(("ok", getattr(engine, method)(*args)))
+        except DivergenceError as e:
+            conn.send(("error", "DivergenceError", str(e)))
+        except Exception as e:
+            conn.send(("error", type(e).__name__, f"{e}\n{traceback.format_exc()}"))
+
+
+def _shutdown(procs, conns):
+    for c in conns:
+        try:
+            c.send(None)
+        except (OSError, ValueError):
+            pass
+    for p in procs:
+        p.join(timeout=5)
+        if p.is_alive():
+            p.terminate()
+            p.join(timeout=5)
+        if p.is_alive():
+            p.kill()
+            p.join()
+    for c in conns:
+        c.close()
+    procs.clear()
+    conns.clear()
+
+
+class WorkerPool:
+    """`n` persistent worker processes ("spawn" context), each with its own Engine.
+
+    `map(method, chunks)` sends one argument tuple per worker and gathers the results in order.
+    Shut down by close(), garbage collection, interpreter exit, or any exception (including
+    KeyboardInterrupt) raised while waiting for workers.
+    """
+
+    def __init__(self, n: int, engine_args: tuple):
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        self._procs, self._conns = [], []
+        self._finalizer = weakref.finalize(self, _shutdown, self._procs, self._conns)
+        atexit.register(self._finalizer)
+        for _ in range(n):
+            parent, child = ctx.Pipe()
+            p = ctx.Process(target=_worker_main, args=(child, engine_args), daemon=True)
+            p.start()
+            child.close()
+            self._procs.append(p)
+            self._conns.append(parent)
+        self.pids = [self._recv(c)[1] for c in self._conns]
+
+    @property
+    def size(self) -> int:
+        return len(self._conns)
+
+    def _recv(self, conn):
+        try:
+            msg = conn.recv()
+        except EOFError:
+            self.close()
+            raise RuntimeError("a physics worker process died unexpectedly") from None
+        if msg[0] == "error":
+            if msg[1] == "DivergenceError":
+                raise DivergenceError(msg[2])
+            self.close()
+            raise RuntimeError(f"physics worker failed: {msg[1]}: {msg[2]}")
+        return msg
+
+    def map(self, method: str, chunks: list[tuple]) -> list:
+        """Run engine.method(*chunk) on worker i for chunks[i]; results in order."""
+        if not self._conns:
+            raise RuntimeError("the physics worker pool is closed")
+        try:
+            for conn, args in zip(self._conns, chunks):
+                conn.send((method, args))
+            results, first_error = [], None
+            for conn in self._conns[:len(chunks)]:
+                try:  # drain every reply so the pipes stay in step after an error
+                    results.append(self._recv(conn)[1])
+                except DivergenceError as e:
+                    first_error = first_error or e
+            if first_error is not None:
+                raise first_error
+            return results
+        except DivergenceError:
+            raise
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self):
+        self._finalizer()

@@ -1,0 +1,235 @@
+"""The Drake↔torch bridge against independent references: central differences, gradcheck,
+analytic free fall, momentum conservation, static equilibrium, the friction cone, worker pools."""
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from gaitdrake.errors import DivergenceError
+from gaitdrake.physics import Physics
+from gaitdrake.skeleton import GRAVITY, MarkerKinematics
+
+MU = 0.8
+
+
+@pytest.fixture(scope="module")
+def physics():
+    with Physics(workers=0) as ph:
+        yield ph
+
+
+def perturbed_standing(ph, B, seed, v_sd=0.3, u_sd=20.0):
+    """B standing states in contact with random velocities, and random torques (N m)."""
+    rng = np.random.default_rng(seed)
+    L = ph.skeleton.layout
+    x = np.tile(ph.skeleton.standing_x(), (B, 1))
+    x[:, L.nq:] += rng.normal(0.0, v_sd, (B, L.nv))
+    x[:, L.base_rpy_q[2]] += rng.normal(0.0, 0.5, B)  # a non-trivial heading
+    u = rng.normal(0.0, u_sd, (B, L.nu))
+    return x, u
+
+
+def central_difference_jacobian(ph, x, u, h=1e-6):
+    """[42, 57] ∂x_next/∂[x, u] of one element by central differences of the double step."""
+    z = np.concatenate([x, u])
+    nx = x.size
+    J = np.empty((nx, z.size))
+    for i in range(z.size):
+        zp, zm = z.copy(), z.copy()
+        zp[i] += h
+        zm[i] -= h
+        fp = ph._local.step(zp[None, :nx], zp[None, nx:])[0]
+        fm = ph._local.step(zm[None, :nx], zm[None, nx:])[0]
+        J[:, i] = (fp - fm) / (2 * h)
+    return J
+
+
+def test_jacobians_match_central_differences_in_contact(physics):
+    x, u = perturbed_standing(physics, 2, seed=0)
+    x_next, A, Bu = physics.step_jacobians(x, u)
+    assert A.shape == (2, 42, 42) and Bu.shape == (2, 42, 15)
+    assert np.allclose(x_next, physics.step(torch.tensor(x), torch.tensor(u)).numpy(), atol=1e-10)
+    for b in range(2):
+        J = np.concatenate([A[b], Bu[b]], axis=1)
+        J_fd = central_difference_jacobian(physics, x[b], u[b])
+        assert np.linalg.norm(J - J_fd) / np.linalg.norm(J_fd) < 1e-5
+        # The derived pelvis x, y, yaw columns on their own (not drowned by the big blocks).
+        for i in (3, 4, 2):
+            assert np.linalg.norm(J[:, i] - J_fd[:, i]) <= 1e-5 * np.linalg.norm(J_fd[:, i]) + 1e-7
+
+
+def test_reduced_seeding_equals_full_seeding(physics):
+    x, u = perturbed_standing(physics, 3, seed=1)
+    _, A, Bu = physics.step_jacobians(x, u)
+    with Physics(workers=0, seeding="full") as full:
+        _, A_full, Bu_full = full.step_jacobians(x, u)
+    assert np.array_equal(Bu, Bu_full)
+    for b in range(3):
+        assert np.linalg.norm(A[b] - A_full[b]) / np.linalg.norm(A_full[b]) < 1e-6
+
+
+def test_gradcheck_three_step_rollout_in_contact(physics):
+    x, u = perturbed_standing(physics, 1, seed=2)
+    x0 = torch.tensor(x, requires_grad=True)
+    us = torch.tensor(np.stack([u, 0.5 * u, -u], axis=0), requires_grad=True)  # [3, 1, 15]
+
+    def rollout(x0, us):
+        xt = x0
+        for t in range(us.shape[0]):
+            xt = physics.step(xt, us[t], t=t)
+        return xt
+
+    assert torch.autograd.gradcheck(rollout, (x0, us), eps=1e-6, atol=1e-5, rtol=1e-4)
+
+
+def test_free_fall_matches_semi_implicit_euler():
+    with Physics(workers=0) as ph:
+        L = ph.skeleton.layout
+        x = ph.skeleton.standing_x()
+        x[L.base_xyz_q[2]] += 1.0  # 1 m above the ground: no contact for the 20 steps
+        z0, dt = x[L.base_xyz_q[2]], ph.dt
+        xs = torch.tensor(x[None])
+        for k in range(1, 21):
+            xs, f, p = ph.step_with_contacts(xs, torch.zeros(1, 15), t=k - 1)
+            # SAP's update v_k = v_{k-1} − g dt, z_k = z_{k-1} + dt v_k, solved exactly:
+            z_exact = z0 - GRAVITY * dt**2 * k * (k + 1) / 2
+            assert xs[0, L.base_xyz_q[2]].item() == pytest.approx(z_exact, abs=1e-10)
+            assert torch.all(f == 0) and torch.all(torch.isnan(p))
+        v = xs[0, L.nq:].numpy()
+        assert v[L.base_v_v[2]] == pytest.approx(-GRAVITY * dt * 20, abs=1e-10)
+        assert np.allclose(xs[0, L.joint_q].numpy(), x[L.joint_q], atol=1e-12)
+
+
+def test_flight_without_gravity_conserves_momentum():
+    """Linear and angular momentum (about the world origin) in zero-gravity flight, zero torques.
+
+    Internal forces (joint damping, joint limits) cancel in the momentum balance; what remains is
+    the first-order drift of semi-implicit Euler (the step uses M(q_k) for the whole interval).
+    So the drift must be small and halve when dt halves; an external force would not vanish
+    with dt (gravity would change P by m g T = 147 N s, ~3 |P0| here)."""
+    drift = {}
+    for dt in (0.005, 0.0025):
+        with Physics(dt=dt, workers=0, gravity_m_s2=0.0) as ph:
+            L = ph.skeleton.layout
+            x = ph.skeleton.standing_x()
+            x[L.base_xyz_q[2]] += 1.0
+            x[L.nq:] = np.random.default_rng(3).normal(0.0, 1.0, L.nv)
+            plant = ph._local.plant
+            ctx = plant.CreateDefaultContext()
+
+            def momentum(x):
+                plant.SetPositionsAndVelocities(ctx, x)
+                h = plant.CalcSpatialMomentumInWorldAboutPoint(ctx, np.zeros(3))
+                return h.translational().copy(), h.rotational().copy()
+
+            P0, H0 = momentum(x)
+            xs = torch.tensor(x[None])
+            for t in range(int(round(0.2 / dt))):
+                xs, f, _ = ph.step_with_contacts(xs, torch.zeros(1, 15), t=t)
+                assert torch.all(f == 0)  # in flight throughout
+            P, H = momentum(xs[0].numpy())
+            drift[dt] = (np.linalg.norm(P - P0) / np.linalg.norm(P0),
+                         np.linalg.norm(H - H0) / np.linalg.norm(H0))
+            assert np.linalg.norm(xs[0, L.nq:].numpy() - x[L.nq:]) > 0.1  # the joints did move
+    for i in range(2):  # measured: P 1.49e-2 -> 7.5e-3, H 2.75e-3 -> 1.37e-3
+        assert drift[0.005][i] < 0.02
+        assert 1.8 < drift[0.005][i] / drift[0.0025][i] < 2.2
+
+
+def test_standing_contact_forces_carry_body_weight(physics):
+    sk = physics.skeleton
+    L = sk.layout
+    x = torch.tensor(sk.standing_x()[None])
+    q_ref = x[0, L.joint_q].clone()
+    fz = []
+    for t in range(200):
+        u = (3000.0 * (q_ref - x[0, L.joint_q]))[None]
+        x, f, _ = physics.step_with_contacts(x, u, t=t)
+        fz.append(f[0, :, 2].sum().item())
+    assert np.mean(fz[-50:]) == pytest.approx(sk.weight_n, rel=0.01)
+    left, right = f[0, :4, 2].sum().item(), f[0, 4:, 2].sum().item()
+    assert left == pytest.approx(right, rel=1e-6)  # the pose is symmetric
+
+
+def test_contact_forces_lie_in_friction_cone(physics):
+    sk = physics.skeleton
+    L = sk.layout
+    x0 = sk.standing_x()
+    x0[L.nq:][L.base_v_v[0]] = 1.5  # the pelvis pushed forward: the feet must slide
+    rng = np.random.default_rng(4)
+    u = rng.normal(0.0, 30.0, (2, 40, 15))
+    (r0, r1) = physics.simulate(np.stack([x0, sk.standing_x()]), u)
+    ratios = []
+    for r in (r0, r1):
+        f = r.contact_force
+        n, ft = f[..., 2], np.linalg.norm(f[..., :2], axis=-1)
+        touching = ~np.isnan(r.contact_point[..., 0])
+        assert np.all(n[touching] >= 0) and np.all(f[~touching] == 0)
+        assert np.all(ft[touching] <= MU * n[touching] * (1 + 1e-6) + 1e-9)
+        ratios.append(ft[touching] / np.maximum(n[touching], 1e-12))
+    assert np.max(ratios[0]) > 0.79  # sliding happened, so the cone bound was exercised
+
+
+def test_one_and_two_workers_identical_and_no_orphans(physics):
+    x, u = perturbed_standing(physics, 5, seed=5)
+    us = np.random.default_rng(6).normal(0, 10, (5, 4, 15))
+    with Physics(workers=2) as two:
+        pids = two.worker_pids
+        assert len(pids) == 2
+        for a, b in zip(physics.step_jacobians(x, u), two.step_jacobians(x, u)):
+            assert np.array_equal(a, b)
+        assert np.array_equal(physics.step(torch.tensor(x), torch.tensor(u)).numpy(),
+                              two.step(torch.tensor(x), torch.tensor(u)).numpy())
+        for r1, r2 in zip(physics.simulate(x, us), two.simulate(x, us)):
+            for k in ("x", "contact_force", "contact_point", "markers"):
+                assert np.array_equal(getattr(r1, k), getattr(r2, k), equal_nan=True)
+        grads = []
+        for ph in (physics, two):
+            x0 = torch.tensor(x, requires_grad=True)
+            ut = torch.tensor(u, requires_grad=True)
+            ph.step(ph.step(x0, ut), ut, t=1).square().sum().backward()
+            grads.append((x0.grad, ut.grad))
+        assert torch.equal(grads[0][0], grads[1][0]) and torch.equal(grads[0][1], grads[1][1])
+        with pytest.raises(DivergenceError, match="batch element 3"):
+            bad = x.copy()
+            bad[3, 30] = np.nan
+            two.step(torch.tensor(bad), torch.tensor(u), t=2)
+        two.step(torch.tensor(x), torch.tensor(u))  # still usable after a divergence
+    for pid in pids:
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+
+
+def test_divergence_names_step_and_element(physics):
+    sk = physics.skeleton
+    L = sk.layout
+    x = np.tile(sk.standing_x(), (3, 1))
+    u = np.zeros((3, 15))
+    nan_u = u.copy()
+    nan_u[2, 4] = np.inf
+    with pytest.raises(DivergenceError, match=r"step 7, batch element 2: non-finite torque"):
+        physics.step(torch.tensor(x), torch.tensor(nan_u), t=7)
+    deep = x.copy()
+    deep[1, L.base_xyz_q[2]] -= 0.10  # 10 cm into the ground
+    with pytest.raises(DivergenceError, match=r"step 3, batch element 1: .*(penetrates|speed)"):
+        physics.step(torch.tensor(deep), torch.tensor(u), t=3)
+    fast = x.copy()
+    fast[0, L.nq:][L.joint_v[6]] = 80.0  # knee at 80 rad/s
+    with pytest.raises(DivergenceError, match=r"step 0, batch element 0: state joint rate knee_flexion_l_w = 80.0"):
+        physics.step_jacobians(fast, u)
+    with pytest.raises(ValueError, match=r"x must have shape"):
+        physics.step(torch.zeros(2, 41), torch.zeros(2, 15))
+
+
+def test_markers_equal_marker_kinematics_and_gradcheck(physics):
+    sk = physics.skeleton
+    rng = np.random.default_rng(7)
+    q = np.tile(sk.standing_q(), (3, 1)) + rng.normal(0, 0.2, (3, 21))
+    p = physics.markers(torch.tensor(q)).numpy()
+    mk = MarkerKinematics(sk)
+    for b in range(3):
+        assert np.allclose(p[b], mk.positions(q[b]), atol=1e-14)
+    assert p.shape == (3, 20, 3)
+    qt = torch.tensor(q[:2], requires_grad=True)
+    assert torch.autograd.gradcheck(physics.markers, (qt,), eps=1e-6, atol=1e-7)
