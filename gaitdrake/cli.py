@@ -14,6 +14,7 @@ from .errors import GaitdrakeError
 
 COMMAND_MODULES = (
     "gaitdrake.commands.model",
+    "gaitdrake.commands.track",
 )
 
 
