@@ -15,6 +15,7 @@ from .errors import GaitdrakeError
 COMMAND_MODULES = (
     "gaitdrake.commands.model",
     "gaitdrake.commands.track",
+    "gaitdrake.commands.view",
 )
 
 
