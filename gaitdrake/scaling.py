@@ -48,7 +48,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .errors import ConfigError
+from .errors import ConfigError, DataError
 
 SOLVERS = ("drake-osqp", "drake-clarabel", "enumerate")
 DEFAULT_SOLVER = "drake-osqp"
@@ -258,12 +258,16 @@ class DrakeBoxQP:
             self.solves += P
         width = hi - lo
         tol = _ACTIVE_RTOL * np.maximum(width, 1e-300)
-        at_lo = raw <= lo + tol
+        at_lo = (raw <= lo + tol) | (width == 0)
         at_hi = (raw >= hi - tol) & ~at_lo
         fixed = at_lo | at_hi
         if not polish:
             return raw, fixed
-        theta = _solve_fixed(H, b, fixed, np.where(at_hi, hi, lo))
+        try:
+            theta = _solve_fixed(H, b, fixed, np.where(at_hi, hi, lo))
+        except np.linalg.LinAlgError:
+            theta = raw.copy()
+            ok[:] = False
         grad = np.einsum("pij,pj->pi", H, theta) - b
         gtol = _KKT_RTOL * (np.abs(H).max(axis=(1, 2)) * np.maximum(np.abs(theta).max(-1), 1.0) + np.abs(b).max(-1))
         ftol = _FEAS_RTOL * np.maximum(width, 1.0)
@@ -351,11 +355,18 @@ def fit(p_WM: Tensor, p_WFb: Tensor, x: Tensor, mask: Tensor | None = None,
     solver: "drake-osqp" (default, the reused Drake MathematicalProgram solved by OSQP, then
     polished exactly on its active set), "drake-clarabel", or "enumerate" (exact active-set
     enumeration, batched numpy, no Drake call). All three give the same answer to ~1e-12.
+    Raises DataError if a valid sample holds a non-finite value (a diverged rollout, say), rather
+    than hide it behind the degenerate defaults.
     Returns alpha (dimensionless), beta (dimensionless), gamma (m): each [B, 3] (x, y, z), in
     float64 (the physics boundary's dtype), with gradients to p_WM, p_WFb and x.
     """
     H, b = normal_equations(p_WM, p_WFb, x, mask)
     B = H.shape[0]
+    finite = torch.isfinite(H.detach()).all(dim=(1, 2, 3)) & torch.isfinite(b.detach()).all(dim=(1, 2))
+    if not finite.all():
+        bad = torch.nonzero(~finite).flatten().tolist()
+        raise DataError(f"scaling fit: non-finite p_WM, p_WFb or x at valid (mask True) samples in batch "
+                        f"element(s) {bad}")
     lb, ub = bounds.arrays()
     theta = _BoxQP.apply(H.reshape(B * 3, 3, 3), b.reshape(B * 3, 3), lb, ub, solver).reshape(B, 3, 3)
     return theta[..., 0], theta[..., 1], theta[..., 2]

@@ -8,7 +8,7 @@ import torch
 from scipy.optimize import lsq_linear
 
 from gaitdrake import scaling as S
-from gaitdrake.errors import ConfigError
+from gaitdrake.errors import ConfigError, DataError
 
 
 def _problem(seed, B=4, T=30, M=5, p_valid=0.7):
@@ -222,3 +222,11 @@ def test_bounds_and_inputs_are_validated():
         S.fit(p, fb, x, mask, solver="gurobi")
     with pytest.raises(ValueError):
         S.fit(p, fb[:, :-1], x, mask)
+    with pytest.raises(DataError, match=r"\[1\]"):
+        p2 = p.repeat(2, 1, 1, 1)
+        p2[1, 0, mask[0, 0].nonzero()[0, 0], 0] = float("nan")
+        S.fit(p2, fb.repeat(2, 1, 1), x.repeat(2, 1, 1, 1), mask.repeat(2, 1, 1))
+    # NaN in simulated markers where the data are masked is fine
+    p3 = p.clone()
+    p3[~mask] = float("nan")
+    assert torch.isfinite(torch.stack(S.fit(p3, fb, x, mask))).all()
