@@ -5,7 +5,8 @@ Entity layout (one tree per trial or rollout, so several share one recording):
     world                                   ViewCoordinates RIGHT_HAND_Z_UP (static), ground/
     world/<name>/skeleton/<body>            Transform3D X_WB per frame (forward kinematics of x)
     world/<name>/skeleton/<body>/<visual>   static X_BG + Boxes3D / Capsules3D / Ellipsoids3D
-    world/<name>/markers/{measured,simulated,error}   Points3D with labels; error = LineStrips3D
+    world/<name>/markers/{measured,simulated,error}   Points3D with labels (unmeasured markers
+                                            left out of their frame); error = LineStrips3D
     world/<name>/contact/{points,spheres,foot_l,foot_r,total,cop}   contact points, GRF arrows, COP
     plots/<name>/joint_angles/<joint>       deg            plots/<name>/joint_torques/<joint>  N m
     plots/<name>/grf/{total,l,r}/{x,y,z}    body weights   plots/<name>/marker_error/<marker>  cm
@@ -206,7 +207,8 @@ def make_blueprint(names: Sequence[str], kinds: Sequence[str] = ("joint_angles",
         views.append(rrb.TextLogView(name="gait events", origin="events"))
     world = rrb.Spatial3DView(name="world", origin="world",
                               line_grid=rrb.archetypes.LineGrid3D(visible=True, spacing=0.5))
-    return rrb.Blueprint(rrb.Horizontal(world, rrb.Vertical(*views), column_shares=[3, 2]))
+    return rrb.Blueprint(rrb.Horizontal(world, rrb.Vertical(*views), column_shares=[3, 2]),
+                         rrb.TimePanel(timeline=TIMELINE, expanded=True))
 
 
 def body_poses(skeleton, q: np.ndarray) -> tuple[tuple[str, ...], np.ndarray, np.ndarray]:
@@ -346,16 +348,25 @@ def _log_series(rec, entity: str, t: np.ndarray, values: np.ndarray) -> None:
 
 
 def _log_points(rec, entity, t, p, labels, rgb, colors=None, radius=0.012) -> None:
-    """p: [N, M, 3] (m), NaN = not measured (kept, so instance i is always marker i)."""
+    """p: [N, M, 3] (m), NaN = not measured; colors: optional [N, M, 3] uint8 per point.
+
+    Non-finite points are left out of their frame (they would poison the viewer's bounds); the
+    labels then travel with every frame so that a label always names its own marker.
+    """
     import rerun as rr
 
-    N, M, _ = p.shape
-    rec.log(entity, rr.Points3D.from_fields(labels=labels, colors=rgb, radii=radius), static=True)
-    cols = {"positions": p.reshape(-1, 3)}
+    ok = np.isfinite(p).all(-1)
+    cols = {"positions": p[ok]}
     if colors is not None:
-        cols["colors"] = np.asarray(colors, dtype=np.uint8).reshape(-1, 3)
+        cols["colors"] = np.asarray(colors, dtype=np.uint8)[ok]
+    if ok.all():
+        rec.log(entity, rr.Points3D.from_fields(labels=labels, colors=rgb, radii=radius),
+                static=True)
+    else:
+        rec.log(entity, rr.Points3D.from_fields(colors=rgb, radii=radius), static=True)
+        cols["labels"] = np.broadcast_to(np.asarray(labels, dtype=str), ok.shape)[ok]
     rec.send_columns(entity, indexes=[_time(t)],
-                     columns=rr.Points3D.columns(**cols).partition(np.full(N, M)))
+                     columns=rr.Points3D.columns(**cols).partition(ok.sum(1)))
 
 
 def _log_arrows(rec, entity, t, origins, forces, ok, rgb, labels=None) -> None:

@@ -112,7 +112,18 @@ def test_entities_timeline_and_blueprint(recorded, standing, skeleton):
     assert len(ents["plots/stand/joint_torques/knee_flexion_l"].times["sim_time"]) == T
     reader = rr.chunk.RrdReader(path)
     assert [s.application_id for s in reader.recordings()] == ["gaitdrake"]
-    assert len(reader.blueprints()) == 1
+    (bp,) = reader.blueprints()
+    views = {}
+    for chunk in reader.stream(store=bp):
+        batch = chunk.to_record_batch()
+        if "ViewBlueprint:class_identifier" in batch.schema.names:
+            views[batch.column("ViewBlueprint:display_name").to_pylist()[-1][0]] = (
+                batch.column("ViewBlueprint:class_identifier").to_pylist()[-1][0],
+                batch.column("ViewBlueprint:space_origin").to_pylist()[-1][0])
+    assert views["world"] == ("3D", "world")
+    for title in ("joint angles (deg)", "joint torques (N m)", "GRF (body weights)",
+                  "marker error (cm)", "training losses (timeline: iteration)"):
+        assert views[title][0] == "TimeSeries", title
 
 
 def test_every_visual_geometry_is_logged_in_its_body_frame(recorded, skeleton):
@@ -156,11 +167,16 @@ def test_body_poses_match_the_floating_base_state(recorded, standing, skeleton):
 def test_marker_positions_and_errors_equal_the_source(recorded, standing):
     _, ents, _ = recorded
     sim = _positions(ents["world/stand/markers/simulated"], "Points3D:positions")
-    meas = _positions(ents["world/stand/markers/measured"], "Points3D:positions")
-    np.testing.assert_allclose(np.stack(sim), standing.markers, atol=1e-6)
-    # float32 storage; the gap stays NaN so instance i is always marker i
-    np.testing.assert_allclose(np.stack(meas), standing.measured, atol=1e-6, equal_nan=True)
-    assert ents["world/stand/markers/measured"].static["Points3D:labels"][3] == "RPSI"
+    np.testing.assert_allclose(np.stack(sim), standing.markers, atol=1e-6)  # float32 storage
+    assert ents["world/stand/markers/simulated"].static["Points3D:labels"] == list(standing.marker_names)
+    measured = ents["world/stand/markers/measured"]
+    meas = _positions(measured, "Points3D:positions")
+    ok = np.isfinite(standing.measured).all(-1)
+    assert [len(m) for m in meas] == list(ok.sum(1))  # the gap is left out of frames 5..8
+    np.testing.assert_allclose(np.concatenate(meas), standing.measured[ok], atol=1e-6)
+    names = list(standing.marker_names)
+    assert measured.columns["Points3D:labels"][6] == names[:3] + names[4:]
+    assert measured.columns["Points3D:labels"][0] == names
     strips = ents["world/stand/markers/error"].columns["LineStrips3D:strips"]
     assert [len(s) for s in strips[:10]] == [20] * 5 + [19] * 4 + [20]
     np.testing.assert_allclose(strips[6][0], [standing.measured[6, 0], standing.markers[6, 0]],
@@ -251,9 +267,11 @@ def test_trial_recording(tmp_path):
     name = "walk\\ 1"  # the space is escaped in the entity path
     pts = ents[f"world/{name}/markers/measured"]
     assert len(pts.times["sim_time"]) == trial.num_frames
-    np.testing.assert_allclose(np.stack(_positions(pts, "Points3D:positions")), trial.p_WM,
-                               atol=1e-6, equal_nan=True)
-    assert pts.static["Points3D:labels"] == ["LHEE", "LTOE", "RHEE"]
+    ok = np.isfinite(trial.p_WM).all(-1)
+    np.testing.assert_allclose(np.concatenate(_positions(pts, "Points3D:positions")),
+                               trial.p_WM[ok], atol=1e-6)
+    assert pts.columns["Points3D:labels"][11] == ["LHEE", "RHEE"]  # LTOE masked in 10..12
+    assert pts.columns["Points3D:labels"][0] == ["LHEE", "LTOE", "RHEE"]
     colors = pts.columns["Points3D:colors"]
     assert colors[20][2] != colors[19][2] and colors[20][0] == colors[19][0]
     assert ((colors[20][2] >> 8) & 0xFF) == INTERPOLATED_RGB[2]  # packed RGBA
