@@ -179,8 +179,8 @@ class _LowestFootPoint(torch.autograd.Function):
 class Initializer(nn.Module):
     """(z [B, z_dim][, c]) -> s₀ [B, 42] f64, always a valid state.
 
-    Joint angles lo + (hi − lo)·sigmoid(h + logit(standing)): strictly inside the limits and the
-    standing pose at h = 0. Pelvis roll/pitch/yaw: standing ± init_rpy_max·tanh. Pelvis x, y:
+    Joint angles lo + (hi − lo)·(ε + (1 − 2ε)·sigmoid(h + logit(standing))), ε = 1e-3: strictly
+    inside the limits, and the standing pose at h = 0. Pelvis roll/pitch/yaw: standing ± init_rpy_max·tanh. Pelvis x, y:
     standing. Pelvis z: lifted so the lowest foot point is clearance ∈ (0, init_clearance_max)
     above the ground. Velocities: bounded by tanh.
     """
@@ -192,7 +192,7 @@ class Initializer(nn.Module):
         self.net = mlp(cfg.z_dim + n_cond, 15 + 3 + 1 + L.nv, cfg.hidden, cfg.depth)
         q_stand = skeleton.standing_q()
         lo, hi = skeleton.joint_lower, skeleton.joint_upper
-        frac = np.clip((q_stand[L.joint_q] - lo) / (hi - lo), 1e-3, 1 - 1e-3)
+        frac = np.clip(((q_stand[L.joint_q] - lo) / (hi - lo) - 1e-3) / 0.998, 1e-4, 1 - 1e-4)
         self.register_buffer("q_stand", torch.from_numpy(q_stand))
         self.register_buffer("lo", torch.from_numpy(lo))
         self.register_buffer("span", torch.from_numpy(hi - lo))
@@ -210,7 +210,8 @@ class Initializer(nn.Module):
         h = self.net(z if c is None else torch.cat([z, c], -1)).to(torch.float64)
         B = z.shape[0]
         q = self.q_stand.expand(B, -1).clone()
-        q[:, L.joint_q] = self.lo + self.span * torch.sigmoid(h[:, :15] + self.logit0)
+        # the 1e-3 margin keeps angles strictly inside the limits even where sigmoid saturates
+        q[:, L.joint_q] = self.lo + self.span * (1e-3 + 0.998 * torch.sigmoid(h[:, :15] + self.logit0))
         q[:, L.base_rpy_q] = q[:, L.base_rpy_q] + self.cfg.init_rpy_max * torch.tanh(h[:, 15:18])
         q0 = q.clone()
         q0[:, L.base_xyz_q[2]] = 0.0
