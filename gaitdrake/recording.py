@@ -10,7 +10,8 @@ Entity layout (one tree per trial or rollout, so several share one recording):
     world/<name>/contact/{points,spheres,foot_l,foot_r,total,cop}   contact points, GRF arrows, COP
     plots/<name>/joint_angles/<joint>       deg            plots/<name>/joint_torques/<joint>  N m
     plots/<name>/grf/{total,l,r}/{x,y,z}    body weights   plots/<name>/marker_error/<marker>  cm
-    plots/<name>/marker_rmse                cm             training/<loss>   per iteration
+    plots/<name>/marker_error/RMSE          cm, over the measured markers of each frame
+    training/<loss>                         per iteration
 
 Times: timeline "sim_time" in simulated seconds (a trial: seconds from its first frame). State k
 and torque k are at k·dt; the contact force of step k acts over (t_k, t_{k+1}] and is logged at
@@ -19,6 +20,7 @@ Losses are on the sequence timeline "iteration" (select it in the viewer's time 
 """
 from __future__ import annotations
 
+import contextlib
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +30,7 @@ import numpy as np
 
 from .errors import DataError
 from .records import Rollout, Trial
+from .skeleton import GRAVITY
 
 TIMELINE = "sim_time"
 LOSS_TIMELINE = "iteration"
@@ -38,7 +41,6 @@ SIMULATED_RGB = (255, 100, 30)
 ERROR_RGB = (255, 215, 0)
 CONTACT_RGB = (0, 190, 90)
 TOTAL_GRF_RGB = (230, 40, 200)
-GRAVITY = 9.81
 # A COP needs a vertical load to be defined; below this (N) the foot is considered unloaded.
 MIN_LOAD_N = 1.0
 
@@ -58,18 +60,21 @@ def record_rollouts(path, rollouts: Sequence[Rollout], names: Sequence[str] | No
     if not rollouts:
         raise DataError(f"{path}: no rollouts to record")
     names = _names(names, len(rollouts), "rollout", path)
-    rec = _open(path, application_id)
-    for rollout, name in zip(rollouts, names):
-        log_rollout(rec, rollout, name)
-    _log_ground(rec, [r.markers for r in rollouts] + [r.measured for r in rollouts
-                                                     if r.measured is not None])
-    if losses:
-        log_losses(rec, losses)
-    kinds = ["joint_angles", "joint_torques", "grf"]
-    if any(r.measured is not None for r in rollouts):
-        kinds.append("marker_error")
-    rec.send_blueprint(make_blueprint(names, kinds, losses_root="training" if losses else None))
-    _close(rec)
+    for rollout, name in zip(rollouts, names):  # fail before a partial file is written
+        _skeleton_for(rollout, name)
+    for key, values in (losses or {}).items():
+        _loss_values(key, values)
+    with _open(path, application_id) as rec:
+        for rollout, name in zip(rollouts, names):
+            log_rollout(rec, rollout, name)
+        _log_ground(rec, [r.markers for r in rollouts] + [r.measured for r in rollouts
+                                                         if r.measured is not None])
+        if losses:
+            log_losses(rec, losses)
+        kinds = ["joint_angles", "joint_torques", "grf"]
+        if any(r.measured is not None for r in rollouts):
+            kinds.append("marker_error")
+        rec.send_blueprint(make_blueprint(names, kinds, losses_root="training" if losses else None))
     return path
 
 
@@ -80,14 +85,13 @@ def record_trial(path, trial: Trial, name: str = "trial", *,
     """
     path = _check_out_path(path)
     (name,) = _names([name], 1, "trial", path)
-    rec = _open(path, application_id)
-    log_trial(rec, trial, name)
-    _log_ground(rec, [trial.p_WM])
-    kinds = ["marker_height"]
-    if trial.force_plates is not None:
-        kinds.append("grf" if trial.mass_kg else "grf_n")
-    rec.send_blueprint(make_blueprint([name], kinds, events=bool(trial.events)))
-    _close(rec)
+    with _open(path, application_id) as rec:
+        log_trial(rec, trial, name)
+        _log_ground(rec, [trial.p_WM])
+        kinds = ["marker_height"]
+        if trial.force_plates is not None:
+            kinds.append("grf" if trial.mass_kg else "grf_n")
+        rec.send_blueprint(make_blueprint([name], kinds, events=bool(trial.events)))
     return path
 
 
@@ -99,11 +103,10 @@ def log_rollout(rec, rollout: Rollout, root: str) -> None:
     """
     import rerun as rr
 
-    from .skeleton import JOINTS, MARKERS, Subject, load
+    from .skeleton import JOINTS, MARKERS
 
     root = _path(root)
-    sk = load(Subject(float(rollout.height_m), float(rollout.mass_kg)))
-    _check_rollout(rollout, sk, root)
+    sk = _skeleton_for(rollout, root)
     nq = sk.layout.nq
     t = rollout.times()
     T = rollout.u.shape[0]
@@ -177,9 +180,7 @@ def log_losses(rec, losses: dict[str, np.ndarray], root: str = "training") -> No
 
     root = _path(root)
     for key, values in losses.items():
-        v = np.asarray(values, dtype=float)
-        if v.ndim != 1:
-            raise DataError(f"losses[{key!r}]: expected a 1-D per-iteration array, got shape {v.shape}")
+        v = _loss_values(key, values)
         if v.size == 0:
             continue
         rec.send_columns(f"{root}/{_path(key)}",
@@ -297,7 +298,10 @@ def _check_out_path(path) -> Path:
     return path
 
 
+@contextlib.contextmanager
 def _open(path: Path, application_id: str):
+    """An explicit RecordingStream saving to `path`; flushed and closed on exit, and the partial
+    file removed if logging fails."""
     import rerun as rr
 
     rec = rr.RecordingStream(application_id)
@@ -305,13 +309,31 @@ def _open(path: Path, application_id: str):
         rec.save(path)
     except RuntimeError as e:
         raise DataError(f"{path}: cannot write recording ({e})") from None
-    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-    return rec
-
-
-def _close(rec) -> None:
-    rec.flush()
+    try:
+        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        yield rec
+        rec.flush()
+    except BaseException:
+        rec.disconnect()
+        path.unlink(missing_ok=True)
+        raise
     rec.disconnect()
+
+
+def _skeleton_for(rollout: Rollout, root: str):
+    """The (cached) skeleton of the rollout's subject, after checking the rollout's shapes."""
+    from .skeleton import Subject, load
+
+    sk = load(Subject(float(rollout.height_m), float(rollout.mass_kg)))
+    _check_rollout(rollout, sk, root)
+    return sk
+
+
+def _loss_values(key, values) -> np.ndarray:
+    v = np.asarray(values, dtype=float)
+    if v.ndim != 1:
+        raise DataError(f"losses[{key!r}]: expected a 1-D per-iteration array, got shape {v.shape}")
+    return v
 
 
 def _names(names, n: int, default: str, path: Path) -> list[str]:
@@ -399,7 +421,7 @@ def _log_marker_error(rec, world, plots, t, meas, sim, labels) -> None:
     n = ok.sum(1)
     sq = np.where(ok, err_cm, 0.0) ** 2
     rmse = np.where(n > 0, np.sqrt(sq.sum(1) / np.maximum(n, 1)), np.nan)
-    _log_series(rec, f"{plots}/marker_rmse", t, rmse)
+    _log_series(rec, f"{plots}/marker_error/RMSE", t, rmse)
 
 
 def center_of_pressure(force: np.ndarray, point: np.ndarray) -> np.ndarray:

@@ -181,6 +181,9 @@ def test_marker_positions_and_errors_equal_the_source(recorded, standing):
     assert [len(s) for s in strips[:10]] == [20] * 5 + [19] * 4 + [20]
     np.testing.assert_allclose(strips[6][0], [standing.measured[6, 0], standing.markers[6, 0]],
                                atol=1e-6)
+    rmse = np.array(ents["plots/stand/marker_error/RMSE"].columns["Scalars:scalars"]).ravel()
+    e2 = np.sum((standing.measured - standing.markers) ** 2, axis=-1)
+    np.testing.assert_allclose(rmse, 100 * np.sqrt(np.nanmean(e2, axis=1)), rtol=1e-9)
     err = np.array(ents["plots/stand/marker_error/LTOE"].columns["Scalars:scalars"]).ravel()
     m = standing.marker_names.index("LTOE")
     np.testing.assert_allclose(err, 100 * np.linalg.norm(standing.measured[:, m] - standing.markers[:, m],
@@ -299,7 +302,8 @@ def test_bad_paths_and_inputs_give_clear_errors(tmp_path, standing):
     bad = Rollout(x=standing.x[:, :30], u=standing.u, contact_force=standing.contact_force,
                   contact_point=standing.contact_point, markers=standing.markers, dt=standing.dt)
     with pytest.raises(DataError, match=r"rollout 'broken'.*x has shape"):
-        record_rollouts(tmp_path / "x.rrd", [bad], ["broken"])
+        record_rollouts(tmp_path / "x.rrd", [standing, bad], ["fine", "broken"])
+    assert not (tmp_path / "x.rrd").exists()  # no partial recording left behind
     with pytest.raises(DataError, match="no such recording"):
         read_recording(tmp_path / "missing.rrd")
     junk = tmp_path / "junk.rrd"
