@@ -30,7 +30,7 @@ from typing import Sequence
 import numpy as np
 
 from .errors import DataError
-from .skeleton import GRAVITY, JOINTS, Subject, center_of_mass, load
+from .skeleton import GRAVITY, JOINTS, MARKERS, Subject, center_of_mass, load
 
 CONTACT_WINDOW_M = 0.025  # spheres this close to the ground may carry force in the QP
 SKATE_CONTACT_M = 0.010  # a marker-trial sphere is "in contact" for skating below this height
@@ -109,6 +109,7 @@ class AuditResult:
     markers: np.ndarray | None = field(default=None, repr=False)  # [N, M, 3] (m)
     rate_hz: float = 0.0
     mass_kg: float = 75.0
+    events: tuple = ()  # gait events of a trial (gaitdrake.records.GaitEvent)
 
     def to_json(self) -> dict:
         return {"name": self.name, "kind": self.kind, **self.metrics, "verdicts": self.verdicts}
@@ -358,9 +359,13 @@ def audit_rollout(rollout, *, mu: float = 0.8, name: str = "rollout") -> AuditRe
         m["torque_vs_commanded_max_nm"] = float(np.abs(tau - u).max())
     m["grf_vs_plates"] = None
     m["ik_marker_rmse_cm"] = None
-    markers = np.asarray(rollout.markers, float)[:T] if np.asarray(rollout.markers).ndim == 3 else None
+    markers = np.asarray(rollout.markers, float)
+    markers = markers[:T] if markers.ndim == 3 else None
+    names = tuple(rollout.marker_names)
+    if not names and markers is not None and markers.shape[1] == len(MARKERS):
+        names = MARKERS  # rollouts of the model's own marker frames
     return AuditResult(name=name, metrics=m, verdicts=_verdicts(m), series=series, kind="rollout",
-                       marker_names=tuple(rollout.marker_names), markers=markers,
+                       marker_names=names, markers=markers,
                        rate_hz=1.0 / dt, mass_kg=sk.mass_kg)
 
 
@@ -418,7 +423,7 @@ def audit_trial(trial, *, mu: float = 0.8, name: str | None = None, skeleton=Non
     series["q_raw"] = ik.q_raw
     return AuditResult(name=name, metrics=m, verdicts=_verdicts(m), series=series, kind="trial",
                        marker_names=tuple(trial.marker_names), markers=trial.p_WM,
-                       rate_hz=trial.rate_hz, mass_kg=sk.mass_kg)
+                       rate_hz=trial.rate_hz, mass_kg=sk.mass_kg, events=tuple(trial.events))
 
 
 def audit_path(path, *, mu: float = 0.8) -> AuditResult:

@@ -16,6 +16,9 @@ COMMAND_MODULES = (
     "gaitdrake.commands.model",
     "gaitdrake.commands.track",
     "gaitdrake.commands.view",
+    "gaitdrake.commands.audit",
+    "gaitdrake.commands.data",
+    "gaitdrake.commands.train",
 )
 
 

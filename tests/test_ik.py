@@ -1,0 +1,113 @@
+"""IK against known truths: joint angles that generated synthetic markers (exact, masked, noisy),
+joint limits, analytic derivatives of a sinusoid, the RPY kinematic map, and bad inputs."""
+import numpy as np
+import pytest
+
+from gaitdrake.errors import DataError
+from gaitdrake.ik import solve_ik, trial_ik
+from gaitdrake.records import Trial
+from gaitdrake.skeleton import MARKERS, MarkerKinematics
+
+
+def motion(sk, T=30, rate=100.0, seed=0):
+    """A known q [T, 21]: every joint swinging inside its limits, pelvis turning and walking."""
+    L = sk.layout
+    rng = np.random.default_rng(seed)
+    t = np.arange(T) / rate
+    q = np.tile(sk.standing_q(), (T, 1))
+    lo, hi = sk.joint_lower, sk.joint_upper
+    centre = lo + (hi - lo) * rng.uniform(0.35, 0.65, 15)
+    amp = 0.2 * (hi - lo) * rng.uniform(0.5, 1.0, 15)
+    q[:, L.joint_q] = centre + amp * np.sin(2 * np.pi * 1.0 * t[:, None] + rng.uniform(0, 2 * np.pi, 15))
+    q[:, L.base_rpy_q] += np.array([0.05, 0.1, 0.4]) * np.sin(2 * np.pi * t)[:, None]
+    q[:, L.base_xyz_q[0]] += 1.2 * t
+    return q
+
+
+def markers_of(sk, q):
+    kin = MarkerKinematics(sk)
+    return np.stack([kin.positions(qk) for qk in q])
+
+
+def test_recovers_known_joint_angles(skeleton):
+    L = skeleton.layout
+    q = motion(skeleton)
+    p = markers_of(skeleton, q)
+    r = solve_ik(p, np.ones(p.shape[:2], bool), 100.0, skeleton, smooth_hz=None)
+    assert r.marker_rmse_m <= 1e-3
+    assert np.degrees(np.abs(r.q_raw - q)[:, L.joint_q]).max() < 0.1
+    assert np.abs(r.q_raw - q)[:, L.base_xyz_q].max() < 1e-4
+    assert r.converged.all()
+
+
+def test_masked_and_noisy_markers(skeleton):
+    L = skeleton.layout
+    q = motion(skeleton, seed=1)
+    p = markers_of(skeleton, q)
+    mask = np.ones(p.shape[:2], bool)
+    mask[10:20, MARKERS.index("CLAV")] = False
+    mask[5:15, MARKERS.index("LTHI")] = False
+    p[~mask] = np.nan
+    r = solve_ik(p, mask, 100.0, skeleton, smooth_hz=None)
+    assert r.marker_rmse_m <= 1e-3
+    assert np.degrees(np.abs(r.q_raw - q)[:, L.joint_q]).max() < 0.5
+    # 2 mm noise per axis: 3-D error RMS 2√3 mm, of which a least-squares fit of 21 coordinates
+    # to ~58 coordinates absorbs a fraction ≈ 21/58 of the variance (expected ≈ 2.8 mm)
+    noisy = p + np.random.default_rng(2).normal(scale=0.002, size=p.shape)
+    r = solve_ik(noisy, mask, 100.0, skeleton, smooth_hz=None)
+    assert 0.002 < r.marker_rmse_m < 0.002 * np.sqrt(3)
+    assert np.degrees(np.abs(r.q_raw - q)[:, L.joint_q]).mean() < 2.0
+
+
+def test_joint_limits_are_respected(skeleton):
+    L = skeleton.layout
+    q = np.tile(skeleton.standing_q(), (5, 1))
+    knee = L.q_index("knee_flexion_r")
+    lower = skeleton.joint_lower[list(L.joint_q).index(knee)]
+    q[:, knee] = lower - np.radians(10.0)  # markers of a knee 10° hyperextended past the limit
+    p = markers_of(skeleton, q)
+    r = solve_ik(p, np.ones(p.shape[:2], bool), 100.0, skeleton, smooth_hz=None)
+    assert (r.q_raw[:, L.joint_q] >= skeleton.joint_lower - 1e-9).all()
+    assert r.q_raw[:, knee] == pytest.approx(lower, abs=1e-6)
+    assert r.marker_rmse_m > 1e-3  # the limit costs marker error
+
+
+def test_derivatives_and_kinematic_map(skeleton):
+    L = skeleton.layout
+    rate, T = 100.0, 50
+    t = np.arange(T) / rate
+    q = np.tile(skeleton.standing_q(), (T, 1))
+    knee = L.q_index("knee_flexion_l")
+    yaw = L.base_rpy_q[2]
+    q[:, knee] = 0.5 + 0.3 * np.sin(2 * np.pi * t)
+    q[:, yaw] = 0.2 * np.sin(2 * np.pi * t)
+    p = markers_of(skeleton, q)
+    r = solve_ik(p, np.ones(p.shape[:2], bool), rate, skeleton, smooth_hz=10.0)
+    inner = slice(8, T - 8)  # away from the filter's edge transients
+    w = 2 * np.pi
+    np.testing.assert_allclose(r.qdot[inner, knee], 0.3 * w * np.cos(w * t[inner]), atol=0.02)
+    np.testing.assert_allclose(r.qddot[inner, knee], -0.3 * w**2 * np.sin(w * t[inner]), atol=0.3)
+    # revolute joints: v = q̇; pure yaw of a level pelvis: ω_z = yaw rate
+    np.testing.assert_allclose(r.v[:, L.v_index("knee_flexion_l")], r.qdot[:, knee], atol=1e-12)
+    np.testing.assert_allclose(r.v[inner, L.base_w_v[2]], 0.2 * w * np.cos(w * t[inner]), atol=0.02)
+
+
+def test_trial_ik_and_bad_inputs(skeleton):
+    q = motion(skeleton, T=5)
+    p = markers_of(skeleton, q)
+    trial = Trial(marker_names=MARKERS, p_WM=p, mask=np.ones(p.shape[:2], bool), rate_hz=100.0,
+                  height_m=1.75, mass_kg=75.0, source="synthetic.c3d")
+    assert trial_ik(trial, skeleton, smooth_hz=None).marker_rmse_m < 1e-3
+    ones = np.ones(p.shape[:2], bool)
+    with pytest.raises(DataError, match=r"p_WM must be \[T, M, 3\]"):
+        solve_ik(p[..., :2], ones, 100.0, skeleton)
+    with pytest.raises(DataError, match="marker names"):
+        solve_ik(p, ones, 100.0, skeleton, marker_names=MARKERS[:3])
+    no_pelvis = ones.copy()
+    no_pelvis[:, [MARKERS.index(m) for m in ("LASI", "RASI")]] = False
+    with pytest.raises(DataError, match="pelvis markers"):
+        solve_ik(p, no_pelvis, 100.0, skeleton)
+    with pytest.raises(DataError, match="none of the data's markers"):
+        solve_ik(p, ones, 100.0, skeleton, marker_names=tuple(f"X{i}" for i in range(len(MARKERS))))
+    with pytest.raises(DataError, match="unknown marker"):
+        solve_ik(p, ones, 100.0, skeleton, weights={"NOSE": 2.0})
