@@ -24,7 +24,12 @@ Forward solvers (`fit(..., solver=...)`):
 - "enumerate": exact active-set enumeration, batched in numpy: all 27 (free / at lower / at
   upper)^3 candidates are solved, the infeasible ones dropped and the one of least cost kept.
   The optimum is always one of the candidates, so this is exact, not a heuristic.
-The default is DEFAULT_SOLVER; benchmarks/scaling.py measures all of them side by side.
+The default is DEFAULT_SOLVER = "drake-osqp", the MathematicalProgram path the design asks for.
+benchmarks/scaling.py measures all of them side by side (B = 16 x 3 problems, T = 200, M = 16,
+2 shared cores): drake-osqp ~40 us per problem at best, 45-60 median under load (the pydrake
+update + Solve loop is ~30 of it), enumerate ~15 us, lsq_linear on the full design ~150-250 us.
+Either solver is a small part of a fit's forward + backward, which the torch normal equations
+and their backward dominate (~250-400 us per problem).
 
 Backward: implicit differentiation of the KKT conditions with the active set. A variable at a
 bound (or pinned, below) has zero gradient; the free ones solve H_ff theta_f = b_f - H_fa theta_a.
@@ -117,16 +122,22 @@ def normal_equations(p_WM: Tensor, p_WFb: Tensor, x: Tensor, mask: Tensor | None
         raise ValueError(f"mask must be [B, T, M] = {tuple(p_WM.shape[:3])}, got {tuple(mask.shape)}")
     m = mask.to(torch.bool)[..., None]
     zero = torch.zeros((), dtype=torch.float64)
-    fb = p_WFb.to(torch.float64)[:, :, None, :]
+    fb = p_WFb.to(torch.float64)
     # torch.where before any arithmetic: a NaN in a masked sample must not reach a product, or its
     # gradient would be NaN * 0 = NaN.
-    d = torch.where(m, p_WM.to(torch.float64) - fb, zero)
-    f = torch.where(m, fb.expand_as(d), zero)
+    d = torch.where(m, p_WM.to(torch.float64) - fb[:, :, None, :], zero)
     xs = torch.where(m, x.to(torch.float64), zero)
-    n = m.to(torch.float64).sum(dim=(1, 2)).expand(-1, 3)
-    s = lambda a: a.sum(dim=(1, 2))  # noqa: E731 - [B, T, M, 3] -> [B, 3]
-    sd, sf, sx = s(d), s(f), s(xs)
-    sdd, sdf, sff, sdx, sfx = s(d * d), s(d * f), s(f * f), s(d * xs), s(f * xs)
+    n_t = m.to(torch.float64).sum(dim=2)  # [B, T, 1] valid markers per frame
+    f = torch.where(n_t > 0, fb, zero)  # [B, T, 3]
+    # The pelvis regressor is constant over markers, so its sums go through per-frame sums: half
+    # the full-size [B, T, M, 3] work (measured 30 % faster forward and backward).
+    d_t, x_t = d.sum(dim=2), xs.sum(dim=2)
+    sdd, sdx = (d * d).sum(dim=(1, 2)), (d * xs).sum(dim=(1, 2))
+    sd, sx = d_t.sum(dim=1), x_t.sum(dim=1)
+    nf = n_t * f
+    sf, sff = nf.sum(dim=1), (nf * f).sum(dim=1)
+    sdf, sfx = (d_t * f).sum(dim=1), (x_t * f).sum(dim=1)
+    n = n_t.sum(dim=1).expand(-1, 3)
     H = torch.stack(
         [torch.stack([sdd, sdf, sd], -1), torch.stack([sdf, sff, sf], -1), torch.stack([sd, sf, n], -1)], -2
     )

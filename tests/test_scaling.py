@@ -65,6 +65,10 @@ def test_matches_lsq_linear_interior_and_active(solver):
 
 def test_masked_samples_affect_neither_values_nor_gradients():
     p, fb, x, mask = _problem(3)
+    # a frame with no valid marker may carry a NaN pelvis too
+    mask[0, 2] = False
+    x[0, 2] = float("nan")
+    fb[0, 2] = float("nan")
     x2 = torch.where(mask[..., None], x, torch.tensor(1e3, dtype=torch.float64))
     outs = []
     for xx in (x, x2):
@@ -76,7 +80,7 @@ def test_masked_samples_affect_neither_values_nor_gradients():
         assert torch.isfinite(outs[0][k]).all()
         assert torch.allclose(outs[0][k], outs[1][k], rtol=0, atol=1e-12)
     gp, gx = outs[0][1], outs[0][3]
-    assert (gx[~mask] == 0).all() and (gp[~mask] == 0).all()
+    assert (gx[~mask] == 0).all() and (gp[~mask] == 0).all() and (outs[0][2][0, 2] == 0).all()
     assert (gx[mask].abs() > 0).any()
     # mask=None means "valid where x is finite": the same answer as the explicit mask
     implicit = torch.stack(S.fit(p, fb, x, solver="enumerate"))
