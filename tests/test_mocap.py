@@ -100,3 +100,229 @@ def test_c3d_metres_file_reads_identically(tmp_path, walk):
     np.testing.assert_allclose(a.p_WM, b.p_WM, atol=1e-6)
     np.testing.assert_allclose(b.p_WM, p, atol=1e-6)
     assert any("already m" in n for n in b.notes)
+
+
+def raw_c3d(path, labels, xyz_mm, rate=RATE, params=(), analogs=None, analog_rate=None,
+            analog_params=None):
+    """A C3D written directly with ezc3d (independent of gaitdrake's writer).
+
+    xyz_mm: [T, N, 3]; params: (group, name, value) triples; analogs: [A, Ta] physical values.
+    """
+    import ezc3d
+
+    c = ezc3d.c3d()
+    T, N, _ = xyz_mm.shape
+    pts = np.ones((4, N, T))
+    pts[:3] = np.transpose(np.nan_to_num(xyz_mm), (2, 1, 0))
+    c["parameters"]["POINT"]["RATE"]["value"] = [rate]
+    c["parameters"]["POINT"]["LABELS"]["value"] = list(labels)
+    c["parameters"]["POINT"]["UNITS"]["value"] = ["mm"]
+    c["data"]["points"] = pts
+    if analogs is not None:
+        c["parameters"]["ANALOG"]["RATE"]["value"] = [analog_rate]
+        for k, v in (analog_params or {}).items():
+            c["parameters"]["ANALOG"][k]["value"] = v
+        c["data"]["analogs"] = analogs[None]
+    for g, n, v in params:
+        c.add_parameter(g, n, v)
+    c.write(str(path))
+    return path
+
+
+def test_force_plate_grf_cop_free_moment_by_hand(tmp_path, walk):
+    """A rotated type-2 plate (x along lab +Y, y along lab +X, z down), origin offset (5, -3, -40) mm.
+
+    Force on the plate F_P = (30, -50, 700) N applied at (40, -25) mm from the surface centre (plate
+    axes) with free moment Tz = 2 N m. Hand results, model frame = lab frame here:
+    GRF on subject = -(F on plate in lab) = -(-50, 30, -700) = (50, -30, 700) N;
+    COP = centre (800, 100, 0) mm + 40 mm along lab Y - 25 mm along lab X = (0.775, 0.140, 0) m;
+    free moment on the subject about +Z: the plate sees +2 N m about its z = lab -Z, so +2 N m.
+    """
+    p, _ = walk
+    ratio = 10
+    Ta = p.shape[0] * ratio
+    F = np.tile([30.0, -50.0, 700.0], (Ta, 1))
+    F[:50, 2] = 10.0  # unloaded: COP undefined below 20 N
+    o = np.array([5.0, -3.0, -40.0])
+    r = np.array([40.0, -25.0, 0.0]) + o  # application point from the sensor origin (mm)
+    Mnmm = np.cross(r, F) + np.array([0.0, 0.0, 2000.0])
+    centre = np.array([800.0, 100.0, 0.0])
+    ex, ey = np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 0.0])  # plate x, y in the lab
+    corners = np.stack([centre + sx * 300 * ex + sy * 200 * ey
+                        for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1))], axis=1)  # [3, 4]
+    analog = np.concatenate([F.T, Mnmm.T])  # [6, Ta]
+    f = raw_c3d(tmp_path / "fp.c3d", MARKERS, p * 1000.0, analogs=analog, analog_rate=RATE * ratio,
+                analog_params={"LABELS": ["Fx1", "Fy1", "Fz1", "Mx1", "My1", "Mz1"],
+                               "SCALE": [1.0, 2.0, 0.5, 1.0, 1.0, 4.0],
+                               "UNITS": ["N", "N", "N", "Nmm", "Nmm", "Nmm"]},
+                params=[("FORCE_PLATFORM", "USED", 1), ("FORCE_PLATFORM", "TYPE", [2]),
+                        ("FORCE_PLATFORM", "CORNERS", corners[:, :, None]),
+                        ("FORCE_PLATFORM", "ORIGIN", o[:, None]),
+                        ("FORCE_PLATFORM", "CHANNEL", np.arange(1.0, 7.0)[:, None])])
+    tr = mocap.read_trial(f)
+    fp = tr.force_plates
+    assert fp.rate_hz == RATE * ratio and fp.grf.shape == (1, Ta, 3)
+    np.testing.assert_allclose(fp.grf[0, 100], [50.0, -30.0, 700.0], atol=1e-3)
+    np.testing.assert_allclose(fp.cop[0, 100], [0.775, 0.140, 0.0], atol=1e-6)
+    np.testing.assert_allclose(fp.free_moment[0, 100], 2.0, atol=1e-5)
+    assert np.isnan(fp.cop[0, :50]).all() and np.isfinite(fp.cop[0, 50:]).all()
+    np.testing.assert_allclose(fp.grf[0, :50, 2], 10.0, atol=1e-4)
+
+
+def test_force_plate_writer_round_trip(tmp_path, walk):
+    p, _ = walk
+    rng = np.random.default_rng(3)
+    Ta = p.shape[0] * 10
+    grf = np.column_stack([rng.normal(0, 40, Ta), rng.normal(0, 20, Ta), rng.uniform(300, 900, Ta)])
+    cop = np.column_stack([rng.uniform(0.5, 0.9, Ta), rng.uniform(-0.1, 0.2, Ta), np.zeros(Ta)])
+    grf[:30] = [0.0, 0.0, 5.0]
+    cop[:30] = np.nan
+    free = rng.normal(0, 3, Ta)
+    free[:30] = 0.0
+    plates = ForcePlates(grf=grf[None], cop=cop[None], free_moment=free[None], rate_hz=1000.0)
+    tr = make_trial(p, force_plates=plates)
+    f = mocap.write_c3d(tmp_path / "w.c3d", tr)
+    back = mocap.read_trial(f).force_plates
+    import ezc3d  # ezc3d's own type-2 computation is an independent reference for the file
+    ref = ezc3d.c3d(str(f), extract_forceplat_data=True)["data"]["platform"][0]
+    np.testing.assert_allclose(-ref["force"].T, grf, atol=1e-3)
+    np.testing.assert_allclose(ref["center_of_pressure"].T[30:] / 1000.0, cop[30:], atol=1e-5)
+    np.testing.assert_allclose(-ref["Tz"][2, 30:] / 1000.0, free[30:], atol=1e-3)
+    np.testing.assert_allclose(back.grf, plates.grf, atol=1e-3)
+    np.testing.assert_allclose(back.cop[0, 30:], cop[30:], atol=1e-5)
+    assert np.isnan(back.cop[0, :30]).all()
+    np.testing.assert_allclose(back.free_moment[0, 30:], free[30:], atol=1e-3)
+
+
+def lab_trial(p, R_LM, events=()):
+    """Model-frame markers -> the same motion in a lab whose axes are R_LM (p_lab = R_LM p)."""
+    return make_trial(p @ R_LM.T, events)
+
+
+Y_UP_WALK_MINUS_Z = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, 0.0, 0.0]])
+
+
+def test_axes_detected_in_y_up_lab(tmp_path, walk):
+    p, _ = walk
+    assert np.isclose(np.linalg.det(Y_UP_WALK_MINUS_Z), 1.0)
+    f = mocap.write_trc(tmp_path / "yup.trc", lab_trial(p, Y_UP_WALK_MINUS_Z))
+    tr = mocap.read_trial(f)
+    np.testing.assert_allclose(tr.p_WM, p, atol=2e-6)
+    assert any("vertical axis: lab +Y (detected)" in n for n in tr.notes)
+    assert any("walking direction: lab -Z (detected)" in n for n in tr.notes)
+    given = mocap.read_trial(f, vertical="+Y", forward="-Z")
+    np.testing.assert_allclose(given.p_WM, tr.p_WM, atol=1e-12)
+    wrong = mocap.read_trial(f, vertical="+Y", forward="+Z")  # told backwards: X flips with Y
+    np.testing.assert_allclose(wrong.p_WM[..., 0], -p[..., 0], atol=2e-6)
+    np.testing.assert_allclose(wrong.p_WM[..., 1], -p[..., 1], atol=2e-6)
+
+
+def test_diagonal_walkway_is_not_snapped(tmp_path, walk):
+    p, _ = walk
+    a = np.radians(30.0)
+    Rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1.0]])
+    tr = mocap.read_trial(mocap.write_c3d(tmp_path / "d.c3d", lab_trial(p, Rz)))
+    np.testing.assert_allclose(tr.p_WM, p, atol=1e-5)
+
+
+@pytest.mark.parametrize("R_LM", [np.eye(3), np.diag([-1.0, -1.0, 1.0])], ids=["+X", "-X"])
+def test_treadmill_conversion(tmp_path, walk, R_LM):
+    p, events = walk
+    belt = 1.1
+    t = np.arange(p.shape[0]) / RATE
+    on_belt = p.copy()
+    on_belt[..., 0] -= belt * t[:, None]  # what a lab sees when the ground moves backwards
+    f = mocap.write_c3d(tmp_path / "tm.c3d", lab_trial(on_belt, R_LM, events))
+    est = mocap.read_trial(f)
+    info = mocap.inspect(f)
+    assert info["treadmill"]["detected"] and info["treadmill"]["belt_speed_source"] == "estimated"
+    assert info["treadmill"]["belt_speed_m_s"] == pytest.approx(belt, abs=2e-3)
+    np.testing.assert_allclose(est.p_WM[..., 1:], p[..., 1:], atol=1e-5)
+    np.testing.assert_allclose(est.p_WM[..., 0], p[..., 0], atol=2e-3 * t[-1] + 1e-5)
+    given = mocap.read_trial(f, belt_speed=belt)
+    np.testing.assert_allclose(given.p_WM, p, atol=1e-5)
+    assert any("belt speed given" in n for n in given.notes)
+    over = mocap.read_trial(f, treadmill=False)
+    assert not any("treadmill" in n for n in over.notes)
+
+
+def test_static_trial_is_not_a_treadmill(tmp_path, skeleton):
+    p0 = MarkerKinematics(skeleton).positions(skeleton.standing_q())
+    p = np.repeat(p0[None], 100, axis=0) + np.random.default_rng(0).normal(0, 5e-4, (100, 20, 3))
+    info = mocap.inspect(mocap.write_c3d(tmp_path / "static.c3d", make_trial(p)))
+    assert info["treadmill"] == {"detected": False, "belt_speed_m_s": None, "belt_speed_source": None}
+    assert any("static trial" in n for n in info["notes"])
+
+
+def test_non_marker_channels_excluded_and_counted(tmp_path, walk):
+    p, _ = walk
+    extra = ["Ann:LKneeAngles", "Ann:LHipMoment", "Ann:PELO", "Ann:LHJC", "*12", "Ann:LMED",
+             "Ann:LGRF"]
+    labels = [f"Ann:{m}" for m in MARKERS] + extra
+    xyz = np.concatenate([p, np.full((p.shape[0], len(extra), 3), 100.0 / 1000.0)], axis=1) * 1000
+    f = raw_c3d(tmp_path / "x.c3d", labels, xyz,
+                params=[("POINT", "ANGLES", ["Ann:LKneeAngles"]), ("POINT", "FORCES", ["Ann:LGRF"])])
+    tr = mocap.read_trial(f)
+    assert tr.marker_names == MARKERS
+    info = mocap.inspect(f)
+    assert info["excluded_channels"] == {"angles": 1, "moments": 1, "virtual": 2, "unlabelled": 1,
+                                         "forces": 1}
+    assert info["extra_markers"] == ["Ann:LMED"]
+
+
+def test_toml_mapping_required_and_errors(tmp_path, walk):
+    p, _ = walk
+    labels = [f"X_{m.lower()}" for m in MARKERS]
+    f = raw_c3d(tmp_path / "other.c3d", labels, p * 1000.0)
+    with pytest.raises(DataError, match=r"other\.c3d: no marker maps.*X_lasi"):
+        mocap.read_trial(f)
+    toml = tmp_path / "map.toml"
+    toml.write_text("[markers]\n" + "".join(f'{m} = ["nope", "x_{m}"]\n' for m in MARKERS[:12]))
+    tr = mocap.read_trial(f, mapping=toml)
+    assert tr.marker_names == MARKERS[:12]
+    np.testing.assert_allclose(tr.p_WM, p[:, :12], atol=1e-6)
+    with pytest.raises(DataError, match="required marker.*LHEE RHEE C7"):
+        mocap.read_trial(f, mapping=toml, required=("LASI", "LHEE", "RHEE", "C7"))
+    bad = tmp_path / "bad.toml"
+    bad.write_text('LFOO = "x"\n')
+    with pytest.raises(DataError, match=r"bad\.toml: 'LFOO' is not a model marker"):
+        mocap.read_trial(f, mapping=bad)
+    assert mocap.default_mapping() == {m: [m] for m in MARKERS}
+
+
+def test_all_gap_marker_is_masked_and_reported(tmp_path, walk):
+    p, _ = walk
+    mask = np.ones(p.shape[:2], bool)
+    mask[:, MARKERS.index("T10")] = False
+    f = mocap.write_c3d(tmp_path / "g.c3d", make_trial(p, mask=mask))
+    info = mocap.inspect(f)
+    assert info["all_gap_markers"] == ["T10"] and info["gaps"]["T10"] == 1.0
+    assert "T10" in info["markers"]
+    with pytest.raises(DataError, match=r"g\.c3d: required marker\(s\) missing: T10.*never measured"):
+        mocap.read_trial(f, required=("T10",))
+
+
+def test_trc_round_trip_and_gaps(tmp_path, walk):
+    p, _ = walk
+    mask = np.ones(p.shape[:2], bool)
+    mask[5:9, 0] = False
+    mask[-3:, -1] = False  # trailing blank fields at the end of a row
+    tr = make_trial(p, mask=mask)
+    for units in ("mm", "m"):
+        f = mocap.write_trc(tmp_path / f"a_{units}.trc", tr, units=units)
+        back = mocap.read_trial(f)
+        np.testing.assert_array_equal(back.mask, mask)
+        np.testing.assert_allclose(back.p_WM[mask], p[mask], atol=1e-8)
+    text = (tmp_path / "a_mm.trc").read_text().splitlines()
+    assert text[2].split("\t")[4] == "mm" and text[3].startswith("Frame#\tTime\tLASI\t\t\tRASI")
+
+
+def test_trc_rate_inconsistent_with_time(tmp_path, walk):
+    p, _ = walk
+    f = mocap.write_trc(tmp_path / "r.trc", make_trial(p[:20]))
+    lines = f.read_text().splitlines()
+    lines[2] = lines[2].replace("100\t100", "120\t120", 1)
+    f.write_text("\n".join(lines) + "\n")
+    with pytest.raises(DataError, match=r"r\.trc: header field DataRate 120 Hz is inconsistent "
+                                        r"with the Time column.*100 Hz"):
+        mocap.read_trial(f)
