@@ -126,6 +126,18 @@ def test_entities_timeline_and_blueprint(recorded, standing, skeleton):
         assert views[title][0] == "TimeSeries", title
 
 
+def test_rerun_cli_verifies_the_recordings(recorded, tmp_path):
+    from gaitdrake.recording import record_trial
+
+    trial_path = record_trial(tmp_path / "trial.rrd", _trial())
+    for path in (recorded[0], trial_path):
+        # rerun's own loader checks every chunk against the archetype schemas
+        proc = subprocess.run([sys.executable, "-m", "rerun_cli", "rrd", "verify", str(path)],
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stderr
+        assert "verified without error" in proc.stderr + proc.stdout
+
+
 def test_every_visual_geometry_is_logged_in_its_body_frame(recorded, skeleton):
     from pydrake.geometry import Capsule, Role
 

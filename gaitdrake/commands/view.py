@@ -90,9 +90,26 @@ def _read_trial(path: Path):
 
 
 def _spawn(out: Path) -> None:
-    # The rerun-sdk wheel ships the viewer; `python -m rerun FILE` opens it on the file.
+    """Open the Rerun viewer (shipped in the rerun-sdk wheel as rerun_cli) on `out`, detached."""
+    import os
+    import shutil
+
     try:
-        subprocess.Popen([sys.executable, "-m", "rerun", str(out)], start_new_session=True,
+        import rerun_cli
+        viewer = Path(rerun_cli.__file__).parent / ("rerun.exe" if os.name == "nt" else "rerun")
+    except ImportError:
+        viewer = None
+    viewer = str(viewer) if viewer is not None and viewer.exists() else shutil.which("rerun")
+    if viewer is None:
+        print(f"gaitdrake: no Rerun viewer installed; open {out} with `rerun {out}`", file=sys.stderr)
+        return
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY")
+                                                  or os.environ.get("WAYLAND_DISPLAY")):
+        print(f"gaitdrake: no display for the viewer; open {out} on a machine with one",
+              file=sys.stderr)
+        return
+    try:
+        subprocess.Popen([viewer, str(out)], start_new_session=True,
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     except OSError as e:
         print(f"gaitdrake: could not start the Rerun viewer ({e}); open {out} with `rerun {out}`",
