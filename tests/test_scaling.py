@@ -185,14 +185,14 @@ def test_undetermined_order_and_threshold():
 def test_drake_program_built_once_and_reused():
     qp = S.drake_qp()
     assert S.drake_qp() is qp
-    prog, builds, solves = qp.prog, qp.builds, qp.solves
+    prog, builds, solves, fallbacks = qp.prog, qp.builds, qp.solves, qp.fallbacks
     for seed in range(3):
         p, fb, x, mask = _problem(seed, B=2)
         S.fit(p, fb, x, mask, solver="drake-osqp")
         S.fit(p, fb, x, mask, solver="drake-clarabel")
     assert S.drake_qp() is qp and qp.prog is prog and qp.builds == builds == 1
     assert qp.solves == solves + 3 * 2 * 2 * 3
-    assert qp.fallbacks == 0
+    assert qp.fallbacks == fallbacks
     assert len(qp.prog.GetAllCosts()) == 1 and len(qp.prog.bounding_box_constraints()) == 1
 
 
@@ -234,3 +234,16 @@ def test_bounds_and_inputs_are_validated():
     p3 = p.clone()
     p3[~mask] = float("nan")
     assert torch.isfinite(torch.stack(S.fit(p3, fb, x, mask))).all()
+
+
+def test_drake_polish_falls_back_when_the_active_set_is_wrong(monkeypatch):
+    # read every variable within half the box of a bound as active: the KKT check must reject
+    # those guesses and the enumeration must still return the optimum
+    monkeypatch.setattr(S, "_ACTIVE_RTOL", 0.5)
+    p, fb, x, mask = _problem(1)
+    bounds = S.ScalingBounds()
+    qp = S.drake_qp()
+    before = qp.fallbacks
+    theta = torch.stack(S.fit(p, fb, x, mask, bounds, solver="drake-osqp"), -1).numpy()
+    assert qp.fallbacks > before
+    assert np.abs(theta - _reference(p, fb, x, mask, bounds)).max() <= 1e-6
