@@ -349,6 +349,32 @@ def test_view_cli_rollout_and_run_folder(tmp_path, standing, flight, capsys):
     assert "view.rrd" in capsys.readouterr().out
 
 
+def test_view_cli_trc_trial(tmp_path, standing):
+    from gaitdrake.cli import main
+    from gaitdrake.mocap import read_trial
+    from gaitdrake.recording import read_recording
+    from gaitdrake.trc import write_trc
+
+    p = standing.markers.copy()
+    p[..., 0] += 1.2 * standing.times()[:, None]  # walking pace, so the reader finds +X
+    mask = np.ones(p.shape[:2], bool)
+    mask[3:6, 0] = False
+    p[~mask] = np.nan
+    trc = write_trc(tmp_path / "walk.trc", Trial(marker_names=standing.marker_names, p_WM=p,
+                                                 mask=mask, rate_hz=1 / standing.dt))
+    assert main(["view", str(trc)]) == 0
+    ents = read_recording(tmp_path / "walk.rrd")
+    expected = read_trial(trc)  # what the CLI recorded: the reader's Trial, in the model frame
+    pts = ents["world/walk/markers/measured"]
+    assert len(pts.times["sim_time"]) == expected.num_frames == len(p)
+    ok = np.isfinite(expected.p_WM).all(-1)
+    np.testing.assert_allclose(np.concatenate(_positions(pts, "Points3D:positions")),
+                               expected.p_WM[ok], atol=1e-6)
+    np.testing.assert_allclose(expected.p_WM[ok], p[ok], atol=1e-6)  # a plain +X/+Z lab
+    assert "LASI" not in pts.columns["Points3D:labels"][4]
+    assert main(["view", str(trc), "--png", str(tmp_path / "x.png")]) == 2
+
+
 @pytest.mark.parametrize("args, message", [
     (["view", "{tmp}/missing.npz"], "missing.npz: no such file"),
     (["view", "{tmp}"], "not a run folder"),
