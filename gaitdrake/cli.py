@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "gaitdrake.commands.audit",
     "gaitdrake.commands.data",
     "gaitdrake.commands.train",
+    "gaitdrake.commands.train",
 )
 
 

@@ -1,0 +1,165 @@
+"""gaitdrake.train / evaluate / commands.train: optimisation lowers the loss, resume is exact,
+two gloo ranks give the one-process gradients, evaluate and synthesize on a tiny trained run."""
+import json
+import os
+import socket
+
+import numpy as np
+import pytest
+import torch
+
+from gaitdrake import config as C
+from gaitdrake import train as T
+from gaitdrake.dataset import prepare, split_by_subject
+from gaitdrake.model import GaitVAE
+from gaitdrake.loss import LearnedNoise
+
+from test_model import TINY, make_trials
+
+
+def tiny_cfg(kind="kinematic", **train):
+    t = {"batch_size": 4, "lr": 3e-3, "stages": [{"length": 8, "epochs": 2}, {"length": 12, "epochs": 1}],
+         "eval_length": 12, "workers": 0, "batches_per_epoch": 2, "val_windows": 4, "test_windows": 4}
+    t.update(train)
+    return C.from_dict({"seed": 3, "model": {"kind": kind, **TINY}, "train": t, "data": {"stride": 6}})
+
+
+@pytest.fixture(scope="module")
+def data(skeleton):
+    return split_by_subject(prepare(make_trials(skeleton)), (0.5, 0.25, 0.25))
+
+
+def _batch(data, length=6, n=4):
+    ds = T.windows(data[0], length, tiny_cfg())
+    return T.collate([ds[i] for i in range(n)])
+
+
+@pytest.mark.parametrize("kind", ["kinematic", "physics"])
+def test_a_few_steps_lower_the_loss_deterministically(data, kind):
+    from gaitdrake.physics import Physics
+
+    cfg = tiny_cfg(kind)
+    batch = _batch(data, length=4 if kind == "physics" else 8)
+
+    def run():
+        torch.manual_seed(0)
+        model = GaitVAE(cfg.model)
+        noise = LearnedNoise(cfg.loss.sigma_x, cfg.loss.sigma_xdot)
+        opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+        losses = []
+        with Physics(workers=0) as ph:
+            for it in range(6):
+                # same noise every step: the decrease is the optimiser's, not the draw's
+                terms = T.compute_gradients(model, noise, batch, cfg, ph, 0, T.Dist())
+                losses.append(terms["loss"])
+                opt.step()
+        return losses
+
+    a, b = run(), run()
+    assert a == b
+    assert a[-1] < a[0] - 0.05 * abs(a[0])
+
+
+def test_resume_continues_identically(data, tmp_path):
+    cfg = tiny_cfg()
+    T.train(cfg, tmp_path / "straight", data=data, progress=False, finalize=False)
+    assert T.train(cfg, tmp_path / "split", data=data, progress=False, finalize=False,
+                   stop_after_epochs=1)
+    ck = torch.load(tmp_path / "split" / T.CHECKPOINT, weights_only=False)
+    assert ck["position"]["global_epoch"] == 1 and not ck["position"]["done"]
+    with pytest.raises(FileExistsError):
+        T.train(cfg, tmp_path / "split", data=data, progress=False)
+    T.train(cfg, tmp_path / "split", data=data, progress=False, finalize=False, resume=True)
+    a = torch.load(tmp_path / "straight" / T.CHECKPOINT, weights_only=False)
+    b = torch.load(tmp_path / "split" / T.CHECKPOINT, weights_only=False)
+    assert a["position"]["iteration"] == b["position"]["iteration"] == 6
+    for k, v in a["model"].items():
+        assert torch.equal(v, b["model"][k]), k
+    la = (tmp_path / "straight" / "metrics.jsonl").read_text()
+    lb = (tmp_path / "split" / "metrics.jsonl").read_text()
+    strip = lambda s: [{k: v for k, v in json.loads(ln).items() if k != "seconds"} for ln in s.splitlines()]  # noqa: E731
+    assert strip(la) == strip(lb)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _rank_gradients(rank, world, port, batch, cfg_dict, out):
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank),
+                      WORLD_SIZE=str(world))
+    import torch.distributed as dist
+
+    from gaitdrake.physics import Physics
+
+    d = T.init_distributed()
+    cfg = C.from_dict(cfg_dict)
+    torch.manual_seed(0)
+    model = GaitVAE(cfg.model)
+    noise = LearnedNoise(cfg.loss.sigma_x, cfg.loss.sigma_xdot)
+    B = batch["x"].shape[0]
+    local = {k: (v[rank * B // world:(rank + 1) * B // world] if torch.is_tensor(v) else v)
+             for k, v in batch.items()}
+    with Physics(workers=0) as ph:
+        T.compute_gradients(model, noise, local, cfg, ph, 5, d)
+    if rank == 0:
+        torch.save({n: p.grad.clone() for n, p in model.named_parameters()}, out)
+    dist.destroy_process_group()
+
+
+def test_two_gloo_ranks_equal_one_process(data, tmp_path):
+    import torch.multiprocessing as mp
+
+    from gaitdrake.physics import Physics
+
+    cfg = tiny_cfg("physics")
+    batch = _batch(data, length=3, n=4)
+    batch = {k: v for k, v in batch.items() if torch.is_tensor(v)}
+    out = tmp_path / "grads.pt"
+    mp.spawn(_rank_gradients, args=(2, _free_port(), batch, C.to_dict(cfg), str(out)), nprocs=2)
+    two = torch.load(out)
+    torch.manual_seed(0)
+    model = GaitVAE(cfg.model)
+    with Physics(workers=0) as ph:
+        T.compute_gradients(model, LearnedNoise(0.01, 0.1), batch, cfg, ph, 5, T.Dist())
+    n_nonzero = 0
+    for n, p in model.named_parameters():
+        torch.testing.assert_close(two[n], p.grad, rtol=1e-5, atol=1e-8, msg=n)
+        n_nonzero += bool(p.grad.abs().max() > 0)
+    assert n_nonzero > 10
+
+
+def test_evaluate_and_synthesize_on_a_tiny_run(data, skeleton, tmp_path):
+    from gaitdrake.cli import main
+    from gaitdrake.mocap import write_c3d
+    from gaitdrake.records import Rollout
+    from gaitdrake.skeleton import MarkerKinematics
+
+    cfg = tiny_cfg("physics", stages=[{"length": 4, "epochs": 1}], eval_length=6, batches_per_epoch=1)
+    run = tmp_path / "run"
+    res = T.train(cfg, run, data=data, progress=False)
+    m = json.loads((run / "metrics.json").read_text())
+    assert m["test_rmse_cm_mean"] == pytest.approx(res["test_rmse_cm_mean"]) and m["test_rmse_cm_mean"] > 0
+    assert set(m["per_marker_rmse_cm"]) >= {"LASI", "RTOE"} and m["budget"]["iterations"] == 1
+    for f in ("config.toml", "loss.png", "markers.png", "reconstructions/test_00.npz"):
+        assert (run / f).exists(), f
+    rec = Rollout.load(run / "reconstructions" / "test_00.npz")
+    assert rec.measured is not None and rec.x.shape == (6, 42) and rec.u.shape == (5, 15)
+    # evaluate on a file the model never saw (a held-out trial written as C3D)
+    c3d = write_c3d(tmp_path / "unseen.c3d", data[2][0].trial)
+    ev_path = tmp_path / "ev.json"
+    from gaitdrake.evaluate import evaluate_run
+
+    ev = evaluate_run(run, [c3d], progress=False)
+    assert ev["n_windows"] >= 1 and np.isfinite(ev["rmse_cm_mean"]) and ev["per_sequence"]
+    assert main(["evaluate", str(run), "--data", str(c3d), "--json", "--out", str(ev_path)]) == 0
+    assert json.loads(ev_path.read_text())["n_windows"] == ev["n_windows"]
+    assert main(["synthesize", str(run), "--n", "2", "--frames", "5", "--out", str(tmp_path / "syn")]) == 0
+    r = Rollout.load(tmp_path / "syn" / "sample_01.npz")
+    assert r.x.shape == (5, 42) and np.all(np.isfinite(r.x))
+    fk = MarkerKinematics(skeleton)
+    np.testing.assert_allclose(r.markers[-1], fk.positions(r.x[-1, :21]), atol=1e-9)
+    assert (tmp_path / "syn" / "sample_01.c3d").exists()
+    assert main(["evaluate", str(tmp_path / "nope"), "--data", str(c3d)]) == 2
