@@ -19,7 +19,6 @@ COMMAND_MODULES = (
     "gaitdrake.commands.audit",
     "gaitdrake.commands.data",
     "gaitdrake.commands.train",
-    "gaitdrake.commands.train",
 )
 
 
