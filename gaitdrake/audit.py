@@ -75,7 +75,7 @@ THRESHOLDS: dict[str, Threshold] = {
     "penetration_max_mm": Threshold(5.0, 10.0, "mm", _OURS),
     "floating_max_mm": Threshold(FLOAT_TOLERANCE_M * 1e3, 15.0, "mm", "PhysDiff-style floating beyond 5 mm; fail above 15 mm (ours)"),
     "foot_skate_pct_contact": Threshold(5.0, 20.0, "%", _OURS + f"; skating = slip faster than {SKATE_SPEED_M_S} m/s"),
-    "friction_cone_violation": Threshold(0.01, 0.10, "", "Coulomb: |f_t| <= mu f_n; 1 % tolerance (ours)"),
+    "friction_cone_violation": Threshold(0.01, 0.10, "", "Coulomb: ‖f_t‖ ≤ μ f_n; 1 % tolerance (ours)"),
     "joint_limit_violation_deg_s": Threshold(1.0, 5.0, "deg s", _OURS),
     "peak_vgrf_bw": Threshold(1.35, 1.6, "BW", "DESIGN.md: walking peak vertical GRF about 1.0-1.3 BW (±5 %)", pass_min=0.95, warn_min=0.8),
     "grf_vs_plates_rmse_pct_bw": Threshold(5.0, 10.0, "% BW", _OURS),
@@ -262,7 +262,8 @@ def _metrics(sk, dyn, *, t, q, qdot_joint, tau, f, p_force, heights, p_WC, R, o,
     lowest = heights.min(axis=1)
     m["penetration_max_mm"] = float(max(0.0, -lowest.min()) * 1e3)
     # the body needs support where its COM is not in free fall
-    acc_z = np.gradient(np.gradient(com[:, 2], 1 / rate_hz), 1 / rate_hz) if n > 2 else np.zeros(n)
+    acc_z = (np.gradient(np.gradient(com[:, 2], 1 / rate_hz, edge_order=2), 1 / rate_hz, edge_order=2)
+             if n > 2 else np.zeros(n))
     supported = acc_z + GRAVITY > SUPPORT_ACCEL_FRACTION * GRAVITY
     floating = supported & (lowest > FLOAT_TOLERANCE_M)
     m["floating_max_mm"] = float(lowest[floating].max() * 1e3) if floating.any() else 0.0

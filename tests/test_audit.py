@@ -176,6 +176,17 @@ def test_3cm_float(skeleton):
     assert r.metrics["residual_force_peak_n"] == pytest.approx(skeleton.weight_n, rel=0.01)
 
 
+def test_ballistic_flight_is_not_floating(skeleton):
+    """Feet 10-20 cm up while the whole body falls freely: no floating, and no residual."""
+    q = still(skeleton)
+    t = np.arange(len(q)) / 100.0
+    v0 = 0.5 * 9.81 * t[-1]  # up and back down to the start height
+    q[:, skeleton.layout.base_xyz_q[2]] += 0.1 + v0 * t - 0.5 * 9.81 * t**2
+    r = audit_trial(marker_trial(skeleton, q), smooth_hz=None)  # exact derivatives of a parabola
+    assert r.metrics["floating_max_mm"] == 0.0
+    assert r.metrics["residual_force_peak_n"] < 1.0
+
+
 def test_stance_foot_sliding_5mm_per_frame(skeleton):
     q = still(skeleton)
     q[:, skeleton.layout.base_xyz_q[0]] += 0.005 * np.arange(len(q))
@@ -184,6 +195,25 @@ def test_stance_foot_sliding_5mm_per_frame(skeleton):
     assert r.metrics["foot_skate_pct_contact"] > 90.0
     assert r.verdicts["foot_skate_pct_contact"] == "fail"
     assert r.metrics["penetration_max_mm"] < 1.0
+
+
+def test_marker_pipeline_recovers_simulated_grf(skeleton):
+    """IK + smoothing + contact QP on the markers of one of our rollouts, with the simulated
+    contact forces as the 'force plates': the estimate must follow the simulator's GRF."""
+    ro = simulate(skeleton, 80, squat_ref(skeleton))
+    total = np.concatenate([ro.contact_force.sum(axis=1), ro.contact_force[-1:].sum(axis=1)])
+    n = total.shape[0]
+    plates = ForcePlates(grf=total[None], cop=np.zeros((1, n, 3)), free_moment=np.zeros((1, n)),
+                         rate_hz=1.0 / ro.dt)
+    trial = Trial(marker_names=MARKERS, p_WM=ro.markers, mask=np.ones(ro.markers.shape[:2], bool),
+                  rate_hz=1.0 / ro.dt, height_m=1.75, mass_kg=75.0, force_plates=plates,
+                  source="rollout markers")
+    m = audit_trial(trial, smooth_hz=20.0).metrics
+    g = m["grf_vs_plates"]
+    # measured: r = 0.98 (x, z), vertical RMSE 6.2 % BW (filter and edge effects at the 1.6 BW peak)
+    assert g["correlation"]["z"] > 0.95 and g["correlation"]["x"] > 0.95
+    assert g["rmse_pct_bw"]["z"] < 10.0
+    assert m["residual_force_peak_n"] < 5.0 and m["ik_marker_rmse_cm"] < 0.01
 
 
 def test_force_plates_compared(skeleton):
