@@ -52,7 +52,8 @@ def record_rollouts(path, rollouts: Sequence[Rollout], names: Sequence[str] | No
 
     rollouts: Rollouts (x [T+1, 42], u [T, 15] N m, contact [T, 8, 3], markers [T+1, M, 3] m,
     optional measured [T+1, M, 3] m); names: one entity-path name each (default rollout_<i>);
-    losses: optional {name: [N] per-iteration values}, logged under `training/`.
+    losses: optional {name: [N] per-iteration values or [N, 2] (iteration, value) rows},
+    logged under `training/` (see log_losses).
     Returns the path written.
     """
     path = _check_out_path(path)
@@ -175,16 +176,20 @@ def log_trial(rec, trial: Trial, root: str) -> None:
 
 
 def log_losses(rec, losses: dict[str, np.ndarray], root: str = "training") -> None:
-    """Log per-iteration curves: losses {name: [N] values} → `<root>/<name>` on "iteration"."""
+    """Log per-iteration curves → `<root>/<name>` on the sequence timeline "iteration".
+
+    losses: {name: values}, values either [N] (iterations 0..N-1) or [N, 2] rows of
+    (iteration, value) for curves sampled sparsely (validation once per epoch). '/' in a name nests.
+    """
     import rerun as rr
 
     root = _path(root)
     for key, values in losses.items():
-        v = _loss_values(key, values)
+        it, v = _loss_values(key, values)
         if v.size == 0:
             continue
         rec.send_columns(f"{root}/{_path(key)}",
-                         indexes=[rr.TimeColumn(LOSS_TIMELINE, sequence=np.arange(v.size))],
+                         indexes=[rr.TimeColumn(LOSS_TIMELINE, sequence=it)],
                          columns=rr.Scalars.columns(scalars=v))
 
 
@@ -329,11 +334,18 @@ def _skeleton_for(rollout: Rollout, root: str):
     return sk
 
 
-def _loss_values(key, values) -> np.ndarray:
+def _loss_values(key, values) -> tuple[np.ndarray, np.ndarray]:
+    """-> (iterations [N] int, values [N] float)."""
     v = np.asarray(values, dtype=float)
-    if v.ndim != 1:
-        raise DataError(f"losses[{key!r}]: expected a 1-D per-iteration array, got shape {v.shape}")
-    return v
+    if v.ndim == 1:
+        return np.arange(v.size), v
+    if v.ndim == 2 and v.shape[1] == 2:
+        it = v[:, 0]
+        if not (np.all(np.isfinite(it)) and np.all(it == np.round(it))):
+            raise DataError(f"losses[{key!r}]: the iteration column holds non-integers")
+        return it.astype(np.int64), v[:, 1]
+    raise DataError(f"losses[{key!r}]: expected [N] values or [N, 2] (iteration, value) rows, "
+                    f"got shape {v.shape}")
 
 
 def _names(names, n: int, default: str, path: Path) -> list[str]:

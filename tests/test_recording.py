@@ -75,7 +75,8 @@ def recorded(standing, flight, tmp_path_factory):
     from gaitdrake.recording import read_recording, record_rollouts
 
     path = tmp_path_factory.mktemp("rec") / "two.rrd"
-    losses = {"elbo": np.array([5.0, 4.0, 3.5, np.nan, 3.0]), "kl": np.arange(5.0)}
+    losses = {"elbo": np.array([5.0, 4.0, 3.5, np.nan, 3.0]), "kl": np.arange(5.0),
+              "val/rmse_cm": np.array([[2, 4.5], [4, 3.9]])}
     out = record_rollouts(path, [standing, flight], ["stand", "fly"], losses=losses)
     return out, read_recording(out), losses
 
@@ -251,6 +252,9 @@ def test_joint_series_and_losses(recorded, standing, skeleton):
     np.testing.assert_array_equal(elbo.times["iteration"], np.arange(5))
     np.testing.assert_allclose(np.array(elbo.columns["Scalars:scalars"]).ravel(), losses["elbo"],
                                equal_nan=True)
+    val = ents["training/val/rmse_cm"]
+    np.testing.assert_array_equal(val.times["iteration"], [2, 4])
+    np.testing.assert_allclose(np.array(val.columns["Scalars:scalars"]).ravel(), [4.5, 3.9])
 
 
 def _trial():
@@ -323,7 +327,9 @@ def test_bad_paths_and_inputs_give_clear_errors(tmp_path, standing):
     with pytest.raises(DataError, match="junk.rrd"):
         read_recording(junk)
     with pytest.raises(DataError, match=r"losses\['elbo'\]"):
-        record_rollouts(tmp_path / "y.rrd", [standing], losses={"elbo": np.zeros((3, 2))})
+        record_rollouts(tmp_path / "y.rrd", [standing], losses={"elbo": np.zeros((3, 3))})
+    with pytest.raises(DataError, match=r"losses\['val'\].*non-integers"):
+        record_rollouts(tmp_path / "y.rrd", [standing], losses={"val": [[0.5, 1.0]]})
 
 
 def test_view_cli_rollout_and_run_folder(tmp_path, standing, flight, capsys):
@@ -341,12 +347,24 @@ def test_view_cli_rollout_and_run_folder(tmp_path, standing, flight, capsys):
     for i, (name, r) in enumerate([("test_00", standing), ("test_01", flight), ("test_02", standing)]):
         f = r.save(run / "reconstructions" / f"{name}.npz")
         os.utime(f, (1000 + i, 1000 + i))
+    lines = ['{"kind": "train", "iteration": 1, "loss": 9.5, "rmse_cm": 7.0, "failed": false}',
+             '{"kind": "train", "iteration": 2, "loss": 8.5, "rmse_cm": 6.0, "failed": false}',
+             '{"kind": "val", "iteration": 2, "epoch": 0, "val_rmse_cm": 6.5}',
+             '{"kind": "train", "iteration": 3, "lo']  # torn by a crash mid-write
+    (run / "metrics.jsonl").write_text("\n".join(lines) + "\n")
     png = tmp_path / "s.png"
     assert main(["view", str(run), "--last", "2", "--png", str(png)]) == 0
-    names = {k.split("/")[1] for k in read_recording(run / "view.rrd") if k.startswith("world/")}
+    ents = read_recording(run / "view.rrd")
+    names = {k.split("/")[1] for k in ents if k.startswith("world/")}
     assert names == {"ground", "test_01", "test_02"}
+    loss = ents["training/train/loss"]
+    np.testing.assert_array_equal(loss.times["iteration"], [1, 2])
+    np.testing.assert_allclose(np.array(loss.columns["Scalars:scalars"]).ravel(), [9.5, 8.5])
+    assert ents["training/val/val_rmse_cm"].times["iteration"].tolist() == [2]
+    assert "training/train/failed" not in ents and "training/val/epoch" not in ents
     assert png.stat().st_size > 0
-    assert "view.rrd" in capsys.readouterr().out
+    captured = capsys.readouterr()
+    assert "view.rrd" in captured.out and "skipped 1 unreadable line" in captured.err
 
 
 def test_view_cli_trc_trial(tmp_path, standing):

@@ -1,17 +1,23 @@
 """`gaitdrake view PATH [--out FILE.rrd] [--last N] [--png FILE.png] [--spawn]`.
 
 PATH is a motion-capture trial (.c3d/.trc), a rollout (.npz) or a training run folder, whose
-newest `reconstructions/*.npz` (by modification time, then name) are recorded side by side.
+newest `reconstructions/*.npz` (by modification time, then name) are recorded side by side,
+with the run's metrics.jsonl curves as training losses.
 """
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from ..errors import DataError
 
 TRIAL_SUFFIXES = (".c3d", ".trc")
+# metrics.jsonl fields that index a row rather than measure anything
+BOOKKEEPING = frozenset({"kind", "iteration", "epoch", "stage", "length", "seconds"})
 
 
 def register(sub) -> None:
@@ -40,8 +46,10 @@ def _view(args) -> int:
         files = newest_reconstructions(path, args.last)
         rollouts = [Rollout.load(f) for f in files]
         out = args.out or path / "view.rrd"
-        record_rollouts(out, rollouts, [f.stem for f in files])
-        what = f"{len(files)} reconstruction(s) from {path / 'reconstructions'}"
+        losses = run_losses(path)
+        record_rollouts(out, rollouts, [f.stem for f in files], losses=losses or None)
+        what = (f"{len(files)} reconstruction(s) from {path / 'reconstructions'}"
+                + (f", {len(losses)} training curve(s)" if losses else ""))
     elif path.suffix.lower() == ".npz":
         rollouts = [Rollout.load(path)]
         out = args.out or path.with_suffix(".rrd")
@@ -79,6 +87,35 @@ def newest_reconstructions(run_dir: Path, last: int) -> list[Path]:
     if not files:
         raise DataError(f"{recon}: no reconstruction .npz files yet")
     return files[-last:]
+
+
+def run_losses(run_dir: Path) -> dict[str, np.ndarray]:
+    """Training curves of RUN_DIR/metrics.jsonl: {"<kind>/<field>": [N, 2] (iteration, value)}
+    for every numeric field of its rows (kind = "train" per iteration, "val" per epoch)."""
+    path = run_dir / "metrics.jsonl"
+    if not path.is_file():
+        return {}
+    curves: dict[str, list] = {}
+    bad = 0
+    for line in path.read_text().splitlines():
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            bad += 1  # a run killed mid-write leaves a torn last line
+            continue
+        if not isinstance(row, dict) or not isinstance(row.get("iteration"), int):
+            bad += 1
+            continue
+        kind = str(row.get("kind", "train"))
+        for key, value in row.items():
+            if key in BOOKKEEPING or isinstance(value, bool) or not isinstance(value, (int, float)):
+                continue
+            curves.setdefault(f"{kind}/{key}", []).append((row["iteration"], value))
+    if bad:
+        print(f"gaitdrake: {path}: skipped {bad} unreadable line(s)", file=sys.stderr)
+    return {k: np.array(v, dtype=float) for k, v in curves.items()}
 
 
 def _read_trial(path: Path):
