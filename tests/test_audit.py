@@ -260,7 +260,7 @@ def test_report_and_opensim_exports(tmp_path, squat, skeleton):
     assert [s["name"] for s in saved] == ["squat rollout", "static trial"]
 
 
-def test_cli_json_and_bad_inputs(tmp_path, standing, capsys):
+def test_cli_json_and_bad_inputs(tmp_path, standing, skeleton, capsys):
     from gaitdrake.cli import main
 
     good = standing.save(tmp_path / "standing.npz")
@@ -272,6 +272,18 @@ def test_cli_json_and_bad_inputs(tmp_path, standing, capsys):
             "grf_vs_plates", "ik_marker_rmse_cm", "verdicts"}
     assert len(out) == 1 and keys <= set(out[0])
     assert audit_path(good).metrics["residual_force_peak_n"] < 1e-3
+    # our TRC export read back by gaitdrake.mocap (Y-up lab detected) audits like the original
+    from gaitdrake.export import write_trc
+
+    trc = write_trc(tmp_path / "still.trc", MARKERS, marker_trial(skeleton, still(skeleton, 20)).p_WM, 100.0)
+    assert main(["audit", str(trc)]) == 0
+    assert "still.trc: PASS" in capsys.readouterr().out
+    slid = still(skeleton, 20)
+    slid[:, skeleton.layout.base_xyz_q[0]] += 0.005 * np.arange(20)
+    trc = write_trc(tmp_path / "slide.trc", MARKERS, marker_trial(skeleton, slid).p_WM, 100.0)
+    assert main(["audit", str(trc), "--report", str(tmp_path / "rep")]) == 1  # a fail verdict
+    assert "foot_skate_pct_contact (fail)" in capsys.readouterr().out
+    assert (tmp_path / "rep" / "report.md").is_file()
     np.savez(tmp_path / "other.npz", a=np.zeros(3))
     (tmp_path / "notes.txt").write_text("hello")
     for bad, words in ((tmp_path / "missing.npz", "no such"), (tmp_path / "other.npz", "missing field"),
