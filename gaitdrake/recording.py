@@ -551,13 +551,14 @@ def _quat_xyzw(R: np.ndarray) -> np.ndarray:
 
 def _log_ground(rec, arrays: list[np.ndarray]) -> None:
     """A static ground slab under everything logged: the xy extent of the arrays ([..., 3] m)
-    plus a 1 m margin; its top face is z = 0, the model's ground half-space."""
+    plus a 1 m margin; its top face is 1 mm below the model's ground (z = 0) so that the view's
+    grid and the contact points (which sink ~1 mm into the compliant contact) stay visible."""
     import rerun as rr
 
     xy = np.concatenate([np.asarray(a, float).reshape(-1, 3)[:, :2] for a in arrays])
     xy = xy[np.isfinite(xy).all(1)]
     lo, hi = (xy.min(0) - 1.0, xy.max(0) + 1.0) if len(xy) else (np.full(2, -2.0), np.full(2, 2.0))
-    rec.log("world/ground", rr.Boxes3D(centers=[[*(0.5 * (lo + hi)), -0.005]],
+    rec.log("world/ground", rr.Boxes3D(centers=[[*(0.5 * (lo + hi)), -0.006]],
                                        half_sizes=[[*(0.5 * (hi - lo)), 0.005]],
                                        colors=[150, 150, 150, 255], fill_mode="solid"),
             static=True)

@@ -342,6 +342,10 @@ def test_view_cli_rollout_and_run_folder(tmp_path, standing, flight, capsys):
     assert main(["view", str(npz)]) == 0
     ents = read_recording(tmp_path / "stand.rrd")
     assert "world/stand/markers/measured" in ents
+    flight.save(tmp_path / "fly.npz")
+    assert main(["view", str(tmp_path)]) == 0  # a plain folder of rollouts
+    names = {k.split("/")[1] for k in read_recording(tmp_path / "view.rrd") if k.startswith("world/")}
+    assert names == {"ground", "stand", "fly"}
     run = tmp_path / "run"
     (run / "reconstructions").mkdir(parents=True)
     for i, (name, r) in enumerate([("test_00", standing), ("test_01", flight), ("test_02", standing)]):
@@ -395,7 +399,8 @@ def test_view_cli_trc_trial(tmp_path, standing):
 
 @pytest.mark.parametrize("args, message", [
     (["view", "{tmp}/missing.npz"], "missing.npz: no such file"),
-    (["view", "{tmp}"], "not a run folder"),
+    (["view", "{tmp}/empty"], "not a run folder"),
+    (["view", "{tmp}", "--last", "1"], "broken.npz: not a readable"),  # the newest .npz in it
     (["view", "{tmp}/notes.txt"], "cannot view a '.txt'"),
     (["view", "{tmp}/broken.npz"], "broken.npz: not a readable"),
     (["view", "{tmp}/stand.npz", "--out", "{tmp}/no/dir/x.rrd"], "does not exist"),
@@ -403,9 +408,13 @@ def test_view_cli_trc_trial(tmp_path, standing):
 def test_view_cli_bad_paths_exit_2(tmp_path, standing, capsys, args, message):
     from gaitdrake.cli import main
 
+    import os
+
     (tmp_path / "notes.txt").write_text("hello")
-    (tmp_path / "broken.npz").write_bytes(b"PK garbage")
+    (tmp_path / "empty").mkdir()
     standing.save(tmp_path / "stand.npz")
+    (tmp_path / "broken.npz").write_bytes(b"PK garbage")
+    os.utime(tmp_path / "stand.npz", (1000, 1000))
     assert main([a.format(tmp=tmp_path) for a in args]) == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1

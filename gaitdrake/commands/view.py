@@ -23,7 +23,8 @@ BOOKKEEPING = frozenset({"kind", "iteration", "epoch", "stage", "length", "secon
 def register(sub) -> None:
     p = sub.add_parser("view", help="write a Rerun recording (.rrd) of a trial, a rollout or a "
                                     "run folder's newest reconstructions")
-    p.add_argument("path", type=Path, help="a .c3d/.trc trial, a rollout .npz or a run folder")
+    p.add_argument("path", type=Path, help="a .c3d/.trc trial, a rollout .npz, a run folder or a "
+                                           "folder of rollout .npz files")
     p.add_argument("--out", type=Path, default=None,
                    help="output .rrd (default: the input with suffix .rrd, or RUN_DIR/view.rrd)")
     p.add_argument("--last", type=int, default=4,
@@ -48,7 +49,7 @@ def _view(args) -> int:
         out = args.out or path / "view.rrd"
         losses = run_losses(path)
         record_rollouts(out, rollouts, [f.stem for f in files], losses=losses or None)
-        what = (f"{len(files)} reconstruction(s) from {path / 'reconstructions'}"
+        what = (f"{len(files)} rollout(s) from {files[0].parent}"
                 + (f", {len(losses)} training curve(s)" if losses else ""))
     elif path.suffix.lower() == ".npz":
         rollouts = [Rollout.load(path)]
@@ -77,15 +78,20 @@ def _view(args) -> int:
 
 
 def newest_reconstructions(run_dir: Path, last: int) -> list[Path]:
-    """The `last` newest RUN_DIR/reconstructions/*.npz (mtime, then name), oldest first."""
+    """The `last` newest RUN_DIR/reconstructions/*.npz (mtime, then name), oldest first; a folder
+    without reconstructions/ (e.g. `gaitdrake synthesize` output) gives its own *.npz."""
     if last < 1:
         raise DataError(f"--last {last}: expected at least 1")
     recon = run_dir / "reconstructions"
-    if not recon.is_dir():
-        raise DataError(f"{run_dir}: not a run folder (no reconstructions/ inside)")
-    files = sorted(recon.glob("*.npz"), key=lambda f: (f.stat().st_mtime, f.name))
+    if recon.is_dir():
+        files = sorted(recon.glob("*.npz"), key=lambda f: (f.stat().st_mtime, f.name))
+        if not files:
+            raise DataError(f"{recon}: no reconstruction .npz files yet")
+        return files[-last:]
+    files = sorted(run_dir.glob("*.npz"), key=lambda f: (f.stat().st_mtime, f.name))
     if not files:
-        raise DataError(f"{recon}: no reconstruction .npz files yet")
+        raise DataError(f"{run_dir}: not a run folder (no reconstructions/ inside) and no "
+                        "rollout .npz files in it")
     return files[-last:]
 
 
