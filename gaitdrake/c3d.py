@@ -15,6 +15,7 @@ exerts ON the plate, about the sensor origin, in plate axes.
 from __future__ import annotations
 
 import re
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -85,14 +86,36 @@ def _add_int(c, group: str, name: str, values, description: str = "") -> None:
     c["parameters"].add_parameter(group, param)
 
 
+def _header_frames(path: Path) -> int | None:
+    """Frame count from the C3D header words 4-5 (first, last; 16-bit, 1-based), read from the
+    file itself: ezc3d shortens its own header and POINT:FRAMES to what it could read."""
+    with open(path, "rb") as fh:
+        head = fh.read(512)
+        if len(head) < 10 or head[0] < 1:
+            return None
+        fh.seek((head[0] - 1) * 512)
+        ph = fh.read(4)
+    endian = ">" if len(ph) == 4 and ph[3] - 83 == 3 else "<"  # processor 3 = MIPS (big-endian)
+    first, last = struct.unpack(endian + "HH", head[6:10])
+    if last == 65535 or last < first:  # saturated (> 65535 frames) or unset: unknown
+        return None
+    return last - first + 1
+
+
 def _check_size(path: Path, c) -> None:
-    """ezc3d reads a file cut inside its data block without complaint (it stops at EOF and leaves
-    zeros); compare the size the header implies with the file's."""
+    """A file cut inside its data block reads without complaint in ezc3d (it stops at EOF); compare
+    the frame count the file's header announces, and the bytes that needs, with what is there."""
+    got = np.asarray(c["data"]["points"]).shape[2]
+    frames = _header_frames(path)
+    if frames is None:
+        return
+    if frames > got:
+        raise DataError(f"{path}: truncated C3D: the header announces {frames} frames, the file "
+                        f"holds {got}")
     hdr = c["header"]
-    frames = hdr["points"]["last_frame"] - hdr["points"]["first_frame"] + 1
     start = _param(c, "POINT", "DATA_START")
     scale = _param(c, "POINT", "SCALE")
-    if start is None or scale is None or frames <= 0:
+    if start is None or scale is None:
         return
     word = 4 if float(np.ravel(scale)[0]) < 0 else 2
     per_frame = 4 * hdr["points"]["size"] + hdr["analogs"]["size"] * _analog_ratio_header(c)
@@ -101,6 +124,20 @@ def _check_size(path: Path, c) -> None:
     if have < need:
         raise DataError(f"{path}: truncated C3D: the header announces {frames} frames "
                         f"(data needs {need} bytes) but the file has {have} bytes")
+
+
+def _analog_rate(path: Path, c, rate: float) -> float:
+    """ANALOG:RATE (Hz), checked to be an integer multiple of the point rate (0 if no analogs)."""
+    if c["header"]["analogs"]["size"] == 0:
+        return 0.0
+    arate_p = _param(c, "ANALOG", "RATE")
+    arate = float(np.ravel(arate_p)[0]) if arate_p is not None and len(np.ravel(arate_p)) \
+        else float(c["header"]["analogs"]["frame_rate"])
+    ratio = arate / rate
+    if ratio < 1 - 1e-9 or abs(ratio - round(ratio)) > 1e-6:
+        raise DataError(f"{path}: ANALOG:RATE {arate:g} Hz is not an integer multiple of "
+                        f"POINT:RATE {rate:g} Hz")
+    return arate
 
 
 def _analog_ratio_header(c) -> int:
@@ -120,7 +157,8 @@ def read_c3d(path: str | Path) -> LabRecording:
         c = ezc3d.c3d(str(path))
     except Exception as e:  # ezc3d raises OSError/RuntimeError with its own wording
         raise DataError(f"{path}: not a readable C3D file ({e})") from None
-    _check_size(path, c)
+    if np.asarray(c["data"]["points"]).ndim != 3 or np.asarray(c["data"]["points"]).shape[2] == 0:
+        raise DataError(f"{path}: POINT data has zero frames")
     notes: list[str] = []
     rate = float(c["header"]["points"]["frame_rate"])
     rate_param = _param(c, "POINT", "RATE")
@@ -128,6 +166,8 @@ def read_c3d(path: str | Path) -> LabRecording:
         rate = float(np.ravel(rate_param)[0])
     if not rate > 0:
         raise DataError(f"{path}: POINT:RATE is {rate} Hz (must be positive)")
+    _analog_rate(path, c, rate)  # before the size check: a bad ratio misleads ezc3d
+    _check_size(path, c)
     units_raw = _strings(_param(c, "POINT", "UNITS"))
     units = units_raw[0].lower() if units_raw and units_raw[0] else ""
     if not units:
@@ -285,13 +325,8 @@ def _read_plates(path, c, rate, frames, k, units, notes) -> LabPlates | None:
         return None
     n = int(np.ravel(used)[0])
     analog = np.asarray(c["data"]["analogs"], dtype=float)  # [1, A, Ta], scaled by ezc3d
-    arate_p = _param(c, "ANALOG", "RATE")
-    arate = float(np.ravel(arate_p)[0]) if arate_p is not None and len(np.ravel(arate_p)) \
-        else float(c["header"]["analogs"]["frame_rate"])
+    arate = _analog_rate(path, c, rate)
     ratio = arate / rate
-    if ratio < 1 - 1e-9 or abs(ratio - round(ratio)) > 1e-6:
-        raise DataError(f"{path}: ANALOG:RATE {arate:g} Hz is not an integer multiple of "
-                        f"POINT:RATE {rate:g} Hz")
     if analog.shape[2] != frames * int(round(ratio)):
         raise DataError(f"{path}: ANALOG data has {analog.shape[2]} samples, expected "
                         f"{frames} frames x {int(round(ratio))} = {frames * int(round(ratio))} "

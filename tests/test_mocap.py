@@ -326,3 +326,85 @@ def test_trc_rate_inconsistent_with_time(tmp_path, walk):
     with pytest.raises(DataError, match=r"r\.trc: header field DataRate 120 Hz is inconsistent "
                                         r"with the Time column.*100 Hz"):
         mocap.read_trial(f)
+
+
+LAMB_CENTRAL = ["C7", "IJ", "PX", "SACR", "L5"]
+LAMB_SIDED = ["ACR", "ASIS", "PSIS", "GT", "THIGH", "LE", "FH", "TT", "LM", "HEEL", "MT5", "MT1"]
+LAMB_TO_PIG = {"C7": "C7", "IJ": "CLAV", "PX": "STRN", "ASIS": "ASI", "PSIS": "PSI", "THIGH": "THI",
+               "LE": "KNE", "LM": "ANK", "HEEL": "HEE", "MT5": "TOE"}
+
+
+def lencioni_mat(path, p_lab_mm, *, lower=False, transpose_third=False, drop=None):
+    """A SubjectN.mat in the documented layout: s.Data(k) {Task, Marker 87 x N, Foot, cadence},
+    s.MarkerVarName (29 LAMB names, side suffix _RX/_LX), s.KinFreq, s.Anthropometry (cm, kg)."""
+    from scipy.io import savemat
+
+    names = LAMB_CENTRAL + [f"{n}_{s}" for n in LAMB_SIDED for s in ("RX", "LX")]
+    assert len(names) == 29
+    T = p_lab_mm.shape[0]
+    cols = []
+    for n in names:
+        base, _, side = n.partition("_")
+        pig = LAMB_TO_PIG.get(base)
+        if pig is None:
+            cols.append(np.full((T, 3), 321.0))  # a landmark the model does not have
+        else:
+            full = pig if not side else ("L" if side == "LX" else "R") + pig
+            cols.append(p_lab_mm[:, MARKERS.index(full)])
+    marker = np.stack(cols, axis=1).reshape(T, 87).T  # rows: x y z of marker 1, then 2, ...
+    f = (lambda k: k.lower()) if lower else (lambda k: k)
+    dt = [(f(k), "O") for k in ("Task", "Marker", "Foot", "cadence")]
+    data = np.empty((3,), dtype=dt)
+    for i, (task, m) in enumerate((("Walking", marker), ("ToeWalking", marker),
+                                   ("Walking", marker.T if transpose_third else marker))):
+        data[i] = (task, m, "Right", 104.0)
+    s = {f("Data"): data, f("MarkerVarName"): np.array(names, dtype=object), f("KinFreq"): 100.0,
+         "Anthropometry": {"Height": 172.0, "Weight": 70.0}}
+    for k in drop or ():
+        s.pop(k)
+    savemat(str(path), {"s": s})
+    return path
+
+
+def test_lencioni_walking_trials_lamb_mapping(tmp_path, walk):
+    p, _ = walk
+    f = lencioni_mat(tmp_path / "Subject7.mat", (p @ Y_UP_WALK_MINUS_Z.T) * 1000.0,
+                     transpose_third=True)
+    trials = mocap.read_trials(f)
+    assert [t.source.rsplit("#", 1)[1] for t in trials] == ["Data(1)", "Data(3)"]
+    mapped = ("C7", "CLAV", "STRN", "RASI", "LASI", "RPSI", "LPSI", "RTHI", "LTHI", "RKNE", "LKNE",
+              "RANK", "LANK", "RHEE", "LHEE", "RTOE", "LTOE")
+    for tr in trials:
+        assert tr.marker_names == mapped
+        np.testing.assert_allclose(tr.p_WM, p[:, [MARKERS.index(m) for m in mapped]], atol=1e-9)
+        assert tr.height_m == pytest.approx(1.72) and tr.mass_kg == pytest.approx(70.0)
+        assert tr.subject == "Subject7" and tr.rate_hz == 100.0
+        assert [(e.side, e.kind, e.time_s) for e in tr.events] == [
+            ("r", "foot_strike", 0.0), ("r", "foot_strike", (p.shape[0] - 1) / 100.0)]
+        notes = " | ".join(tr.notes)
+        assert "approximate mapping: RTOE from MT5_RX" in notes
+        assert "mm inferred" in notes and "SACR" in notes and "GT_RX" in notes
+
+
+def test_lencioni_tolerant_case_and_explicit_errors(tmp_path, walk):
+    p, _ = walk
+    ok = lencioni_mat(tmp_path / "Subject1.mat", p * 1000.0, lower=True)
+    assert len(mocap.read_trials(ok)) == 2
+    bad = lencioni_mat(tmp_path / "Subject2.mat", p * 1000.0, drop=("MarkerVarName",))
+    with pytest.raises(DataError, match=r"Subject2\.mat: field s\.MarkerVarName missing"):
+        mocap.read_trials(bad)
+    bad = lencioni_mat(tmp_path / "Subject3.mat", p * 1000.0, drop=("KinFreq",))
+    with pytest.raises(DataError, match=r"Subject3\.mat: field s\.KinFreq missing"):
+        mocap.read_trials(bad)
+    with pytest.raises(DataError, match=r"read_trial reads one \.c3d or \.trc"):
+        mocap.read_trial(ok)
+
+
+def test_read_trials_directory_sorted(tmp_path, walk):
+    p, _ = walk
+    tr = make_trial(p[:50])
+    mocap.write_trc(tmp_path / "b.trc", tr)
+    mocap.write_c3d(tmp_path / "a.c3d", tr)
+    (tmp_path / "readme.txt").write_text("not data")
+    got = mocap.read_trials(tmp_path)
+    assert [t.source.rsplit("/", 1)[1] for t in got] == ["a.c3d", "b.trc"]
