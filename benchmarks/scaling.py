@@ -97,7 +97,6 @@ def run_regime(name, bounds, repeats):
            "pinned_variables": int(S.undetermined(Hn).sum())}
     scale = Hn[:, 2, 2]
     qp = S.drake_qp()
-    fallbacks0 = qp.fallbacks
     lo, hi = lb[None].repeat(P, 0), ub[None].repeat(P, 0)
     solves = {s: (lambda s=s: S.solve_box_qp(Hn, bn, lb, ub, s)[0]) for s in S.SOLVERS}
     for s in ("drake-osqp", "drake-clarabel"):
@@ -106,12 +105,17 @@ def run_regime(name, bounds, repeats):
     solves["scipy lsq_linear bvls, 3x3 factor"] = lambda: lsq_small(Hn, bn, lb, ub)
     solves["scipy lsq_linear bvls, full design"] = lambda: lsq_reference(p, fb, x, mask, lb, ub)
     solves["scipy lsq_linear trf, full design"] = lambda: lsq_reference(p, fb, x, mask, lb, ub, "trf")
-    err = {k: float(np.abs(fn() - ref).max()) for k, fn in solves.items()}
+    err = {}
+    res["drake_kkt_fallbacks_per_call"] = {}
+    for k, fn in solves.items():
+        f0 = qp.fallbacks
+        err[k] = float(np.abs(fn() - ref).max())
+        if k.startswith("drake") and "no polish" not in k:
+            res["drake_kkt_fallbacks_per_call"][k] = qp.fallbacks - f0
     times = interleaved_times(solves, repeats)
     res["solve_us_per_problem_median"] = {k: v[0] / P * 1e6 for k, v in times.items()}
     res["solve_us_per_problem_min"] = {k: v[1] / P * 1e6 for k, v in times.items()}
     res["max_abs_error_vs_lsq_linear_bvls_full"] = err
-    res["drake_kkt_fallbacks"] = qp.fallbacks - fallbacks0
 
     def fit_fwd_bwd(solver):
         pp, ff, xx = (a.clone().requires_grad_() for a in (p, fb, x))
@@ -148,11 +152,12 @@ def main(argv=None) -> int:
         "target_us_per_problem": 50.0,
         "default_solver": S.DEFAULT_SOLVER,
         "default_reason": (
-            "the issue asks for Drake MathematicalProgram in the forward; the reused program with OSQP "
-            "plus the exact active-set polish meets the 50 us/problem target (within the noise of a "
-            "shared 2-core machine) and agrees with lsq_linear to ~1e-12. 'enumerate' is about 2x "
-            "faster, but either solver is a few percent of one fit's forward+backward, which the "
-            "torch normal equations and their backward dominate."),
+            "the issue asks for Drake MathematicalProgram in the forward. The reused program with OSQP "
+            "plus the exact active-set polish meets 50 us/problem on an unloaded core (minimum ~40 us; "
+            "median ~45 us in a quiet run) and agrees with lsq_linear to ~1e-12, but its median degrades "
+            "several-fold when other jobs share the cores. 'enumerate' (exact, batched numpy) is ~15 us "
+            "and robust to load; select it with fit(..., solver='enumerate'). Either solver is a small "
+            "part of one fit's forward+backward, which the torch normal equations and autograd dominate."),
         "regimes": {
             "default_bounds": run_regime("default bounds", S.ScalingBounds(), args.repeats),
             "tight_bounds": run_regime("tight bounds", S.ScalingBounds(alpha=(0.95, 1.05), beta=(0.95, 1.05),

@@ -26,8 +26,10 @@ Forward solvers (`fit(..., solver=...)`):
   The optimum is always one of the candidates, so this is exact, not a heuristic.
 The default is DEFAULT_SOLVER = "drake-osqp", the MathematicalProgram path the design asks for.
 benchmarks/scaling.py measures all of them side by side (B = 16 x 3 problems, T = 200, M = 16,
-2 shared cores): drake-osqp ~40 us per problem at best, 45-60 median under load (the pydrake
-update + Solve loop is ~30 of it), enumerate ~15 us, lsq_linear on the full design ~150-250 us.
+2 shared cores): drake-osqp ~40 us per problem at best and ~45 us median on a quiet machine, but
+several times that median when other jobs load the cores (the pydrake update + Solve loop is ~30
+of the 40); enumerate ~15 us and steady under load; lsq_linear on the full design 150-400 us.
+Pass solver="enumerate" where the forward time matters more than using Drake.
 Either solver is a small part of a fit's forward + backward, which the torch normal equations
 and their backward dominate (~250-400 us per problem).
 
@@ -237,8 +239,11 @@ class DrakeBoxQP:
                     options.SetOption(solver.solver_id(), key, val)
             elif name == "drake-clarabel":
                 solver = ClarabelSolver()
-                for key in ("tol_gap_abs", "tol_gap_rel", "tol_feas"):
-                    options.SetOption(solver.solver_id(), key, 1e-10)
+                # Its defaults (and 1e-10 gaps) leave 1e-5 errors at active bounds, enough to misread
+                # the active set; these reach ~1e-9 in ~10 iterations.
+                for key, val in (("tol_gap_abs", 1e-12), ("tol_gap_rel", 1e-12), ("tol_feas", 1e-12),
+                                 ("tol_ktratio", 1e-10)):
+                    options.SetOption(solver.solver_id(), key, val)
             else:
                 raise ConfigError(f"unknown Drake solver '{name}', expected one of {SOLVERS[:2]}")
             if not (solver.available() and solver.enabled()):
