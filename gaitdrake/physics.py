@@ -116,11 +116,6 @@ class Physics:
         self.close()
         return False
 
-    def __del__(self):
-        pool = getattr(self, "_pool", None)
-        if pool is not None:
-            pool.close()
-
     # ------------------------------------------------------------------ dispatch
     def _run_jacobians(self, x: np.ndarray, u: np.ndarray, t: int, contacts: bool = False):
         x = _as_batch(x, self._local.layout.nx, "x")

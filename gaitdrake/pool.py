@@ -18,9 +18,9 @@ thrown by Drake's SAP solver for that element.
 """
 from __future__ import annotations
 
-import atexit
 import os
 import signal
+import subprocess
 import traceback
 import weakref
 
@@ -247,10 +247,11 @@ class Engine:
                 self.diagram_ad, self.context_ad, np.zeros((1, B)),
                 np.asfortranarray(z_ad[:L.nx]), np.asfortranarray(z_ad[L.nx:]),
                 parallelize=Parallelism(self.threads))
-        except RuntimeError:
-            # Batch evaluation does not say which element failed: the double path does.
+        except RuntimeError as e:
+            # Batch evaluation does not say which element failed: the double path may.
             self.step(x, u, t, offset)
-            raise
+            raise DivergenceError(f"step {t}, batch elements {offset}..{offset + B - 1}: "
+                                  f"AutoDiffXd step failed ({e})") from None
         x_next = np.empty_like(x)
         J = np.empty((B, L.nx, L.nx + L.nu))
         for b in range(B):
@@ -302,103 +303,140 @@ class Engine:
 
 
 # --------------------------------------------------------------------- worker processes
-def _worker_main(conn, engine_args: tuple):
+# Workers are fresh interpreters started with subprocess (not multiprocessing): "spawn" and
+# "forkserver" re-import the parent's __main__, which breaks every script without an
+# `if __name__ == "__main__":` guard. Messages are pickles over two pipes per worker.
+_WORKER_CODE = ("import sys, json; sys.path[:0] = json.loads(sys.argv[1]); "
+                "from gaitdrake.pool import _serve; _serve(int(sys.argv[2]), int(sys.argv[3]))")
+
+
+def _serve(read_fd: int, write_fd: int):
+    """Worker process main loop: build an Engine, then answer (method, args) until told to stop
+    (None) or until the parent is gone (end of file on the pipe)."""
+    from multiprocessing.connection import Connection
+
     # Ctrl-C reaches the whole process group: the parent handles it and shuts us down.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    inbox, outbox = Connection(read_fd, writable=False), Connection(write_fd, readable=False)
     try:
+        engine_args = inbox.recv()
         engine = Engine(*engine_args)
-        conn.send(("ready", os.getpid()))
+        outbox.send(("ready", os.getpid()))
     except BaseException as e:  # report construction failures instead of dying silently
-        conn.send(("error", type(e).__name__, f"{e}\n{traceback.format_exc()}"))
+        outbox.send(("error", type(e).__name__, f"{e}\n{traceback.format_exc()}"))
         return
     while True:
         try:
-            msg = conn.recv()
+            msg = inbox.recv()
         except (EOFError, OSError):  # parent gone
             return
         if msg is None:
             return
         method, args = msg
         try:
-            conn.send(("ok", getattr(engine, method)(*args)))
+            reply = ("ok", getattr(engine, method)(*args))
         except DivergenceError as e:
-            conn.send(("error", "DivergenceError", str(e)))
+            reply = ("error", "DivergenceError", str(e))
         except Exception as e:
-            conn.send(("error", type(e).__name__, f"{e}\n{traceback.format_exc()}"))
-
-
-def _shutdown(procs, conns):
-    for c in conns:
+            reply = ("error", type(e).__name__, f"{e}\n{traceback.format_exc()}")
         try:
-            c.send(None)
-        except (OSError, ValueError):
-            pass
+            outbox.send(reply)
+        except (OSError, ValueError):  # parent gone
+            return
+
+
+def _shutdown(procs, links, graceful: bool = True):
+    """Stop the workers: ask politely (graceful) or terminate at once (a worker may be busy
+    or blocked writing a reply nobody will read), then make sure every process is reaped."""
+    if graceful:
+        for send, _ in links:
+            try:
+                send.send(None)
+            except (OSError, ValueError):
+                pass
     for p in procs:
-        p.join(timeout=5)
-        if p.is_alive():
+        if graceful:
+            try:
+                p.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                pass
+        if p.poll() is None:
             p.terminate()
-            p.join(timeout=5)
-        if p.is_alive():
-            p.kill()
-            p.join()
-    for c in conns:
-        c.close()
+            try:
+                p.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+    for send, recv in links:
+        send.close()
+        recv.close()
     procs.clear()
-    conns.clear()
+    links.clear()
 
 
 class WorkerPool:
-    """`n` persistent worker processes ("spawn" context), each with its own Engine.
+    """`n` persistent worker processes, each with its own Engine (built once).
 
     `map(method, chunks)` sends one argument tuple per worker and gathers the results in order.
     Shut down by close(), garbage collection, interpreter exit, or any exception (including
-    KeyboardInterrupt) raised while waiting for workers.
+    KeyboardInterrupt) raised while waiting for workers; a worker also exits by itself when
+    its parent disappears.
     """
 
     def __init__(self, n: int, engine_args: tuple):
-        import multiprocessing as mp
+        import json
+        import sys
+        from multiprocessing.connection import Connection
 
-        ctx = mp.get_context("spawn")
-        self._procs, self._conns = [], []
-        self._finalizer = weakref.finalize(self, _shutdown, self._procs, self._conns)
-        atexit.register(self._finalizer)
+        self._procs, self._links = [], []
+        # Runs on close(), on garbage collection and at interpreter exit, whichever is first.
+        self._finalizer = weakref.finalize(self, _shutdown, self._procs, self._links)
+        paths = json.dumps([p for p in sys.path if p])
         for _ in range(n):
-            parent, child = ctx.Pipe()
-            p = ctx.Process(target=_worker_main, args=(child, engine_args), daemon=True)
-            p.start()
-            child.close()
+            to_child_r, to_child_w = os.pipe()
+            from_child_r, from_child_w = os.pipe()
+            try:
+                p = subprocess.Popen([sys.executable, "-c", _WORKER_CODE, paths,
+                                      str(to_child_r), str(from_child_w)],
+                                     pass_fds=(to_child_r, from_child_w), stdin=subprocess.DEVNULL)
+            finally:
+                os.close(to_child_r)
+                os.close(from_child_w)
             self._procs.append(p)
-            self._conns.append(parent)
-        self.pids = [self._recv(c)[1] for c in self._conns]
+            self._links.append((Connection(to_child_w, readable=False),
+                                Connection(from_child_r, writable=False)))
+            self._links[-1][0].send(engine_args)
+        self.pids = [self._recv(link)[1] for link in self._links]
 
     @property
     def size(self) -> int:
-        return len(self._conns)
+        return len(self._links)
 
-    def _recv(self, conn):
+    def _recv(self, link):
         try:
-            msg = conn.recv()
-        except EOFError:
-            self.close()
+            msg = link[1].recv()
+        except (EOFError, OSError):
+            self.close(graceful=False)
             raise RuntimeError("a physics worker process died unexpectedly") from None
         if msg[0] == "error":
             if msg[1] == "DivergenceError":
                 raise DivergenceError(msg[2])
-            self.close()
+            self.close(graceful=False)
             raise RuntimeError(f"physics worker failed: {msg[1]}: {msg[2]}")
         return msg
 
     def map(self, method: str, chunks: list[tuple]) -> list:
         """Run engine.method(*chunk) on worker i for chunks[i]; results in order."""
-        if not self._conns:
+        if not self._links:
             raise RuntimeError("the physics worker pool is closed")
+        links = self._links[:len(chunks)]
         try:
-            for conn, args in zip(self._conns, chunks):
-                conn.send((method, args))
+            for link, args in zip(links, chunks):
+                link[0].send((method, args))
             results, first_error = [], None
-            for conn in self._conns[:len(chunks)]:
+            for link in links:
                 try:  # drain every reply so the pipes stay in step after an error
-                    results.append(self._recv(conn)[1])
+                    results.append(self._recv(link)[1])
                 except DivergenceError as e:
                     first_error = first_error or e
             if first_error is not None:
@@ -406,9 +444,12 @@ class WorkerPool:
             return results
         except DivergenceError:
             raise
-        except BaseException:
-            self.close()
+        except BaseException:  # KeyboardInterrupt, broken pipe...: replies are out of step
+            self.close(graceful=False)
             raise
 
-    def close(self):
-        self._finalizer()
+    def close(self, graceful: bool = True):
+        """Stop and reap the workers (idempotent)."""
+        if self._finalizer.alive:
+            self._finalizer.detach()
+            _shutdown(self._procs, self._links, graceful)

@@ -1,6 +1,13 @@
 """The Drake↔torch bridge against independent references: central differences, gradcheck,
 analytic free fall, momentum conservation, static equilibrium, the friction cone, worker pools."""
+import gc
 import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -233,3 +240,65 @@ def test_markers_equal_marker_kinematics_and_gradcheck(physics):
     assert p.shape == (3, 20, 3)
     qt = torch.tensor(q[:2], requires_grad=True)
     assert torch.autograd.gradcheck(physics.markers, (qt,), eps=1e-6, atol=1e-7)
+
+
+def wait_gone(pids, timeout=10.0):
+    """True once none of pids exists (reaped or never a child of ours)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        alive = []
+        for pid in pids:
+            try:
+                os.kill(pid, 0)
+                alive.append(pid)
+            except ProcessLookupError:
+                pass
+        if not alive:
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_workers_stop_on_garbage_collection_and_on_a_dead_worker():
+    ph = Physics(workers=2)
+    pids = ph.worker_pids
+    del ph
+    gc.collect()
+    assert wait_gone(pids)
+    ph = Physics(workers=2)
+    pids = ph.worker_pids
+    x = np.tile(ph.skeleton.standing_x(), (2, 1))
+    os.kill(pids[0], signal.SIGKILL)
+    with pytest.raises(RuntimeError, match="died unexpectedly"):
+        ph.step_jacobians(x, np.zeros((2, 15)))
+    assert wait_gone(pids)  # the surviving worker was shut down too
+    with pytest.raises(RuntimeError, match="closed"):
+        ph.step_jacobians(x, np.zeros((2, 15)))
+    ph.close()
+    ph.close()  # idempotent
+
+
+def test_ctrl_c_leaves_no_worker_behind(tmp_path):
+    script = tmp_path / "run.py"
+    script.write_text(textwrap.dedent("""
+        import sys, numpy as np, torch
+        from gaitdrake.physics import Physics
+        ph = Physics(workers=2)
+        print(*ph.worker_pids, flush=True)
+        x = torch.tensor(np.tile(ph.skeleton.standing_x(), (4, 1)), requires_grad=True)
+        while True:
+            ph.step(x, torch.zeros(4, 15))
+    """))
+    root = Path(__file__).resolve().parent.parent
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True,
+                            cwd=root, start_new_session=True)
+    try:
+        pids = [int(p) for p in proc.stdout.readline().split()]
+        assert len(pids) == 2
+        time.sleep(0.5)  # inside the stepping loop
+        os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole group
+        assert proc.wait(timeout=30) != 0
+        assert wait_gone(pids)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
