@@ -427,17 +427,24 @@ def test_view_cli_process_exits_2_without_traceback(tmp_path):
     assert "gone.c3d: no such file" in proc.stderr and "Traceback" not in proc.stderr
 
 
-def test_stick_figure_png(tmp_path, standing):
+def test_stick_figure_png(tmp_path, standing, skeleton):
     import matplotlib.image as mpimg
 
     from gaitdrake.stickfigure import stick_figure_png
 
-    out = stick_figure_png(tmp_path / "stick.png", standing, n_frames=5)
+    x = standing.x.copy()  # swing the left leg forward so it does not hide behind the right
+    x[:, skeleton.layout.q_index("hip_flexion_l")] = 0.5
+    stride = Rollout(x=x, u=standing.u, contact_force=standing.contact_force,
+                     contact_point=standing.contact_point, markers=standing.markers,
+                     dt=standing.dt, measured=standing.measured)
+    out = stick_figure_png(tmp_path / "stick.png", stride, n_frames=5)
     assert out.stat().st_size > 0
     img = mpimg.imread(out)
     assert img.shape[:2] == (400, 5 * 200)
-    dark = (img[..., :3].mean(-1) < 0.5).sum()
-    assert dark > 2000  # figures, ground and axes drawn, not a blank canvas
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    right_side = ((r > 0.7) & (g < 0.3) & (b < 0.3)).sum()  # tab:red legs and arm
+    left_side = ((b > 0.6) & (r < 0.3) & (g > 0.35) & (g < 0.6)).sum()  # tab:blue
+    assert right_side > 5 * 100 and left_side > 5 * 100  # a stick figure in each of 5 panels
     with pytest.raises(DataError, match="n_frames"):
         stick_figure_png(tmp_path / "x.png", standing, n_frames=N_STEPS + 5)
     with pytest.raises(DataError, match=r"\.png"):
