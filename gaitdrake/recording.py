@@ -239,6 +239,19 @@ def body_poses(skeleton, q: np.ndarray) -> tuple[tuple[str, ...], np.ndarray, np
     return tuple(b.name() for b in bodies), p, R
 
 
+def center_of_pressure(force: np.ndarray, point: np.ndarray) -> np.ndarray:
+    """COP of point contacts: force [T, K, 3] (N), point [T, K, 3] (m, NaN = no contact)
+    -> [T, 3] vertical-load-weighted mean contact point (m), NaN where the load < MIN_LOAD_N."""
+    ok = np.isfinite(point).all(-1)
+    w = np.where(ok, np.maximum(force[..., 2], 0.0), 0.0)
+    load = w.sum(1)
+    cop = np.einsum("tk,tkd->td", w, np.where(ok[..., None], point, 0.0))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cop = cop / load[:, None]
+    cop[load < MIN_LOAD_N] = np.nan
+    return cop
+
+
 @dataclass
 class RecordedEntity:
     """What one entity holds in a recording read back with rerun's chunk reader.
@@ -434,19 +447,6 @@ def _log_marker_error(rec, world, plots, t, meas, sim, labels) -> None:
     sq = np.where(ok, err_cm, 0.0) ** 2
     rmse = np.where(n > 0, np.sqrt(sq.sum(1) / np.maximum(n, 1)), np.nan)
     _log_series(rec, f"{plots}/marker_error/RMSE", t, rmse)
-
-
-def center_of_pressure(force: np.ndarray, point: np.ndarray) -> np.ndarray:
-    """COP of point contacts: force [T, K, 3] (N), point [T, K, 3] (m, NaN = no contact)
-    -> [T, 3] vertical-load-weighted mean contact point (m), NaN where the load < MIN_LOAD_N."""
-    ok = np.isfinite(point).all(-1)
-    w = np.where(ok, np.maximum(force[..., 2], 0.0), 0.0)
-    load = w.sum(1)
-    cop = np.einsum("tk,tkd->td", w, np.where(ok[..., None], point, 0.0))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        cop = cop / load[:, None]
-    cop[load < MIN_LOAD_N] = np.nan
-    return cop
 
 
 def _log_contact(rec, world, plots, sk, rollout: Rollout, tc: np.ndarray) -> None:
