@@ -55,6 +55,7 @@ def test_inspect_json(capsys, good_c3d):
     assert d["treadmill"]["detected"] is False and d["force_plates"] == 1
     assert d["axes"]["vertical"] == "+Z" and d["axes"]["forward"] == "+X"
     assert d["subject"] == "Sam" and d["height_m"] == pytest.approx(1.8)
+    assert len(d["cycles"]) >= 2
     for c in d["cycles"]:  # stride = two steps of 0.55 s -> 109.1 steps/min
         assert c["cadence_steps_per_min"] == pytest.approx(60 / 0.55, rel=0.02)
         assert {"stride_length_m", "speed_m_s"} <= set(c)
@@ -162,3 +163,18 @@ def test_synth_calls_generate_corpus(capsys, tmp_path, monkeypatch):
     assert "wrote 6 trial file(s)" in out
     rc, _, err = run(capsys, "data", "synth", "--out", str(tmp_path), "--subjects", "0")
     assert rc == 2 and "--subjects" in err and len(calls) == 1
+
+
+def test_inspect_lencioni_file_lists_its_walking_trials(capsys, tmp_path, walk):
+    from test_mocap import lencioni_mat
+
+    p, _ = walk
+    f = lencioni_mat(tmp_path / "Subject4.mat", p * 1000.0)
+    rc, out, err = run(capsys, "data", "inspect", str(f), "--json")
+    assert rc == 0, err
+    d = json.loads(out)
+    assert [t["path"].rsplit("#", 1)[1] for t in d["trials"]] == ["Data(1)", "Data(3)"]
+    assert d["trials"][0]["format"] == "lencioni-mat" and d["trials"][0]["missing_markers"] == [
+        "LTIB", "RTIB", "T10"]
+    rc, out, _ = run(capsys, "data", "inspect", str(f))
+    assert rc == 0 and out.count("Subject4.mat#Data(") == 2

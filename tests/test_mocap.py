@@ -246,6 +246,17 @@ def test_treadmill_conversion(tmp_path, walk, R_LM):
     assert not any("treadmill" in n for n in over.notes)
 
 
+def test_treadmill_belt_speed_estimate_with_marker_noise(tmp_path, skeleton):
+    p, _ = compass_walk(skeleton, frames=600)
+    belt = 1.05  # = the gait's own speed: the subject stays on the belt
+    t = np.arange(p.shape[0]) / RATE
+    lab = p - belt * t[:, None, None] * np.array([1.0, 0.0, 0.0])
+    lab = lab + np.random.default_rng(7).normal(0.0, 1e-3, lab.shape)  # 1 mm marker noise
+    info = mocap.inspect(mocap.write_c3d(tmp_path / "n.c3d", make_trial(lab)))
+    assert info["treadmill"]["detected"] and info["axes"]["forward"] == "+X"
+    assert info["treadmill"]["belt_speed_m_s"] == pytest.approx(belt, rel=0.01)
+
+
 def test_static_trial_is_not_a_treadmill(tmp_path, skeleton):
     p0 = MarkerKinematics(skeleton).positions(skeleton.standing_q())
     p = np.repeat(p0[None], 100, axis=0) + np.random.default_rng(0).normal(0, 5e-4, (100, 20, 3))
