@@ -115,6 +115,19 @@ def test_moving_rollout_has_near_zero_residual(squat, skeleton):
     assert m["torque_vs_commanded_max_nm"] < 0.01
 
 
+def test_bridge_rollout_has_near_zero_residual(skeleton):
+    """Rollouts recorded by gaitdrake.physics (the VAE's simulator) follow the same contract."""
+    from gaitdrake.physics import Physics
+
+    T = 30
+    u = 20.0 * np.sin(0.2 * np.arange(T)[:, None] + np.arange(15)[None])  # open-loop torques (N m)
+    with Physics(workers=0) as ph:
+        ro = ph.simulate(skeleton.standing_x()[None], u[None])[0]
+    m = audit_rollout(ro).metrics
+    assert m["residual_force_peak_n"] < 1e-3 and m["residual_moment_peak_nm"] < 1e-3
+    assert m["torque_vs_commanded_max_nm"] < 1e-3 and m["peak_vgrf_bw"] > 0.9
+
+
 def test_unrecorded_push_shows_as_200_n_residual(skeleton):
     q0 = skeleton.standing_q()[skeleton.layout.joint_q]
     ro = simulate(skeleton, 20, lambda t: q0, push_n=[200.0, 0.0, 0.0])
