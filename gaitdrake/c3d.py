@@ -213,8 +213,11 @@ def read_c3d(path: str | Path) -> LabRecording:
     subject = next(iter(_strings(_param(c, "SUBJECTS", "NAMES"))), "")
     height = _first_number(c, "PROCESSING", ("Height", "HEIGHT", "height"))
     mass = _first_number(c, "PROCESSING", ("Bodymass", "BODYMASS", "Mass", "MASS", "Weight"))
+    # C3D stores these as float32: round off the float32 tails (86.69999694 kg -> 86.7 kg).
     if height is not None:
-        height = _height_to_m(height)
+        height = round(_height_to_m(height), 5)
+    if mass is not None:
+        mass = round(mass, 4)
     plates = _read_plates(path, c, rate, xyz.shape[0], k, units, notes)
     return LabRecording(labels=tuple(labels), channel_kind=channel_kind, p_LM=xyz, rate_hz=rate,
                         units_in_file=units, events=events, plates=plates, height_m=height,
@@ -262,7 +265,8 @@ def _read_events(path, c, t0: float, duration: float, notes: list[str]) -> tuple
         if t < -1e-6 or t > duration + 1e-6:
             outside += 1
             continue
-        out.append(GaitEvent(side=side, kind=kind, time_s=float(max(t, 0.0))))
+        # float32 seconds in the file: 1e-6 s keeps the resolution, drops the tail
+        out.append(GaitEvent(side=side, kind=kind, time_s=round(float(max(t, 0.0)), 6)))
     if skipped:
         notes.append(f"EVENT: {len(skipped)} event(s) that are not left/right foot strike/off "
                      f"ignored: {', '.join(sorted(set(skipped)))}")

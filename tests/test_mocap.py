@@ -419,3 +419,26 @@ def test_read_trials_directory_sorted(tmp_path, walk):
     (tmp_path / "readme.txt").write_text("not data")
     got = mocap.read_trials(tmp_path)
     assert [t.source.rsplit("/", 1)[1] for t in got] == ["a.c3d", "b.trc"]
+
+
+def test_c3d_event_group_parsing(tmp_path, walk):
+    """EVENT:TIMES are [minutes, seconds] from the capture start; the trial starts at
+    TRIAL:ACTUAL_START_FIELD = frame 61 (1-based) = 0.6 s at 100 Hz."""
+    p, _ = walk
+    import ezc3d
+
+    f = raw_c3d(tmp_path / "ev.c3d", MARKERS, p * 1000.0,
+                params=[("TRIAL", "ACTUAL_START_FIELD", [61.0, 0.0])])
+    c = ezc3d.c3d(str(f))
+    for (m, s), ctx, lab in [((0, 0.85), "Left", "Foot Strike"), ((0, 1.20), "Right", "Foot Off"),
+                             ((1, 0.5), "Right", "Foot Strike"), ((0, 0.9), "General", "Foot Strike"),
+                             ((0, 1.0), "Left", "Event"), ((0, 0.1), "Left", "Foot Off")]:
+        c.add_event([m, s], context=ctx, label=lab)
+    c.write(str(f))
+    tr = mocap.read_trial(f)
+    assert [(e.side, e.kind) for e in tr.events] == [("l", "foot_strike"), ("r", "foot_off")]
+    np.testing.assert_allclose([e.time_s for e in tr.events], [0.25, 0.60], atol=1e-6)
+    notes = " | ".join(tr.notes)
+    assert "2 event(s) that are not left/right foot strike/off ignored: General Foot Strike, " \
+           "Left Event" in notes
+    assert "2 event(s) outside the trial's frames ignored" in notes  # 60.5 s and before the start
