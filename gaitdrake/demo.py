@@ -1,7 +1,13 @@
-"""`make demo` (interim, until the VAE lands): the skeleton standing under joint PD and collapsing
-without it, simulated by Drake, written to OUT/standing.npz and OUT/standing.png.
+"""`make demo`, the main job: train the physics VAE on the built-in synthetic corpus with the
+curriculum for a few minutes, evaluate it on held-out subjects and write OUT/:
 
-Run: python -m gaitdrake.demo --out runs/demo
+    config.toml, checkpoint.pt, metrics.jsonl, metrics.json (test_rmse_cm_mean/sd, per marker,
+    budget), loss.png, markers.png, reconstructions/*.npz (Rollouts with `measured`),
+    reconstructions.rrd (Rerun), audit/ (physics-consistency report), reconstruction.png
+    (stick figure), samples/ (prior samples simulated, .npz + .c3d)
+
+Run: python -m gaitdrake.demo --out runs/demo [--config studies/configs/demo.toml]
+`simulate_hold` (the standing skeleton under joint PD) is kept here for the skeleton tests.
 """
 from __future__ import annotations
 
@@ -11,6 +17,11 @@ import sys
 from pathlib import Path
 
 import numpy as np
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "studies" / "configs" / "demo.toml"
+# Files a training run writes; a fresh demo removes them so that `make demo` can be re-run.
+RUN_FILES = ("checkpoint.pt", "metrics.jsonl", "metrics.json", "config.toml", "loss.png",
+             "markers.png", "reconstructions.rrd", "reconstruction.png")
 
 
 def simulate_hold(skeleton, seconds: float, kp: float) -> dict:
@@ -44,42 +55,51 @@ def simulate_hold(skeleton, seconds: float, kp: float) -> dict:
             "fz": np.array(fz)}
 
 
+def run(cfg, out: Path, *, resume: bool = False, samples: int = 2) -> dict:
+    """Train + evaluate (gaitdrake.train.train), then a stick figure of a test reconstruction and
+    `samples` prior samples. Returns the final metrics."""
+    from .evaluate import synthesize
+    from .records import Rollout
+    from .train import train
+
+    out.mkdir(parents=True, exist_ok=True)
+    if not resume:
+        for name in RUN_FILES:
+            (out / name).unlink(missing_ok=True)
+    metrics = train(cfg, out, resume=resume)
+    recon = out / "reconstructions" / "test_00.npz"
+    try:
+        from .stickfigure import stick_figure_png
+    except ImportError:
+        stick_figure_png = None
+    if stick_figure_png is not None and recon.exists() and cfg.model.kind == "physics":
+        stick_figure_png(out / "reconstruction.png", Rollout.load(recon))
+    if samples and cfg.model.kind == "physics":
+        cond = None
+        if cfg.model.condition:
+            cond = dict(zip(cfg.model.condition, cfg.model.condition_mean))
+        synthesize(out, samples, out / "samples", condition=cond)
+    return metrics
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("runs/demo"))
-    parser.add_argument("--seconds", type=float, default=2.0)
+    parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
+    parser.add_argument("--resume", action="store_true", help="continue an interrupted demo")
     args = parser.parse_args(argv)
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from . import config
 
-    from .skeleton import load
-
-    sk = load()
-    args.out.mkdir(parents=True, exist_ok=True)
-    hold = simulate_hold(sk, args.seconds, kp=3000.0)
-    fall = simulate_hold(sk, args.seconds, kp=0.0)
-    z = sk.layout.base_xyz_q[2]
-    summary = {
-        "hold_pelvis_drift_m": float(np.linalg.norm(hold["x"][-1, sk.layout.base_xyz_q]
-                                                    - hold["x"][0, sk.layout.base_xyz_q])),
-        "hold_mean_fz_over_weight": float(hold["fz"][-100:].mean() / sk.weight_n),
-        "collapse_pelvis_drop_m": float(fall["x"][0, z] - fall["x"][-1, z]),
-    }
-    np.savez(args.out / "standing.npz", t=hold["t"], x_hold=hold["x"], x_collapse=fall["x"],
-             dt=sk.dt, q_names=np.array(sk.layout.q_names))
-    fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
-    ax[0].plot(hold["t"], hold["x"][:, z], label="held (PD kp=3000)")
-    ax[0].plot(fall["t"], fall["x"][:, z], label="passive collapse")
-    ax[0].set(xlabel="time (s)", ylabel="pelvis height (m)")
-    ax[0].legend()
-    ax[1].plot(hold["t"][1:], hold["fz"] / sk.weight_n)
-    ax[1].set(xlabel="time (s)", ylabel="vertical contact force (BW)")
-    fig.tight_layout()
-    fig.savefig(args.out / "standing.png", dpi=120)
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
-    print(json.dumps(summary, indent=2))
-    print(f"wrote {args.out}/standing.npz, standing.png, summary.json")
+    cfg = config.load(args.config)
+    st = " -> ".join(f"{s.length} frames x {s.epochs} epochs" for s in cfg.train.stages)
+    print(f"gaitdrake demo: {cfg.model.kind} VAE ({cfg.model.controller} controller) on the "
+          f"built-in corpus; curriculum {st}; budget {cfg.train.budget_seconds:.0f} s; out {args.out}")
+    m = run(cfg, args.out, resume=args.resume)
+    print(json.dumps({k: m[k] for k in ("test_rmse_cm_mean", "test_rmse_cm_sd", "test_windows",
+                                        "best_val_rmse_cm", "budget")}, indent=2))
+    print(f"held-out test RMSE {m['test_rmse_cm_mean']:.2f} ± {m['test_rmse_cm_sd']:.2f} cm "
+          f"after {m['budget']['iterations']} iterations / {m['budget']['seconds']:.0f} s; "
+          f"wrote {args.out}/")
     return 0
 
 

@@ -136,7 +136,8 @@ def _extras(run_dir: Path, rollouts: list) -> dict:
     except ImportError:
         audit_rollout = None
     if audit_rollout is not None:
-        write_report(run_dir / "audit", [audit_rollout(r) for r in rollouts])
+        write_report(run_dir / "audit", [audit_rollout(r, name=f"test_{i:02d}")
+                                         for i, r in enumerate(rollouts)])
         done["audit"] = str(run_dir / "audit")
     return done
 

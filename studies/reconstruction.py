@@ -1,0 +1,117 @@
+"""The seed's reconstruction table on the built-in corpus with held-out subjects: test marker
+RMSE mean ± sd (cm) of the physics VAE (PD and plain-MLP controllers) and the kinematic baseline,
+all trained by the same code on the same budget.
+
+    python studies/reconstruction.py --config studies/configs/reconstruction.toml --out runs/reconstruction
+
+The config is a run config (gaitdrake.config tables) plus [[study.variants]], each with a `name`
+and table overrides (e.g. model = {kind = "kinematic"}). Writes OUT/<variant>/ (a full run
+folder each), OUT/results.md (the table, with the training budget) and OUT/reconstruction.png.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import re
+import sys
+import tomllib
+from pathlib import Path
+
+
+def merge(base: dict, over: dict) -> dict:
+    """Deep merge of TOML tables (over wins)."""
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        out[k] = merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def variants(path: Path) -> list[tuple[str, object]]:
+    """[(name, RunConfig)] of a study config file."""
+    from gaitdrake import config
+    from gaitdrake.errors import ConfigError
+
+    d = tomllib.loads(path.read_text())
+    study = d.pop("study", {})
+    items = study.get("variants", [])
+    if not items:
+        raise ConfigError(f"{path}: no [[study.variants]]")
+    out = []
+    for v in items:
+        v = dict(v)
+        name = v.pop("name", None)
+        if not name:
+            raise ConfigError(f"{path}: every [[study.variants]] needs a name")
+        out.append((name, config.from_dict(merge(d, v))))
+    return out
+
+
+def slug(name: str) -> str:
+    return re.sub(r"[^a-z0-9]+", "_", name.lower()).strip("_")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--config", type=Path, default=Path(__file__).parent / "configs" / "reconstruction.toml")
+    p.add_argument("--out", type=Path, default=Path("runs/reconstruction"))
+    p.add_argument("--only", nargs="*", help="run only these variants (names)")
+    args = p.parse_args(argv)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from gaitdrake.train import train
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for name, cfg in variants(args.config):
+        if args.only and name not in args.only:
+            continue
+        run_dir = args.out / slug(name)
+        if (run_dir / "metrics.json").exists():
+            m = json.loads((run_dir / "metrics.json").read_text())
+            print(f"{name}: done before, reusing {run_dir}/metrics.json")
+        else:
+            resume = (run_dir / "checkpoint.pt").exists()
+            print(f"== {name} ({'resuming' if resume else 'training'}) -> {run_dir}")
+            m = train(cfg, run_dir, resume=resume)
+        rows.append((name, cfg, m))
+    lines = ["# Reconstruction on held-out subjects (built-in synthetic corpus)", "",
+             "Test marker RMSE over windows of the test subjects, reconstructed from the posterior "
+             "mean (3-D distance, cm). Reference: Takeishi & Kalousis 2021 report 1.94 ± 0.36 cm "
+             "on Lencioni et al. data (different data; not comparable number for number).", "",
+             "| model | test RMSE (cm) | windows | best val RMSE (cm) | iterations | seconds | batch | curriculum (frames × epochs) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for name, cfg, m in rows:
+        b = m["budget"]
+        cur = ", ".join(f"{L}×{e}" for L, e in b["stages"])
+        lines.append(f"| {name} | {m['test_rmse_cm_mean']:.2f} ± {m['test_rmse_cm_sd']:.2f} | "
+                     f"{m['test_windows']} | {m['best_val_rmse_cm']:.2f} | {b['iterations']} | "
+                     f"{b['seconds']:.0f} | {b['batch_size']} | {cur} |")
+    lines += ["", f"Windows of {rows[0][2]['eval_length_frames'] if rows else '?'} frames (5 ms). "
+              "Budget = what each run used (2 shared CPU cores); a run stops at the end of its "
+              "curriculum or after the epoch in which `train.budget_seconds` is exceeded."]
+    (args.out / "results.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    if rows:
+        fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+        names = [r[0] for r in rows]
+        ax[0].bar(names, [r[2]["test_rmse_cm_mean"] for r in rows],
+                  yerr=[r[2]["test_rmse_cm_sd"] for r in rows], capsize=4)
+        ax[0].set(ylabel="test marker RMSE (cm)")
+        for name, _, m in rows:
+            pm = m["per_marker_rmse_cm"]
+            ax[1].plot(list(pm), [v if v is not None else float("nan") for v in pm.values()], "o-", label=name)
+        ax[1].set(ylabel="RMSE per marker (cm)")
+        ax[1].tick_params(axis="x", rotation=90)
+        ax[1].legend()
+        fig.tight_layout()
+        fig.savefig(args.out / "reconstruction.png", dpi=110)
+    print(f"wrote {args.out}/results.md and reconstruction.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,134 @@
+"""Style transfer with cadence as the condition: train a cadence-conditioned physics VAE, then
+decode test windows (their own z = μ) with the cadence changed to each requested value, simulate,
+and measure the cadence of the simulated gait from its foot strikes.
+
+    python studies/style_transfer.py --config studies/configs/style_transfer.toml --out runs/style_transfer
+
+Foot strike: the total normal contact force on a foot's spheres rising above 10 % body weight
+after having been below 2 % (simulation contact forces, not markers). Cadence = 60 (n − 1) /
+(t_n − t_1) over the n strikes of both feet (steps/min); windows with fewer than two strikes
+have no measurable cadence and are counted separately. Writes OUT/run/ (the training run),
+OUT/style_transfer.json, OUT/results.md and OUT/cadence.png.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+
+def foot_strikes(contact_force: np.ndarray, dt: float, weight_n: float) -> list[float]:
+    """contact_force [T, 8, 3] (N, FEET x FOOT_SPHERES order) -> sorted strike times (s)."""
+    fz = contact_force[:, :, 2]
+    strikes = []
+    for side in (slice(0, 4), slice(4, 8)):
+        f = fz[:, side].sum(axis=1) / weight_n
+        loaded = f[0] > 0.10
+        for k in range(1, len(f)):
+            if not loaded and f[k] > 0.10:
+                strikes.append(k * dt)
+                loaded = True
+            elif loaded and f[k] < 0.02:
+                loaded = False
+    return sorted(strikes)
+
+
+def cadence_of(strikes: list[float]) -> float:
+    """steps/min from strike times (both feet), NaN with fewer than two."""
+    if len(strikes) < 2 or strikes[-1] <= strikes[0]:
+        return float("nan")
+    return 60.0 * (len(strikes) - 1) / (strikes[-1] - strikes[0])
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--config", type=Path, default=Path(__file__).parent / "configs" / "style_transfer.toml")
+    p.add_argument("--out", type=Path, default=Path("runs/style_transfer"))
+    args = p.parse_args(argv)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import torch
+
+    from gaitdrake import config
+    from gaitdrake.train import Dist, collate, load_data, load_model, make_physics, train, windows
+
+    d = tomllib.loads(args.config.read_text())
+    study = d.pop("study", {})
+    requested = [float(c) for c in study.get("cadences", [90, 100, 110, 120, 130])]
+    frames = int(study.get("frames", 200))
+    max_windows = int(study.get("windows", 8))
+    cfg = config.from_dict(d)
+    if "cadence" not in cfg.model.condition:
+        raise SystemExit(f"{args.config}: model.condition must include 'cadence'")
+    run_dir = args.out / "run"
+    if not (run_dir / "metrics.json").exists():
+        train(cfg, run_dir, resume=(run_dir / "checkpoint.pt").exists())
+    model, cfg, _ = load_model(run_dir)
+    _, _, test = load_data(cfg)
+    ds = windows(test, frames, cfg, max_windows, cfg.seed)
+    batch = collate([ds[i] for i in range(len(ds))])
+    physics = make_physics(cfg, Dist())
+    weight = model.skeleton.weight_n
+    results = {"requested": requested, "frames": frames, "windows": len(ds),
+               "data_cadence": [float(c) for c in batch["cadence"]], "simulated": {}}
+    try:
+        with torch.no_grad():
+            mu, _ = model.encode(batch["x"], batch["xdot"], batch["mask"], model.condition(batch))
+            base = [cadence_of(foot_strikes(r.contact_force, r.dt, weight))
+                    for r in physics.simulate(*_controls(model, mu, frames, physics, batch))]
+            results["reconstruction_cadence"] = base
+            for c in requested:
+                b = dict(batch, cadence=torch.full_like(batch["cadence"], c))
+                rolls = physics.simulate(*_controls(model, mu, frames, physics, b))
+                results["simulated"][str(c)] = [cadence_of(foot_strikes(r.contact_force, r.dt, weight))
+                                                for r in rolls]
+    finally:
+        physics.close()
+    sim = np.array([results["simulated"][str(c)] for c in requested])  # [C, N]
+    ok = np.isfinite(sim)
+    err = np.abs(sim - np.array(requested)[:, None])
+    mae = float(np.nanmean(err)) if ok.any() else float("nan")
+    slope = float(np.polyfit(np.repeat(requested, ok.sum(1)), sim[ok], 1)[0]) if ok.sum() > 2 else float("nan")
+    results.update(mean_abs_error_steps_per_min=mae, slope=slope, measurable_fraction=float(ok.mean()))
+    (args.out / "style_transfer.json").write_text(json.dumps(results, indent=2))
+    fig, ax = plt.subplots(figsize=(5, 4))
+    for i, c in enumerate(requested):
+        ax.plot(np.full(ok[i].sum(), c), sim[i][ok[i]], "o", alpha=0.5, color="C0")
+    means = [np.nanmean(s) if np.isfinite(s).any() else np.nan for s in sim]
+    ax.plot(requested, means, "s-", color="C1", label="mean simulated")
+    ax.plot(requested, requested, "k--", lw=1, label="requested")
+    ax.set(xlabel="requested cadence (steps/min)", ylabel="simulated cadence (steps/min)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(args.out / "cadence.png", dpi=110)
+    lines = ["# Style transfer: cadence as the condition", "",
+             f"{len(ds)} test windows of {frames} frames (held-out subjects), z = μ of each window, "
+             "cadence condition replaced by the requested value; cadence measured from simulated "
+             "foot strikes.", "",
+             "| requested (steps/min) | simulated mean ± sd | measurable windows |", "|---|---|---|"]
+    for i, c in enumerate(requested):
+        s = sim[i][ok[i]]
+        lines.append(f"| {c:.0f} | {s.mean():.1f} ± {s.std():.1f} | {ok[i].sum()}/{len(ds)} |" if s.size
+                     else f"| {c:.0f} | no steps | 0/{len(ds)} |")
+    lines += ["", f"Mean absolute error {mae:.1f} steps/min; slope of simulated on requested {slope:.2f} "
+              f"(1 = perfect control); data cadence of these windows "
+              f"{np.nanmean(results['data_cadence']):.1f} steps/min."]
+    (args.out / "results.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+def _controls(model, mu, frames, physics, batch):
+    """(x0 [N, 42], u [N, frames − 1, 15]) of the decoded rollouts under the batch's condition."""
+    dec = model.decode(mu, frames, physics, c=model.condition(batch))
+    return dec.state[:, 0].numpy(), dec.u.numpy()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
