@@ -258,19 +258,26 @@ def pelvis_progression(p: np.ndarray, names, up: np.ndarray, rate: float):
     return d, float(np.linalg.norm(d) / ((ok[-1] - ok[0]) / rate))
 
 
-def stance_foot_velocity(p: np.ndarray, names, up: np.ndarray, rate: float) -> np.ndarray:
-    """[T, 3] horizontal velocity (m/s, lab) of the slower foot per frame: on a treadmill the
-    stance foot moves with the belt, the swing foot faster. NaN where no foot is measured."""
-    vel = []
-    for side in ("l", "r"):
-        vel.append(_horizontal(_velocity(_mean_of(p, names, _FEET[side]), rate), up))
-    v = np.stack(vel)  # [2, T, 3]
-    speed = np.linalg.norm(v, axis=2)
-    speed = np.where(np.isfinite(speed), speed, np.inf)
-    pick = np.argmin(speed, axis=0)
-    out = v[pick, np.arange(v.shape[1])]
-    out[~np.isfinite(speed.min(axis=0))] = np.nan
-    return out
+def stance_velocity(p: np.ndarray, names, axis: np.ndarray, rate: float) -> float:
+    """Velocity (m/s, lab) along `axis` [3] at which the feet's markers dwell: the mode of the heel,
+    toe and ankle velocities. On a treadmill a stance foot moves with the belt; each of its markers
+    rides the belt for a third to a half of the cycle (heel early, toe late in stance) while swing
+    and roll-over velocities spread out, so the densest velocity is the belt's (NaN if no feet)."""
+    vals = []
+    for m in (*_FEET["l"], *_FEET["r"]):
+        if m in names:
+            v = _velocity(p[:, list(names).index(m)], rate) @ axis
+            vals.append(v[np.isfinite(v)])
+    v = np.concatenate(vals) if vals else np.empty(0)
+    if len(v) < 10:
+        return float("nan")
+    lo, hi = np.percentile(v, [1, 99])
+    edges = np.arange(lo - 0.1, hi + 0.11, 0.01)
+    hist, _ = np.histogram(v, bins=edges)
+    kernel = np.exp(-0.5 * (np.arange(-6, 7) / 3.0) ** 2)  # 0.03 m/s Gaussian smoothing
+    peak = edges[np.argmax(np.convolve(hist, kernel, mode="same"))] + 0.005
+    near = v[np.abs(v - peak) < 0.05]
+    return float(np.median(near)) if len(near) else float(peak)
 
 
 def walking_axis_from_feet(p: np.ndarray, names, up: np.ndarray) -> np.ndarray | None:
@@ -368,7 +375,6 @@ def to_trial(rec: LabRecording, *, mapping=None, vertical: str | None = None,
     fwd_given = parse_direction(forward, "forward") if forward else None
     if fwd_given is not None and abs(fwd_given @ up) > 0.5:
         raise DataError(f"{src}: forward {forward} is the vertical axis {direction_name(up)}")
-    v_stance = stance_foot_velocity(p, names, up, rate)
     is_treadmill = treadmill if treadmill is not None else speed < TREADMILL_MAX_PROGRESSION_M_S
     belt, belt_src = None, None
     if is_treadmill:
@@ -379,11 +385,10 @@ def to_trial(rec: LabRecording, *, mapping=None, vertical: str | None = None,
             if axis is None:
                 raise DataError(f"{src}: treadmill trial without foot markers: give --forward")
             axis = _snap(axis)
-            along = v_stance @ axis
-            m = float(np.nanmedian(along)) if np.isfinite(along).any() else 0.0
-            fwd = -np.sign(m) * axis if m != 0 else axis
-        along = v_stance @ _horizontal(fwd, up)
-        est = -float(np.nanmedian(along)) if np.isfinite(along).any() else 0.0
+            m = stance_velocity(p, names, axis, rate)
+            fwd = -np.sign(m) * axis if np.isfinite(m) and m != 0 else axis
+        est = -stance_velocity(p, names, _horizontal(fwd, up), rate)
+        est = 0.0 if not np.isfinite(est) else est
         if belt_speed is not None:
             belt, belt_src = float(belt_speed), "given"
         elif treadmill is None and abs(est) < STATIC_MAX_BELT_M_S:
