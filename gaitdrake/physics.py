@@ -65,8 +65,8 @@ class _MarkerFunction(torch.autograd.Function):
 
 def _as_batch(a, width: int, name: str) -> np.ndarray:
     a = np.asarray(a, dtype=np.float64)
-    if a.ndim != 2 or a.shape[1] != width:
-        raise ValueError(f"{name} must have shape [B, {width}], got {list(a.shape)}")
+    if a.ndim != 2 or a.shape[1] != width or a.shape[0] == 0:
+        raise ValueError(f"{name} must have shape [B, {width}] with B >= 1, got {list(a.shape)}")
     return np.ascontiguousarray(a)
 
 
@@ -141,8 +141,8 @@ class Physics:
         x = torch.as_tensor(x, dtype=torch.float64)
         u = torch.as_tensor(u, dtype=torch.float64)
         L = self._local.layout
-        if x.ndim != 2 or x.shape[1] != L.nx:
-            raise ValueError(f"x must have shape [B, {L.nx}], got {list(x.shape)}")
+        if x.ndim != 2 or x.shape[1] != L.nx or x.shape[0] == 0:
+            raise ValueError(f"x must have shape [B, {L.nx}] with B >= 1, got {list(x.shape)}")
         if u.ndim != 2 or u.shape[1] != L.nu or u.shape[0] != x.shape[0]:
             raise ValueError(f"u must have shape [{x.shape[0]}, {L.nu}], got {list(u.shape)}")
         return x, u

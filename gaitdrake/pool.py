@@ -18,6 +18,7 @@ thrown by Drake's SAP solver for that element.
 """
 from __future__ import annotations
 
+import gc
 import os
 import signal
 import subprocess
@@ -95,6 +96,9 @@ class Engine:
         self.sphere_of_geometry = {s.geometry_id: i for i, s in enumerate(sk.foot_spheres)}
         self.foot_bodies = [plant.get_body(s.body_index) for s in sk.foot_spheres]
         self.p_BS = np.array([s.p_BS for s in sk.foot_spheres])  # [8, 3] m
+        indices = [s.body_index for s in sk.foot_spheres]
+        self.spheres_of_body = [(plant.get_body(i), [k for k, j in enumerate(indices) if j == i])
+                                for i in dict.fromkeys(indices)]
         self.radius = np.array([s.radius for s in sk.foot_spheres])  # [8] m
         L = self.layout
         self.joint_v = L.joint_v
@@ -131,8 +135,11 @@ class Engine:
         """q [21] -> p_WS [8, 3] foot-sphere centres (m)."""
         plant, ctx = self.plant, self.kin_context
         plant.SetPositions(ctx, q)
-        return np.array([plant.EvalBodyPoseInWorld(ctx, body).multiply(p)
-                         for body, p in zip(self.foot_bodies, self.p_BS)])
+        out = np.empty_like(self.p_BS)
+        for body, rows in self.spheres_of_body:
+            X_WB = plant.EvalBodyPoseInWorld(ctx, body)
+            out[rows] = self.p_BS[rows] @ X_WB.rotation().matrix().T + X_WB.translation()
+        return out
 
     def _check_speeds(self, x: np.ndarray, where: str, what: str):
         L = self.layout
@@ -239,24 +246,36 @@ class Engine:
         L = self.layout
         B = x.shape[0]
         z = np.concatenate([x, u], axis=1)
-        z_ad = np.empty((z.shape[1], B), dtype=object)
-        for b in range(B):
-            z_ad[:, b] = InitializeAutoDiff(z[b][:, None], self.seed_matrix)[:, 0]
-        try:
-            r = BatchEvalUniquePeriodicDiscreteUpdate(
-                self.diagram_ad, self.context_ad, np.zeros((1, B)),
-                np.asfortranarray(z_ad[:L.nx]), np.asfortranarray(z_ad[L.nx:]),
-                parallelize=Parallelism(self.threads))
-        except RuntimeError as e:
-            # Batch evaluation does not say which element failed: the double path may.
-            self.step(x, u, t, offset)
-            raise DivergenceError(f"step {t}, batch elements {offset}..{offset + B - 1}: "
-                                  f"AutoDiffXd step failed ({e})") from None
         x_next = np.empty_like(x)
+        G = np.empty((B, L.nx, len(self.seeded)))
+        # Thousands of short-lived AutoDiffXd objects would trigger full garbage collections
+        # (measured ~5 % of the step in a process holding torch); none of them forms a cycle.
+        gc_was_enabled = gc.isenabled()
+        gc.disable()
+        try:
+            z_ad = np.empty((z.shape[1], B), dtype=object)
+            for b in range(B):
+                z_ad[:, b] = InitializeAutoDiff(z[b][:, None], self.seed_matrix)[:, 0]
+            try:
+                r = BatchEvalUniquePeriodicDiscreteUpdate(
+                    self.diagram_ad, self.context_ad, np.zeros((1, B)),
+                    np.asfortranarray(z_ad[:L.nx]), np.asfortranarray(z_ad[L.nx:]),
+                    parallelize=Parallelism(self.threads))
+            except RuntimeError as e:
+                # Batch evaluation does not say which element failed: the double path may.
+                self.step(x, u, t, offset)
+                raise DivergenceError(f"step {t}, batch elements {offset}..{offset + B - 1}: "
+                                      f"AutoDiffXd step failed ({e})") from None
+            for b in range(B):
+                x_next[b] = ExtractValue(r[:, b])[:, 0]
+                G[b] = ExtractGradient(r[:, b])
+            del z_ad, r
+        finally:
+            if gc_was_enabled:
+                gc.enable()
         J = np.empty((B, L.nx, L.nx + L.nu))
         for b in range(B):
-            x_next[b] = ExtractValue(r[:, b])[:, 0]
-            J[b] = self._complete_jacobian(x[b], x_next[b], ExtractGradient(r[:, b]))
+            J[b] = self._complete_jacobian(x[b], x_next[b], G[b])
             self.check_next(x_next[b], t, b + offset)
         out = (x_next, J[:, :, :L.nx].copy(), J[:, :, L.nx:].copy())
         if contacts:
@@ -321,6 +340,7 @@ def _serve(read_fd: int, write_fd: int):
     try:
         engine_args = inbox.recv()
         engine = Engine(*engine_args)
+        gc.freeze()  # the plant and imports are permanent: keep them out of every collection
         outbox.send(("ready", os.getpid()))
     except BaseException as e:  # report construction failures instead of dying silently
         outbox.send(("error", type(e).__name__, f"{e}\n{traceback.format_exc()}"))
