@@ -13,7 +13,9 @@ and records all of it in `Trial.notes` (and, structured, in `inspect`).
 """
 from __future__ import annotations
 
+import contextlib
 import tomllib
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -200,22 +202,16 @@ def _mean_of(p: np.ndarray, names: Sequence[str], wanted: Sequence[str]) -> np.n
     cols = [i for i, n in enumerate(names) if n in wanted]
     if not cols:
         return np.full((p.shape[0], 3), np.nan)
-    with np.errstate(invalid="ignore"), _quiet():
+    with _quiet():
         return np.nanmean(p[:, cols], axis=1)
 
 
-class _quiet:
+@contextlib.contextmanager
+def _quiet():
     """Silence numpy's 'mean of empty slice' RuntimeWarning: all-NaN frames are expected."""
-
-    def __enter__(self):
-        import warnings
-
-        self._w = warnings.catch_warnings()
-        self._w.__enter__()
+    with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-
-    def __exit__(self, *a):
-        return self._w.__exit__(*a)
+        yield
 
 
 def detect_vertical(p: np.ndarray, names: Sequence[str]) -> np.ndarray | None:
@@ -363,6 +359,39 @@ def to_trial(rec: LabRecording, *, mapping=None, vertical: str | None = None,
         notes.append("masked frames per marker: " + ", ".join(f"{m} {n}" for m, n in gaps))
 
     rate = rec.rate_hz
+    R, belt, belt_src = _frame(p, names, rate, src, notes, vertical=vertical, forward=forward,
+                               belt_speed=belt_speed, treadmill=treadmill)
+    q = p @ R.T
+    units = rec.units_in_file
+    notes.append("units: m in the file, no conversion" if units == "m" else f"units: {units} -> m")
+    if belt is not None:
+        q[..., 0] += belt * (np.arange(q.shape[0]) / rate)[:, None]
+        notes.append(f"treadmill: belt frame, x += {belt:.3f} m/s * t (belt speed {belt_src})")
+    plates = None
+    if rec.plates is not None:
+        lp = rec.plates
+        cop = lp.cop @ R.T
+        if belt is not None:
+            cop[..., 0] += belt * (np.arange(cop.shape[1]) / lp.rate_hz)[None, :]
+        plates = ForcePlates(grf=lp.grf @ R.T, cop=cop, free_moment=(lp.free_moment @ R.T)[..., 2],
+                             rate_hz=lp.rate_hz)
+    trial = Trial(marker_names=tuple(names), p_WM=q, mask=valid, rate_hz=rate,
+                  interpolated=np.zeros_like(valid), height_m=rec.height_m, mass_kg=rec.mass_kg,
+                  subject=rec.subject, events=tuple(rec.events), force_plates=plates, source=src,
+                  notes=tuple(notes))
+    conv = Conversion(R_ML=R, vertical=direction_name(R[2]), forward=direction_name(R[0]),
+                      treadmill=belt is not None, belt_speed_m_s=belt, belt_speed_source=belt_src,
+                      units_in_file=units, format=rec.format, missing_markers=tuple(missing),
+                      all_gap_markers=tuple(all_gap), extra_markers=tuple(unmapped),
+                      excluded_channels=excluded)
+    return trial, conv
+
+
+def _frame(p, names, rate, src, notes, *, vertical, forward, belt_speed, treadmill):
+    """Lab -> model rotation and treadmill decision for p [T, M, 3] (m, lab); appends to notes.
+
+    -> (R_ML [3, 3], belt speed (m/s) or None when overground/static, "given"/"estimated"/None).
+    """
     up = parse_direction(vertical, "vertical") if vertical else detect_vertical(p, names)
     if up is None:
         up = np.array([0.0, 0.0, 1.0])
@@ -370,8 +399,11 @@ def to_trial(rec: LabRecording, *, mapping=None, vertical: str | None = None,
     else:
         notes.append(f"vertical axis: lab {direction_name(up)} ({'given' if vertical else 'detected'})")
     travel, speed = pelvis_progression(p, names, up, rate)
-    if belt_speed is not None and treadmill is None:
-        treadmill = True
+    if belt_speed is not None:
+        if not (np.isfinite(belt_speed) and 0.0 < belt_speed < 10.0):
+            raise DataError(f"{src}: belt speed {belt_speed} m/s must be in (0, 10)")
+        if treadmill is None:
+            treadmill = True
     fwd_given = parse_direction(forward, "forward") if forward else None
     if fwd_given is not None and abs(fwd_given @ up) > 0.5:
         raise DataError(f"{src}: forward {forward} is the vertical axis {direction_name(up)}")
@@ -392,7 +424,7 @@ def to_trial(rec: LabRecording, *, mapping=None, vertical: str | None = None,
         if belt_speed is not None:
             belt, belt_src = float(belt_speed), "given"
         elif treadmill is None and abs(est) < STATIC_MAX_BELT_M_S:
-            is_treadmill = False  # neither the pelvis nor the stance foot moves: static trial
+            # neither the pelvis nor the stance foot moves: a static trial, not a treadmill
             notes.append(f"pelvis progression {speed:.2f} m/s and stance-foot speed {abs(est):.2f} "
                          "m/s: static trial, no treadmill conversion")
         else:
@@ -406,38 +438,10 @@ def to_trial(rec: LabRecording, *, mapping=None, vertical: str | None = None,
             fwd = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
             notes.append("no progression at all: forward axis arbitrary")
     R = rotation_lab_to_model(up, fwd)
-    fwd_name = direction_name(R[0])
-    notes.append(f"walking direction: lab {fwd_name} "
+    notes.append(f"walking direction: lab {direction_name(R[0])} "
                  f"({'given' if fwd_given is not None else 'detected'}); pelvis progression "
                  f"{speed:.2f} m/s")
-    if abs(np.linalg.det(R) - 1.0) > 1e-9:
-        raise DataError(f"{src}: lab axes give an improper rotation")
-    q = p @ R.T
-    k_units = {"mm": "from mm", "cm": "from cm", "m": "already m"}.get(rec.units_in_file,
-                                                                     f"from {rec.units_in_file}")
-    notes.append(f"units: {k_units} to m")
-    t = np.arange(q.shape[0]) / rate
-    if is_treadmill and belt is not None:
-        q[..., 0] += belt * t[:, None]
-        notes.append(f"treadmill: belt frame, x += {belt:.3f} m/s * t (belt speed {belt_src})")
-    plates = None
-    if rec.plates is not None:
-        lp = rec.plates
-        cop = lp.cop @ R.T
-        if is_treadmill and belt is not None:
-            cop[..., 0] += belt * (np.arange(cop.shape[1]) / lp.rate_hz)[None, :]
-        plates = ForcePlates(grf=lp.grf @ R.T, cop=cop, free_moment=(lp.free_moment @ R.T)[..., 2],
-                             rate_hz=lp.rate_hz)
-    trial = Trial(marker_names=tuple(names), p_WM=q, mask=valid, rate_hz=rate,
-                  interpolated=np.zeros_like(valid), height_m=rec.height_m, mass_kg=rec.mass_kg,
-                  subject=rec.subject, events=tuple(rec.events), force_plates=plates, source=src,
-                  notes=tuple(notes))
-    conv = Conversion(R_ML=R, vertical=direction_name(up), forward=fwd_name, treadmill=bool(is_treadmill and belt is not None),
-                      belt_speed_m_s=belt, belt_speed_source=belt_src,
-                      units_in_file=rec.units_in_file, format=rec.format,
-                      missing_markers=tuple(missing), all_gap_markers=tuple(all_gap),
-                      extra_markers=tuple(unmapped), excluded_channels=excluded)
-    return trial, conv
+    return R, belt, belt_src
 
 
 def _recordings(path: Path) -> list[LabRecording]:

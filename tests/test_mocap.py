@@ -89,7 +89,7 @@ def test_c3d_round_trip_mm_prefix_gaps_events(tmp_path, walk):
     assert [(e.side, e.kind) for e in back.events] == [(e.side, e.kind) for e in events]
     np.testing.assert_allclose([e.time_s for e in back.events], [e.time_s for e in events], atol=1e-5)
     assert any("RPSI 15" in n and "LTOE 100" in n for n in back.notes)
-    assert any("from mm" in n for n in back.notes)
+    assert any("units: mm -> m" in n for n in back.notes)
 
 
 def test_c3d_metres_file_reads_identically(tmp_path, walk):
@@ -99,7 +99,7 @@ def test_c3d_metres_file_reads_identically(tmp_path, walk):
     b = mocap.read_trial(mocap.write_c3d(tmp_path / "m.c3d", tr, units="m"))
     np.testing.assert_allclose(a.p_WM, b.p_WM, atol=1e-6)
     np.testing.assert_allclose(b.p_WM, p, atol=1e-6)
-    assert any("already m" in n for n in b.notes)
+    assert any("units: m in the file, no conversion" in n for n in b.notes)
 
 
 def raw_c3d(path, labels, xyz_mm, rate=RATE, params=(), analogs=None, analog_rate=None,
@@ -244,6 +244,8 @@ def test_treadmill_conversion(tmp_path, walk, R_LM):
     assert any("belt speed given" in n for n in given.notes)
     over = mocap.read_trial(f, treadmill=False)
     assert not any("treadmill" in n for n in over.notes)
+    with pytest.raises(DataError, match=r"tm\.c3d: belt speed -1\.0 m/s must be in"):
+        mocap.read_trial(f, belt_speed=-1.0)
 
 
 def test_treadmill_belt_speed_estimate_with_marker_noise(tmp_path, skeleton):
