@@ -370,20 +370,46 @@ def audit_rollout(rollout, *, mu: float = 0.8, name: str = "rollout") -> AuditRe
                        rate_hz=1.0 / dt, mass_kg=sk.mass_kg)
 
 
-def _plates_vs(trial, t, F_est, weight_n):
-    """Compare the estimated total GRF [N, 3] with the summed force plates, resampled to t [N]."""
+PLATE_FOOT_M = 0.3  # a foot is on a plate when its COP is this close to the plate's COP
+
+
+def _plates_vs(trial, t, series, weight_n):
+    """Compare estimated and measured GRF plate by plate, resampled to the frame times t [N].
+
+    Each loaded plate sample (F_z > 20 N) is compared with the summed estimated GRF of the feet
+    whose estimated COP lies within PLATE_FOOT_M of the plate's COP (zero if none), so steps off
+    the plates do not count. Returns ({"rmse_pct_bw", "correlation", "samples"} or None,
+    measured total GRF [N, 3] for plots, or None).
+    """
     fp = trial.force_plates
     if fp is None or fp.grf.size == 0:
         return None, None
     tp = np.arange(fp.grf.shape[1]) / fp.rate_hz
-    total = np.nan_to_num(fp.grf).sum(axis=0)
-    meas = np.stack([np.interp(t, tp, total[:, c]) for c in range(3)], axis=1)
-    out = {"rmse_pct_bw": {}, "correlation": {}}
+
+    def resample(a):  # [Tp, 3] -> [N, 3]
+        return np.stack([np.interp(t, tp, np.nan_to_num(a[:, c])) for c in range(3)], axis=1)
+
+    meas_all, est_all = [], []
+    for plate in range(fp.grf.shape[0]):
+        grf, cop = resample(fp.grf[plate]), resample(fp.cop[plate])
+        loaded = grf[:, 2] > 20.0
+        est = np.zeros_like(grf)
+        for side in ("l", "r"):
+            F, c = series[f"grf_{side}"], series[f"cop_{side}"]
+            near = (F[:, 2] > 20.0) & (np.linalg.norm(np.nan_to_num(c[:, :2], nan=1e9) - cop[:, :2], axis=1) < PLATE_FOOT_M)
+            est[near] += F[near]
+        meas_all.append(grf[loaded])
+        est_all.append(est[loaded])
+    meas, est = np.concatenate(meas_all), np.concatenate(est_all)
+    total = sum(resample(fp.grf[p]) for p in range(fp.grf.shape[0]))
+    if meas.shape[0] == 0:
+        return None, total
+    out = {"rmse_pct_bw": {}, "correlation": {}, "samples": int(meas.shape[0])}
     for c, ax in enumerate("xyz"):
-        out["rmse_pct_bw"][ax] = float(100 * np.sqrt(np.mean((F_est[:, c] - meas[:, c]) ** 2)) / weight_n)
-        sd = F_est[:, c].std() * meas[:, c].std()
-        out["correlation"][ax] = float(np.corrcoef(F_est[:, c], meas[:, c])[0, 1]) if sd > 0 else None
-    return out, meas
+        out["rmse_pct_bw"][ax] = float(100 * np.sqrt(np.mean((est[:, c] - meas[:, c]) ** 2)) / weight_n)
+        sd = est[:, c].std() * meas[:, c].std()
+        out["correlation"][ax] = float(np.corrcoef(est[:, c], meas[:, c])[0, 1]) if sd > 1e-9 else None
+    return out, total
 
 
 def audit_trial(trial, *, mu: float = 0.8, name: str | None = None, skeleton=None,
@@ -416,7 +442,7 @@ def audit_trial(trial, *, mu: float = 0.8, name: str | None = None, skeleton=Non
                          p_force=p_low, heights=heights, p_WC=p_low, R=R, o=o,
                          skate_contact=heights <= SKATE_CONTACT_M, residual_w=res,
                          rate_hz=trial.rate_hz, mu=mu)
-    m["grf_vs_plates"], measured = _plates_vs(trial, ik.times, f.sum(axis=1), sk.weight_n)
+    m["grf_vs_plates"], measured = _plates_vs(trial, ik.times, series, sk.weight_n)
     if measured is not None:
         series["measured_grf"] = measured
     m["ik_marker_rmse_cm"] = float(ik.marker_rmse_m * 100)
