@@ -10,7 +10,9 @@ Force-platform conventions (C3D User Guide, "TYPE-2"): CORNERS are listed in the
 order (+x+y, -x+y, -x-y, +x-y) so they fix the plate axes in the lab; ORIGIN is the vector from the
 plate's sensor origin to the centre of its working surface, in plate axes (z < 0 when the sensor
 origin lies below the surface of a z-down plate). Channels are the force and moment the subject
-exerts ON the plate, about the sensor origin, in plate axes.
+exerts ON the plate, about the sensor origin, in plate axes. Analog samples come from ezc3d
+already in physical units, (raw - ANALOG:OFFSET) * ANALOG:SCALE * ANALOG:GEN_SCALE; type-4
+plates additionally go through FORCE_PLATFORM:CAL_MATRIX.
 """
 from __future__ import annotations
 
@@ -183,8 +185,6 @@ def read_c3d(path: str | Path) -> LabRecording:
         labels += _strings(_param(c, "POINT", f"LABELS{i}"))
         i += 1
     pts = np.asarray(c["data"]["points"], dtype=float)  # [4, N, T]
-    if pts.ndim != 3 or pts.shape[2] == 0:
-        raise DataError(f"{path}: POINT data has zero frames")
     labels = labels[: pts.shape[1]]
     if len(labels) < pts.shape[1]:
         raise DataError(f"{path}: POINT:LABELS lists {len(labels)} labels for {pts.shape[1]} points")
@@ -245,8 +245,9 @@ def _read_events(path, c, t0: float, duration: float, notes: list[str]) -> tuple
     if used is None or int(np.ravel(used)[0]) == 0:
         return ()
     n = int(np.ravel(used)[0])
-    times = np.asarray(_param(c, "EVENT", "TIMES"), dtype=float).reshape(2, -1, order="F") \
-        if np.ndim(_param(c, "EVENT", "TIMES")) == 1 else np.asarray(_param(c, "EVENT", "TIMES"), float)
+    times = np.asarray(_param(c, "EVENT", "TIMES", []), dtype=float)
+    if times.ndim == 1 and times.size % 2 == 0:  # a flattened [2, n] array
+        times = times.reshape(2, -1, order="F")
     contexts = _strings(_param(c, "EVENT", "CONTEXTS"))
     labels = _strings(_param(c, "EVENT", "LABELS"))
     if times.shape[0] != 2 or times.shape[1] < n or len(contexts) < n or len(labels) < n:

@@ -444,3 +444,51 @@ def test_c3d_event_group_parsing(tmp_path, walk):
     assert "2 event(s) that are not left/right foot strike/off ignored: General Foot Strike, " \
            "Left Event" in notes
     assert "2 event(s) outside the trial's frames ignored" in notes  # 60.5 s and before the start
+
+
+def test_type4_plate_calibration_matrix(tmp_path, walk):
+    """Type 4 = type 2 after F = CAL_MATRIX @ raw. Raw channels are the hand-test signals passed
+    through the inverse of a random calibration; ezc3d's own plate code is a second reference."""
+    import ezc3d
+    from ezc3d import ezc3d as swig
+
+    p, _ = walk
+    p = p[:20]
+    Ta = 200
+    F = np.tile([30.0, -50.0, 700.0], (Ta, 1))
+    o = np.array([5.0, -3.0, -40.0])
+    M = np.cross(np.array([40.0, -25.0, 0.0]) + o, F) + np.array([0.0, 0.0, 2000.0])
+    C = 2.0 * np.eye(6) + np.random.default_rng(0).normal(0.0, 0.1, (6, 6))
+    raw = np.linalg.solve(C, np.concatenate([F.T, M.T]))
+    centre = np.array([800.0, 100.0, 0.0])
+    corners = np.stack([centre + sx * 300 * np.array([0, 1.0, 0]) + sy * 200 * np.array([1.0, 0, 0])
+                        for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1))], axis=1)
+    c = ezc3d.c3d()
+    c["parameters"]["POINT"]["RATE"]["value"] = [RATE]
+    c["parameters"]["POINT"]["LABELS"]["value"] = list(MARKERS)
+    c["parameters"]["POINT"]["UNITS"]["value"] = ["mm"]
+    pts = np.ones((4, 20, 20))
+    pts[:3] = np.transpose(p * 1000.0, (2, 1, 0))
+    c["data"]["points"] = pts
+    c["parameters"]["ANALOG"]["RATE"]["value"] = [1000.0]
+    c["parameters"]["ANALOG"]["LABELS"]["value"] = [f"C{i}" for i in range(6)]
+    c["parameters"]["ANALOG"]["SCALE"]["value"] = [1.0] * 6
+    c["parameters"]["ANALOG"]["UNITS"]["value"] = ["N"] * 3 + ["Nmm"] * 3
+    c["data"]["analogs"] = raw[None]
+    for name, v in (("USED", [1]), ("TYPE", [4]), ("ZERO", [1, 0]), ("CHANNEL", np.arange(1, 7)[:, None])):
+        a = np.asarray(v, dtype=np.int64)
+        prm = swig.Parameter(name, "")
+        prm.set(swig.VecInt([int(x) for x in a.reshape(-1, order="F")]), list(a.shape))
+        c["parameters"].add_parameter("FORCE_PLATFORM", prm)
+    c.add_parameter("FORCE_PLATFORM", "CORNERS", corners[:, :, None])
+    c.add_parameter("FORCE_PLATFORM", "ORIGIN", o[:, None])
+    c.add_parameter("FORCE_PLATFORM", "CAL_MATRIX", C[:, :, None])
+    f = str(tmp_path / "t4.c3d")
+    c.write(f)
+    fp = mocap.read_trial(f, treadmill=False).force_plates
+    np.testing.assert_allclose(fp.grf[0, 50], [50.0, -30.0, 700.0], atol=1e-3)
+    np.testing.assert_allclose(fp.cop[0, 50], [0.775, 0.140, 0.0], atol=1e-6)
+    np.testing.assert_allclose(fp.free_moment[0, 50], 2.0, atol=1e-4)
+    ref = ezc3d.c3d(f, extract_forceplat_data=True)["data"]["platform"][0]
+    np.testing.assert_allclose(fp.grf[0], -ref["force"].T, atol=1e-3)
+    np.testing.assert_allclose(fp.cop[0], ref["center_of_pressure"].T / 1000.0, atol=1e-6)
