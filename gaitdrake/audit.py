@@ -370,7 +370,7 @@ def audit_rollout(rollout, *, mu: float = 0.8, name: str = "rollout") -> AuditRe
                        rate_hz=1.0 / dt, mass_kg=sk.mass_kg)
 
 
-PLATE_FOOT_M = 0.3  # a foot is on a plate when its COP is this close to the plate's COP
+PLATE_FOOT_M = 0.15  # a foot is on a plate when its COP is this close to the plate COP (under the ~0.18 m stance width)
 
 
 def _plates_vs(trial, t, series, weight_n):

@@ -214,9 +214,13 @@ def test_marker_pipeline_recovers_simulated_grf(skeleton):
     """IK + smoothing + contact QP on the markers of one of our rollouts, with the simulated
     contact forces as the 'force plates': the estimate must follow the simulator's GRF."""
     ro = simulate(skeleton, 80, squat_ref(skeleton))
-    total = np.concatenate([ro.contact_force.sum(axis=1), ro.contact_force[-1:].sum(axis=1)])
+    f, p = ro.contact_force, np.nan_to_num(ro.contact_point)
+    total, moment = f.sum(axis=1), np.cross(p, f).sum(axis=1)
+    cop = np.stack([-moment[:, 1] / total[:, 2], moment[:, 0] / total[:, 2], 0 * total[:, 2]], axis=1)
+    total, cop = np.concatenate([total, total[-1:]]), np.concatenate([cop, cop[-1:]])
     n = total.shape[0]
-    plates = ForcePlates(grf=total[None], cop=np.zeros((1, n, 3)), free_moment=np.zeros((1, n)),
+    # one plate under both feet, reading the simulator's total force and centre of pressure
+    plates = ForcePlates(grf=total[None], cop=cop[None], free_moment=np.zeros((1, n)),
                          rate_hz=1.0 / ro.dt)
     trial = Trial(marker_names=MARKERS, p_WM=ro.markers, mask=np.ones(ro.markers.shape[:2], bool),
                   rate_hz=1.0 / ro.dt, height_m=1.75, mass_kg=75.0, force_plates=plates,
@@ -241,6 +245,20 @@ def test_force_plates_compared(skeleton):
     assert g["rmse_pct_bw"]["z"] == pytest.approx(10.0, abs=0.2)
     assert g["rmse_pct_bw"]["x"] < 0.2
     assert r.verdicts["grf_vs_plates_rmse_pct_bw"] == "warn"
+
+
+def test_force_plates_compared_per_foot(skeleton):
+    """One plate under the left foot only: compared with the left foot's estimate, the right foot
+    (off the plates) does not count."""
+    T = 20
+    ref = audit_trial(marker_trial(skeleton, still(skeleton, T))).series
+    grf = np.zeros((2, T, 3))
+    cop = np.full((2, T, 3), np.nan)
+    grf[0], cop[0] = ref["grf_l"], ref["cop_l"]  # plate 1 stays unloaded
+    plates = ForcePlates(grf=grf, cop=cop, free_moment=np.zeros((2, T)), rate_hz=100.0)
+    g = audit_trial(marker_trial(skeleton, still(skeleton, T), force_plates=plates)).metrics["grf_vs_plates"]
+    assert g["samples"] == T
+    assert max(g["rmse_pct_bw"].values()) < 0.01  # vs 50 % BW if the right foot were counted
 
 
 def test_report_and_opensim_exports(tmp_path, squat, skeleton):
