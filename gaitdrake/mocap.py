@@ -347,9 +347,10 @@ def to_trial(rec: LabRecording, *, mapping=None, vertical: str | None = None,
     if unknown_required:
         raise DataError(f"{src}: required marker(s) {' '.join(unknown_required)} are not model markers")
     if bad_required:
+        unmeasured = [m for m in bad_required if m in all_gap]
         raise DataError(f"{src}: required marker(s) missing: {' '.join(bad_required)}"
-                        + (f" (present but never measured: {' '.join(m for m in bad_required if m in all_gap)})"
-                           if any(m in all_gap for m in bad_required) else ""))
+                        + (f" (present but never measured: {' '.join(unmeasured)})"
+                           if unmeasured else ""))
     if missing:
         notes.append(f"model markers not in the file: {' '.join(missing)}")
     if all_gap:

@@ -66,10 +66,11 @@ def _print_summary(d: dict) -> None:
           + (f"treadmill, belt {tm['belt_speed_m_s']:.3f} m/s ({tm['belt_speed_source']})"
              if tm["detected"] else "overground"))
     print(f"  force plates: {d['force_plates']}")
+    nan = float("nan")
     for c in d["cycles"]:
-        print(f"  cycle {c.get('side', '?')} {c.get('start_s', 0):.2f}-{c.get('end_s', 0):.2f} s: "
-              f"cadence {c.get('cadence_steps_per_min', float('nan')):.1f} steps/min, stride "
-              f"{c.get('stride_length_m', float('nan')):.2f} m, speed {c.get('speed_m_s', float('nan')):.2f} m/s")
+        print(f"  cycle {c.get('side', '?')} {c.get('start_s', nan):.2f}-{c.get('end_s', nan):.2f} s:"
+              f" cadence {c.get('cadence_steps_per_min', nan):.1f} steps/min, stride "
+              f"{c.get('stride_length_m', nan):.2f} m, speed {c.get('speed_m_s', nan):.2f} m/s")
     for n in d["notes"]:
         print(f"  note: {n}")
 
