@@ -492,11 +492,16 @@ def read_trials(path: str | Path, **kw) -> list[Trial]:
     return [t for t, _ in _convert_all(Path(path), **kw)]
 
 
+def _files(directory: Path) -> list[Path]:
+    files = sorted(f for f in directory.iterdir() if f.suffix.lower() in SUPPORTED and f.is_file())
+    if not files:
+        raise DataError(f"{directory}: no {'/'.join(SUPPORTED)} files in this directory")
+    return files
+
+
 def _convert_all(path: Path, **kw) -> list[tuple[Trial, Conversion]]:
     if path.is_dir():
-        files = sorted(f for f in path.iterdir() if f.suffix.lower() in SUPPORTED and f.is_file())
-        if not files:
-            raise DataError(f"{path}: no {'/'.join(SUPPORTED)} files in this directory")
+        files = _files(path)
     elif path.exists():
         files = [path]
     else:
@@ -509,12 +514,22 @@ def _convert_all(path: Path, **kw) -> list[tuple[Trial, Conversion]]:
 
 def inspect(path: str | Path, **kw) -> dict:
     """The JSON of `gaitdrake data inspect`: one trial's summary for a .c3d/.trc file, or
-    {"path", "trials": [summary, ...]} for a .mat file or a directory. Keywords as read_trial."""
+    {"path", "trials": [summary, ...], "errors": [{"path", "error"}]} for a .mat file or a
+    directory (a directory's unreadable files are listed under "errors", the rest summarized).
+    Keywords as read_trial."""
     path = Path(path)
-    pairs = _convert_all(path, **kw)
-    if path.is_file() and path.suffix.lower() in (".c3d", ".trc"):
-        return summarize(*pairs[0])
-    return {"path": str(path), "trials": [summarize(t, c) for t, c in pairs]}
+    if not path.is_dir():
+        pairs = _convert_all(path, **kw)
+        if path.suffix.lower() in (".c3d", ".trc"):
+            return summarize(*pairs[0])
+        return {"path": str(path), "trials": [summarize(t, c) for t, c in pairs], "errors": []}
+    trials, errors = [], []
+    for f in _files(path):
+        try:
+            trials += [summarize(t, c) for t, c in _convert_all(f, **kw)]
+        except DataError as e:
+            errors.append({"path": str(f), "error": str(e)})
+    return {"path": str(path), "trials": trials, "errors": errors}
 
 
 def summarize(trial: Trial, conv: Conversion) -> dict:

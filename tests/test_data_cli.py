@@ -178,3 +178,15 @@ def test_inspect_lencioni_file_lists_its_walking_trials(capsys, tmp_path, walk):
         "LTIB", "RTIB", "T10"]
     rc, out, _ = run(capsys, "data", "inspect", str(f))
     assert rc == 0 and out.count("Subject4.mat#Data(") == 2
+
+
+def test_inspect_directory_reports_bad_files_and_fails(capsys, tmp_path, walk):
+    p, _ = walk
+    mocap.write_c3d(tmp_path / "a.c3d", make_trial(p))
+    (tmp_path / "b.c3d").write_bytes(b"junk" * 100)
+    mocap.write_trc(tmp_path / "c.trc", make_trial(p))
+    rc, out, err = run(capsys, "data", "inspect", str(tmp_path), "--json")
+    d = json.loads(out)
+    assert rc == 2 and [t["path"].rsplit("/", 1)[1] for t in d["trials"]] == ["a.c3d", "c.trc"]
+    assert len(d["errors"]) == 1 and "b.c3d: not a readable C3D file" in d["errors"][0]["error"]
+    assert err.count("gaitdrake: error:") == 1 and "b.c3d" in err and "Traceback" not in err

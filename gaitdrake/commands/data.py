@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import sys
 
 
 def register(sub) -> None:
@@ -36,12 +37,15 @@ def _inspect(args) -> int:
 
     d = inspect(args.path, mapping=args.mapping, vertical=args.vertical, forward=args.forward,
                 belt_speed=args.belt_speed, treadmill=args.treadmill)
+    errors = d.get("errors", [])
     if args.json:
         print(json.dumps(d, indent=2))
-        return 0
-    for t in d.get("trials", [d]):
-        _print_summary(t)
-    return 0
+    else:
+        for t in d.get("trials", [d]):
+            _print_summary(t)
+    for e in errors:
+        print(f"gaitdrake: error: {e['error']}", file=sys.stderr)
+    return 2 if errors else 0
 
 
 def _print_summary(d: dict) -> None:
