@@ -76,6 +76,7 @@ THRESHOLDS: dict[str, Threshold] = {
     "floating_max_mm": Threshold(FLOAT_TOLERANCE_M * 1e3, 15.0, "mm", "PhysDiff-style floating beyond 5 mm; fail above 15 mm (ours)"),
     "foot_skate_pct_contact": Threshold(5.0, 20.0, "%", _OURS + f"; skating = slip faster than {SKATE_SPEED_M_S} m/s"),
     "friction_cone_violation": Threshold(0.01, 0.10, "", "Coulomb: ‖f_t‖ ≤ μ f_n; 1 % tolerance (ours)"),
+    "ground_pull_max_n": Threshold(MIN_FORCE_N, 10.0, "N", "unilateral contact: the ground only pushes (ours)"),
     "joint_limit_violation_deg_s": Threshold(1.0, 5.0, "deg s", _OURS),
     "peak_vgrf_bw": Threshold(1.35, 1.6, "BW", "DESIGN.md: walking peak vertical GRF about 1.0-1.3 BW (±5 %)", pass_min=0.95, warn_min=0.8),
     "grf_vs_plates_rmse_pct_bw": Threshold(5.0, 10.0, "% BW", _OURS),
@@ -233,7 +234,7 @@ def _rms(x):
     return float(np.sqrt(np.mean(np.sum(x**2, axis=-1)))) if len(x) else 0.0
 
 
-def _metrics(sk, dyn, *, t, q, qdot_joint, tau, f, p_force, heights, p_WC, R, o, skate_contact,
+def _metrics(sk, *, t, q, qdot_joint, tau, f, p_force, heights, p_WC, R, o, skate_contact,
              residual_w, rate_hz, mu) -> tuple[dict, dict]:
     """Metrics shared by rollouts and trials; returns (metrics, series)."""
     L = sk.layout
@@ -276,9 +277,13 @@ def _metrics(sk, dyn, *, t, q, qdot_joint, tau, f, p_force, heights, p_WC, R, o,
     fn = f[..., 2]
     ft = np.linalg.norm(f[..., :2], axis=-1)
     loaded = np.linalg.norm(f, axis=-1) > MIN_FORCE_N
-    ratio = ft[loaded] / (mu * np.maximum(fn[loaded], 1e-9))
+    pushing = loaded & (fn > 0)
+    # the ground can only push: a pulling sample is its own violation, not a cone ratio
+    m["ground_pull_max_n"] = float(np.clip(-fn[loaded], 0, None).max()) if loaded.any() else 0.0
+    ratio = ft[pushing] / (mu * fn[pushing])
     m["friction_cone_violation"] = float(np.clip(ratio - 1, 0, None).max()) if ratio.size else 0.0
-    m["friction_cone_violation_pct_samples"] = float(100 * np.mean(ratio > 1 + 1e-3)) if ratio.size else 0.0
+    bad = np.count_nonzero(ratio > 1 + 1e-3) + np.count_nonzero(loaded & (fn <= 0))
+    m["friction_cone_violation_pct_samples"] = float(100 * bad / loaded.sum()) if loaded.any() else 0.0
     qj = q[:, L.joint_q]
     exceed = np.clip(qj - sk.joint_upper, 0, None) + np.clip(sk.joint_lower - qj, 0, None)
     m["joint_limit_violation_deg_s"] = float(np.degrees(exceed.sum()) / rate_hz)
@@ -352,7 +357,7 @@ def audit_rollout(rollout, *, mu: float = 0.8, name: str = "rollout") -> AuditRe
         gen = h - Jf
         res[k], tau[k] = gen[base], gen[L.joint_v]
     contact = np.linalg.norm(cf, axis=2) > MIN_FORCE_N
-    m, series = _metrics(sk, dyn, t=np.arange(T) * dt, q=q[:T], qdot_joint=v[1:, L.joint_v],
+    m, series = _metrics(sk, t=np.arange(T) * dt, q=q[:T], qdot_joint=v[1:, L.joint_v],
                          tau=tau, f=cf, p_force=p_force, heights=heights, p_WC=p_force, R=R, o=o,
                          skate_contact=contact, residual_w=res, rate_hz=1.0 / dt, mu=mu)
     u = np.asarray(rollout.u, float)
@@ -438,7 +443,7 @@ def audit_trial(trial, *, mu: float = 0.8, name: str | None = None, skeleton=Non
         gen = h - Jf
         res[k], tau[k] = gen[base], gen[L.joint_v]
     heights = p_low[..., 2]
-    m, series = _metrics(sk, dyn, t=ik.times, q=ik.q, qdot_joint=ik.v[:, L.joint_v], tau=tau, f=f,
+    m, series = _metrics(sk, t=ik.times, q=ik.q, qdot_joint=ik.v[:, L.joint_v], tau=tau, f=f,
                          p_force=p_low, heights=heights, p_WC=p_low, R=R, o=o,
                          skate_contact=heights <= SKATE_CONTACT_M, residual_w=res,
                          rate_hz=trial.rate_hz, mu=mu)

@@ -148,6 +148,13 @@ def test_friction_cone_violation_of_known_size(standing):
     r = audit_rollout(bad, mu=0.8)
     assert r.metrics["friction_cone_violation"] == pytest.approx(0.5, abs=1e-6)
     assert r.verdicts["friction_cone_violation"] == "fail"
+    assert r.metrics["ground_pull_max_n"] == 0.0
+    cf[k + 1, i] = [0.0, 0.0, -50.0]  # the ground pulling the heel down with 50 N
+    bad = Rollout(x=standing.x, u=standing.u, contact_force=cf, contact_point=standing.contact_point,
+                  markers=standing.markers, dt=standing.dt)
+    r = audit_rollout(bad, mu=0.8)
+    assert r.metrics["ground_pull_max_n"] == pytest.approx(50.0)
+    assert r.verdicts["ground_pull_max_n"] == "fail"
 
 
 def test_joint_limit_violation_integral(standing, skeleton):
