@@ -39,6 +39,10 @@ def read_trc(path: str | Path) -> LabRecording:
                         f"({header.get('DataRate')!r})") from None
     if not rate > 0:
         raise DataError(f"{path}: header field DataRate is {rate} (must be positive)")
+    cam = header.get("CameraRate", "")
+    if _is_float(cam) and float(cam) > 0 and abs(float(cam) - rate) > 1e-6 * rate:
+        notes.append(f"TRC CameraRate {float(cam):g} Hz differs from DataRate {rate:g} Hz: "
+                     "DataRate used")
     units_raw = header.get("Units", "")
     units = units_raw.lower()
     if units not in LENGTH_UNITS:

@@ -328,6 +328,10 @@ def test_trc_round_trip_and_gaps(tmp_path, walk):
         np.testing.assert_allclose(back.p_WM[mask], p[mask], atol=1e-8)
     text = (tmp_path / "a_mm.trc").read_text().splitlines()
     assert text[2].split("\t")[4] == "mm" and text[3].startswith("Frame#\tTime\tLASI\t\t\tRASI")
+    text[2] = text[2].replace("100\t100", "100\t200", 1)  # camera at 200 Hz, data at 100 Hz
+    (tmp_path / "cam.trc").write_text("\n".join(text) + "\n")
+    assert any("CameraRate 200 Hz differs from DataRate 100 Hz" in n
+               for n in mocap.read_trial(tmp_path / "cam.trc").notes)
 
 
 def test_trc_rate_inconsistent_with_time(tmp_path, walk):
