@@ -10,7 +10,7 @@ first frame from the standing pose with the pelvis placed by a rigid (Kabsch) fi
 ASIS/PSIS markers. Masked (NaN) markers are skipped frame by frame.
 
 Derivatives: the IK angles are smoothed by a zero-lag Butterworth filter (2nd order run forward
-and backward = 4th order effective, the usual biomechanics convention, Winter 2009 §3.4) at
+and backward = 4th order effective, the usual biomechanics convention, Winter 2009) at
 `smooth_hz`, then differentiated by central differences. Generalized velocities v follow from q̇
 through Drake's kinematic map (`MapQDotToVelocity`; q̇ ≠ v for the RPY pelvis), and v̇ by
 differentiating v.

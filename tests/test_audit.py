@@ -319,8 +319,10 @@ def test_cli_json_and_bad_inputs(tmp_path, standing, skeleton, capsys):
     slid = still(skeleton, 20)
     slid[:, skeleton.layout.base_xyz_q[0]] += 0.005 * np.arange(20)
     trc = write_trc(tmp_path / "slide.trc", MARKERS, marker_trial(skeleton, slid).p_WM, 100.0)
-    assert main(["audit", str(trc), "--report", str(tmp_path / "rep")]) == 1  # a fail verdict
+    assert main(["audit", str(trc), "--report", str(tmp_path / "rep")]) == 0
     assert "foot_skate_pct_contact (fail)" in capsys.readouterr().out
+    assert main(["audit", str(trc), "--strict"]) == 1  # a fail verdict, for CI
+    capsys.readouterr()
     assert (tmp_path / "rep" / "report.md").is_file()
     np.savez(tmp_path / "other.npz", a=np.zeros(3))
     (tmp_path / "notes.txt").write_text("hello")

@@ -1,4 +1,8 @@
-"""`gaitdrake audit PATH... [--json] [--report DIR] [--mu 0.8]`: physics-consistency audit."""
+"""`gaitdrake audit PATH... [--json] [--report DIR] [--mu 0.8] [--strict]`: physics-consistency audit.
+
+Exit status: 0 when every input was audited (whatever the verdicts), 1 with --strict when some
+gait's overall verdict is "fail", 2 on unreadable input (one line on stderr, no traceback).
+"""
 from __future__ import annotations
 
 import json
@@ -14,6 +18,8 @@ def register(sub) -> None:
     p.add_argument("--report", type=Path, metavar="DIR",
                    help="write report.md, plots and OpenSim exports (.trc, .mot) into DIR")
     p.add_argument("--mu", type=float, default=0.8, help="friction coefficient (default 0.8)")
+    p.add_argument("--strict", action="store_true",
+                   help="exit 1 when any gait's overall verdict is fail (for CI)")
     p.set_defaults(func=_run)
 
 
@@ -49,4 +55,5 @@ def _run(args) -> int:
         path = write_report(args.report, results)
         if not args.json:
             print(f"wrote {path}")
-    return 0 if all(r.verdicts["overall"] != "fail" for r in results) else 1
+    failed = any(r.verdicts["overall"] == "fail" for r in results)
+    return 1 if args.strict and failed else 0
