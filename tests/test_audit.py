@@ -135,6 +135,12 @@ def test_unrecorded_push_shows_as_200_n_residual(skeleton):
     res = r.series["residual_force"]
     np.testing.assert_allclose(res[:, 0], 200.0, atol=0.5)
     assert np.abs(res[:, 1:]).max() < 0.5
+    # applied at the pelvis origin P: about the COM C the missing moment is (p_P − p_C) × F
+    s = r.series
+    lever = s["q"][:, skeleton.layout.base_xyz_q] - s["com"]
+    expected = np.cross(lever, np.array([200.0, 0.0, 0.0]))
+    np.testing.assert_allclose(s["residual_moment"], expected, atol=0.05)
+    assert np.abs(s["residual_moment_pelvis"]).max() < 0.05
     assert r.verdicts["residual_force_peak_n"] == "fail"
 
 
