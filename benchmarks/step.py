@@ -2,10 +2,11 @@
 
 Run: python benchmarks/step.py [--quick] --json OUT.json
 
-All per-step figures are per batch element (ms), medians over repetitions, measured on the same
-states (standing, in contact, random velocities and nonzero torques). Wall-clock times on a
-shared machine vary with the load of other processes; the JSON records the load average and
-the process CPU time of the single-threaded methods as well.
+All per-step figures are per batch element (ms): medians (and minima) of wall-clock time over
+rounds that run every method once, round-robin, on the same B = 16 states (standing, in
+contact, random velocities, nonzero torques). On a shared machine wall-clock times grow with the
+load of other processes: the JSON records the load average, the minima, the CPU time of this
+process, and a load-independent work efficiency of the worker pool.
 """
 from __future__ import annotations
 
@@ -22,15 +23,20 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
-def timed(fn, reps: int) -> tuple[float, float]:
-    """Median wall and CPU time (s) of fn() over reps calls."""
-    wall, cpu = [], []
-    for _ in range(reps):
-        w, c = time.perf_counter(), time.process_time()
-        fn()
-        wall.append(time.perf_counter() - w)
-        cpu.append(time.process_time() - c)
-    return statistics.median(wall), statistics.median(cpu)
+def interleaved(fns: dict, rounds: int) -> dict:
+    """{name: (median wall s, min wall s, median CPU s)} of each fn(), run round-robin so that
+    a burst of load from other processes hits every method alike."""
+    wall = {k: [] for k in fns}
+    cpu = {k: [] for k in fns}
+    for r in range(rounds):
+        names = list(fns)
+        names = names[r % len(names):] + names[:r % len(names)]
+        for k in names:
+            w, c = time.perf_counter(), time.process_time()
+            fns[k]()
+            wall[k].append(time.perf_counter() - w)
+            cpu[k].append(time.process_time() - c)
+    return {k: (statistics.median(wall[k]), min(wall[k]), statistics.median(cpu[k])) for k in fns}
 
 
 def states(skeleton, B: int, seed: int = 0):
@@ -77,8 +83,19 @@ def fd_jacobian(engine, x, u, h=1e-7, central=False):
     return J
 
 
-def rollout_backward(physics, B: int, T: int, seed: int = 1) -> float:
-    """Seconds for a differentiable B x T rollout (held by joint PD plus noise) and backward."""
+def process_cpu_s(pids: list[int]) -> float:
+    """CPU time (user + system, s) used so far by this process and the given other processes."""
+    total = time.process_time()
+    tick = os.sysconf("SC_CLK_TCK")
+    for pid in pids:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        total += (int(fields[11]) + int(fields[12])) / tick  # utime, stime
+    return total
+
+
+def rollout_backward(physics, B: int, T: int, seed: int = 1) -> tuple[float, float]:
+    """(wall s, CPU s of this process and the workers) for a differentiable B x T rollout (held
+    by joint PD plus noise) and its backward."""
     import torch
 
     sk = physics.skeleton
@@ -87,6 +104,7 @@ def rollout_backward(physics, B: int, T: int, seed: int = 1) -> float:
     noise = torch.tensor(np.random.default_rng(seed).normal(0.0, 10.0, (T, B, L.nu)),
                          requires_grad=True)
     q_ref = x0.detach()[:, L.joint_q]
+    cpu = process_cpu_s(physics.worker_pids)
     start = time.perf_counter()
     x, loss = x0, 0.0
     for t in range(T):
@@ -95,7 +113,7 @@ def rollout_backward(physics, B: int, T: int, seed: int = 1) -> float:
         loss = loss + x[:, L.base_xyz_q[2]].sum()
     loss.backward()
     assert torch.isfinite(noise.grad).all() and torch.isfinite(x0.grad).all()
-    return time.perf_counter() - start
+    return time.perf_counter() - start, process_cpu_s(physics.worker_pids) - cpu
 
 
 def main(argv=None) -> int:
@@ -106,32 +124,33 @@ def main(argv=None) -> int:
 
     from gaitdrake.physics import Physics
 
-    reps = 3 if args.quick else 7
+    rounds = 3 if args.quick else 9
     B = 16
     T = 20 if args.quick else 200
     res: dict = {"B": B, "cores": os.cpu_count(), "load_average_start": os.getloadavg()[0]}
-    with Physics(workers=0) as ph:
+    with Physics(workers=0) as ph, Physics(workers=0, seeding="full") as ph_full, \
+            Physics(workers=0, threads=2) as ph_threads, Physics(workers=2) as ph2:
         eng = ph._local
         x, u = states(ph.skeleton, B)
-
-        w, c = timed(lambda: eng.step(x, u), reps)
-        res["double_step_ms"], res["double_step_cpu_ms"] = 1e3 * w / B, 1e3 * c / B
-        w, c = timed(lambda: naive_jacobian(eng, x, u), reps)
-        res["naive_autodiff_step_ms"], res["naive_autodiff_step_cpu_ms"] = 1e3 * w / B, 1e3 * c / B
-        nfd = 4
-        w, c = timed(lambda: [fd_jacobian(eng, x[b], u[b]) for b in range(nfd)], reps)
-        res["fd_jacobian_ms"] = 1e3 * w / nfd
-
-        variants = {}
-        for seeding in ("full", "reduced"):
-            for threads in (1, 2):
-                eng.seeding, eng.threads = seeding, threads
-                eng._setup_seeding()
-                w, c = timed(lambda: eng.jacobians(x, u), reps)
-                variants[f"batch_{seeding}_{threads}thread"] = {"wall_ms": 1e3 * w / B,
-                                                                "cpu_ms": 1e3 * c / B}
-        eng.seeding, eng.threads = "reduced", 1
-        eng._setup_seeding()
+        nfd = 2
+        per_element = {"double_step": B, "naive_autodiff": B, "fd_jacobian": nfd,
+                       "batch_full_1thread": B, "batch_reduced_1thread": B,
+                       "batch_reduced_2threads": B, "pool_reduced_2workers": B}
+        t = interleaved({
+            "double_step": lambda: eng.step(x, u),
+            "naive_autodiff": lambda: naive_jacobian(eng, x, u),
+            "fd_jacobian": lambda: [fd_jacobian(eng, x[b], u[b]) for b in range(nfd)],
+            "batch_full_1thread": lambda: ph_full.step_jacobians(x, u),
+            "batch_reduced_1thread": lambda: ph.step_jacobians(x, u),
+            "batch_reduced_2threads": lambda: ph_threads.step_jacobians(x, u),
+            "pool_reduced_2workers": lambda: ph2.step_jacobians(x, u),
+        }, rounds)
+        ms = {k: {"median_ms": 1e3 * v[0] / per_element[k], "min_ms": 1e3 * v[1] / per_element[k],
+                  "cpu_ms_this_process": 1e3 * v[2] / per_element[k]} for k, v in t.items()}
+        res["double_step_ms"] = ms["double_step"]["median_ms"]
+        res["naive_autodiff_step_ms"] = ms["naive_autodiff"]["median_ms"]
+        res["fd_jacobian_ms"] = ms["fd_jacobian"]["median_ms"]
+        variants = {k: ms[k] for k in ms if k.startswith(("batch", "pool"))}
 
         # Accuracy of the shipped method (reduced seeding) vs central differences.
         _, A, Bu = ph.step_jacobians(x[:4], u[:4])
@@ -145,22 +164,24 @@ def main(argv=None) -> int:
         res["naive_vs_shipped_rel_diff"] = max(
             float(np.linalg.norm(np.concatenate([A[b], Bu[b]], 1) - naive_J[b]) / np.linalg.norm(naive_J[b]))
             for b in range(4))
-        res["rollout_backward_s_1worker"] = rollout_backward(ph, B, T)
-
-    with Physics(workers=2) as ph2:
-        w, c = timed(lambda: ph2.step_jacobians(x, u), reps)
-        variants["pool_reduced_2workers"] = {"wall_ms": 1e3 * w / B, "cpu_ms_parent": 1e3 * c / B}
-        res["rollout_backward_s_2workers"] = rollout_backward(ph2, B, T)
+        res["rollout_backward_s_1worker"], cpu1 = rollout_backward(ph, B, T)
+        res["rollout_backward_s_2workers"], cpu2 = rollout_backward(ph2, B, T)
     res["T"] = T
     if args.quick:
-        res["note"] = f"--quick: T = {T} instead of 200, {reps} repetitions"
+        res["note"] = f"--quick: T = {T} instead of 200, {rounds} rounds"
     res["parallel_efficiency"] = res["rollout_backward_s_1worker"] / (2 * res["rollout_backward_s_2workers"])
-    res["jacobian_variants"] = variants
-    best = min(variants, key=lambda k: variants[k]["wall_ms"])
-    res["jacobian_step_ms"] = variants[best]["wall_ms"]
+    # Load-independent part of the efficiency: CPU seconds of the 1-worker run over those of the
+    # 2-worker run (parent + workers); 1.0 = splitting the batch adds no work. The wall-clock
+    # efficiency is at most this, times the share of the two cores that other processes leave.
+    res["rollout_cpu_s_1worker"], res["rollout_cpu_s_2workers"] = cpu1, cpu2
+    res["parallel_work_efficiency"] = cpu1 / cpu2
+    res["per_step_ms"] = ms
+    best = min(variants, key=lambda k: variants[k]["median_ms"])
+    res["jacobian_step_ms"] = variants[best]["median_ms"]
     res["jacobian_method"] = best
-    res["jacobian_step_ms_1core"] = variants["batch_reduced_1thread"]["wall_ms"]
+    res["jacobian_step_ms_1core"] = variants["batch_reduced_1thread"]["median_ms"]
     res["jacobian_over_naive"] = res["jacobian_step_ms"] / res["naive_autodiff_step_ms"]
+    res["jacobian_over_naive_1core"] = res["jacobian_step_ms_1core"] / res["naive_autodiff_step_ms"]
     res["nimble_jacobian_ms"] = None
     res["nimble_fd_rel_error"] = None
     res["nimble_reason"] = ("nimblephysics is not installed in this environment (it needs numpy < 2 "
