@@ -426,7 +426,10 @@ def audit_trial(trial, *, mu: float = 0.8, name: str | None = None, skeleton=Non
     if trial.num_frames < 3:
         raise DataError(f"{name}: need at least 3 frames, got {trial.num_frames}")
     sk = skeleton or load(Subject(height_m=trial.height_m or 1.75, mass_kg=trial.mass_kg or 75.0))
-    ik = trial_ik(trial, sk, smooth_hz=smooth_hz)
+    try:
+        ik = trial_ik(trial, sk, smooth_hz=smooth_hz)
+    except DataError as e:
+        raise DataError(f"{name}: {e}") from None
     L = sk.layout
     dyn = _Dynamics(sk)
     T = trial.num_frames
@@ -451,6 +454,8 @@ def audit_trial(trial, *, mu: float = 0.8, name: str | None = None, skeleton=Non
     if measured is not None:
         series["measured_grf"] = measured
     m["ik_marker_rmse_cm"] = float(ik.marker_rmse_m * 100)
+    # without height/mass in the file the reference subject (1.75 m, 75 kg) is assumed
+    m["subject_from_file"] = skeleton is None and bool(trial.height_m and trial.mass_kg)
     m["ik_converged_pct"] = float(100 * ik.converged.mean())
     series["q_raw"] = ik.q_raw
     return AuditResult(name=name, metrics=m, verdicts=_verdicts(m), series=series, kind="trial",

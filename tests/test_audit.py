@@ -341,6 +341,10 @@ def test_cli_json_and_bad_inputs(tmp_path, standing, skeleton, capsys):
     assert main(["audit", str(good), "--mu", "-1"]) == 2
     with pytest.raises(DataError, match="need at least 3 frames"):
         audit_trial(marker_trial_short())
+    no_pelvis = marker_trial(skeleton, still(skeleton, 5))
+    no_pelvis.mask[:, :3] = False  # LASI, RASI, LPSI unseen
+    with pytest.raises(DataError, match=r"synthetic.c3d: IK start: need at least 3 of the pelvis"):
+        audit_trial(no_pelvis)
 
 
 def marker_trial_short():
