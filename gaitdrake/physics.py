@@ -31,12 +31,12 @@ from .records import Rollout
 from .skeleton import GRAVITY, MARKERS, Subject, load
 
 
-class _StepFunction(torch.autograd.Function):
-    """x [B, 42], u [B, 15] (float64) -> x_next [B, 42]; backward from saved A, Bu."""
+class _LinearizedStep(torch.autograd.Function):
+    """(x [B, 42], u [B, 15]) -> x_next [B, 42], already computed by the engine together with
+    its Jacobians A [B, 42, 42] and Bu [B, 42, 15]: backward is gᵀA, gᵀBu."""
 
     @staticmethod
-    def forward(ctx, x, u, physics, t):
-        x_next, A, Bu = physics._run_jacobians(x.detach().numpy(), u.detach().numpy(), t)
+    def forward(ctx, x, u, x_next, A, Bu):
         ctx.save_for_backward(torch.from_numpy(A), torch.from_numpy(Bu))
         return torch.from_numpy(x_next)
 
@@ -45,7 +45,7 @@ class _StepFunction(torch.autograd.Function):
         A, Bu = ctx.saved_tensors
         gx = torch.einsum("bi,bij->bj", g, A) if ctx.needs_input_grad[0] else None
         gu = torch.einsum("bi,bij->bj", g, Bu) if ctx.needs_input_grad[1] else None
-        return gx, gu, None, None
+        return gx, gu, None, None, None
 
 
 class _MarkerFunction(torch.autograd.Function):
@@ -152,27 +152,32 @@ class Physics:
         """x: [B, 42] state, u: [B, 15] torques (N m) -> x_next [B, 42] (float64).
 
         Differentiable: backward is the exact VJP from AutoDiffXd Jacobians (computed in forward
-        only when grad is needed; the gradient-free double path otherwise). Inputs of another
-        float dtype are cast to float64. Raises DivergenceError naming step t and element b."""
-        x, u = self._tensors(x, u)
-        if torch.is_grad_enabled() and (x.requires_grad or u.requires_grad):
-            return _StepFunction.apply(x, u, self, t)
-        return torch.from_numpy(self._run_engine("step", x.detach().numpy(), u.detach().numpy(), t, False))
+        only when grad is needed; the gradient-free double path otherwise; the two agree to
+        ~1e-13). Inputs of another float dtype are cast to float64. Raises DivergenceError
+        naming step t and element b."""
+        return self._step(x, u, t, contacts=False)
 
     def step_with_contacts(self, x: torch.Tensor, u: torch.Tensor, *, t: int = 0
                            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Same as step, plus contact_force [B, 8, 3] (N, on each foot sphere from the ground,
         world frame) and contact_point [B, 8, 3] (m, NaN when not in contact), detached.
         Sphere order = skeleton.foot_spheres. The contacts are those of this step (from x, u)."""
+        return self._step(x, u, t, contacts=True)
+
+    def _step(self, x, u, t: int, contacts: bool):
         x, u = self._tensors(x, u)
-        xn, un = x.detach().numpy(), u.detach().numpy()
+        xn = np.ascontiguousarray(x.detach().numpy())
+        un = np.ascontiguousarray(u.detach().numpy())
         if torch.is_grad_enabled() and (x.requires_grad or u.requires_grad):
-            x_next = _StepFunction.apply(x, u, self, t)
-            _, force, point = self._run_engine("step", xn, un, t, True)
+            out = self._run_engine("jacobians", xn, un, t, contacts)
+            x_next = _LinearizedStep.apply(x, u, *out[:3])
+            rest = out[3:]
         else:
-            x_next, force, point = self._run_engine("step", xn, un, t, True)
-            x_next = torch.from_numpy(x_next)
-        return x_next, torch.from_numpy(force), torch.from_numpy(point)
+            out = self._run_engine("step", xn, un, t, contacts)
+            x_next, rest = torch.from_numpy(out[0] if contacts else out), out[1:] if contacts else ()
+        if not contacts:
+            return x_next
+        return x_next, torch.from_numpy(rest[0]), torch.from_numpy(rest[1])
 
     def markers(self, q: torch.Tensor) -> torch.Tensor:
         """q: [B, 21] -> p_WM [B, 20, 3] (m), MARKERS order, exact gradient (analytic Jacobian)."""

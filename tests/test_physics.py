@@ -302,3 +302,20 @@ def test_ctrl_c_leaves_no_worker_behind(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_gradient_and_double_paths_agree_and_float32_is_cast(physics):
+    x, u = perturbed_standing(physics, 2, seed=8)
+    xt = torch.tensor(x, dtype=torch.float32).double().requires_grad_()
+    with_grad = physics.step_with_contacts(xt, torch.tensor(u))
+    with torch.no_grad():
+        without = physics.step_with_contacts(xt, torch.tensor(u))
+    assert with_grad[0].requires_grad and not without[0].requires_grad
+    assert torch.allclose(with_grad[0], without[0], atol=1e-10, rtol=0)
+    assert torch.equal(with_grad[1], without[1])
+    assert torch.equal(torch.isnan(with_grad[2]), torch.isnan(without[2]))
+    x32 = torch.tensor(x, dtype=torch.float32, requires_grad=True)
+    y = physics.step(x32, torch.tensor(u, dtype=torch.float32))
+    assert y.dtype == torch.float64
+    y.sum().backward()
+    assert x32.grad.dtype == torch.float32 and torch.isfinite(x32.grad).all()
