@@ -281,9 +281,14 @@ def test_report_and_opensim_exports(tmp_path, squat, skeleton):
     path = write_report(tmp_path, results)
     text = path.read_text()
     assert "squat rollout" in text and "OpenSim RRA" in text and "![GRF](squat_rollout_grf.png)" in text
-    for f in ("squat_rollout_grf.png", "squat_rollout_residuals.png", "squat_rollout_angles.png",
+    for f in ("squat_rollout_grf.png", "squat_rollout_residuals.png",
               "squat_rollout_markers.trc", "static_trial_ik.mot", "static_trial_grf_external_loads.xml"):
         assert (tmp_path / f).is_file(), f
+    from gaitdrake.audit_report import NORMATIVE_PATH
+
+    # the band plot needs the packaged normative curves; without them the report says so
+    assert (tmp_path / "squat_rollout_angles.png").is_file() == NORMATIVE_PATH.is_file()
+    assert ("normative Free-speed band" in text) == NORMATIVE_PATH.is_file()
     header, cols, data = read_mot(tmp_path / "squat_rollout_ik.mot")
     assert header["inDegrees"] == "yes" and cols[0] == "time"
     knee = skeleton.layout.q_index("knee_flexion_l")
