@@ -356,3 +356,13 @@ def marker_trial_short():
     p = np.zeros((2, 1, 3))
     return Trial(marker_names=("LASI",), p_WM=p, mask=np.ones((2, 1), bool), rate_hz=100.0,
                  source="short.trc")
+
+
+def test_report_without_normative_curves(tmp_path, standing, monkeypatch):
+    import gaitdrake.audit_report as rep
+
+    monkeypatch.setattr(rep, "NORMATIVE_PATH", tmp_path / "none.json")
+    text = write_report(tmp_path / "r", [audit_rollout(standing, name="s")]).read_text()
+    assert "joint-angle band plot left out" in text
+    assert not (tmp_path / "r" / "s_angles.png").exists()
+    assert (tmp_path / "r" / "s_grf.mot").is_file()
