@@ -1,13 +1,14 @@
 """The Drake side of the physics bridge: a per-process `Engine` and a pool of worker processes.
 
-This module imports neither torch nor (at import time) pydrake, so spawned workers start fast.
+This module imports neither torch nor (at import time) pydrake, so worker processes start fast.
 An `Engine` owns one double diagram and one AutoDiffXd diagram of the skeleton (plant + scene
 graph, actuation exported as input port 0) and their contexts, built once and reused. A
-`WorkerPool` runs one Engine per process and splits each batch into contiguous chunks; every
-batch element is computed by exactly the same code whatever the chunking, so results are
-bit-identical for any number of workers.
+`WorkerPool` runs one Engine per worker process (fresh interpreters talking pickles over
+pipes) and is handed contiguous chunks of the batch; every batch element is computed by exactly
+the same code whatever the chunking, so results are bit-identical for any number of workers.
 
-Divergence bounds (checked on every next state; x, u are also checked for finiteness):
+Divergence bounds (all checked on every next state; finiteness and the speed bounds also on the
+input state x, finiteness on the torques u):
     MAX_PENETRATION_M        0.05 m   any foot sphere deeper than this below the ground
     MAX_JOINT_RATE_RAD_S     50 rad/s any joint rate (fastest human joint motions, e.g. knee
                                       extension in sprinting or kicking, stay below ~30 rad/s)
