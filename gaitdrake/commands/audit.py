@@ -26,15 +26,15 @@ def register(sub) -> None:
 def _line(res) -> str:
     m, v = res.metrics, res.verdicts
 
-    def val(key, fmt):
-        return "n/a" if m.get(key) is None else format(m[key], fmt)
+    def val(key, unit=""):
+        return "n/a" if m.get(key) is None else f"{m[key]:.3g}{' ' + unit if unit else ''}"
 
-    return (f"{res.name}: {v['overall'].upper()}  residual force peak {val('residual_force_peak_n', '.3g')} N "
-            f"(rms {val('residual_force_rms_n', '.3g')}), moment peak {val('residual_moment_peak_nm', '.3g')} N m, "
-            f"penetration {val('penetration_max_mm', '.3g')} mm, floating {val('floating_max_mm', '.3g')} mm, "
-            f"skate {val('foot_skate_mm_per_frame', '.3g')} mm/frame, friction {val('friction_cone_violation', '.3g')}, "
-            f"limits {val('joint_limit_violation_deg_s', '.3g')} deg s, peak vGRF {val('peak_vgrf_bw', '.3g')} BW, "
-            f"IK RMSE {val('ik_marker_rmse_cm', '.3g')} cm")
+    return (f"{res.name}: {v['overall'].upper()}  residual force peak {val('residual_force_peak_n', 'N')} "
+            f"(rms {val('residual_force_rms_n', 'N')}), moment peak {val('residual_moment_peak_nm', 'N m')}, "
+            f"penetration {val('penetration_max_mm', 'mm')}, floating {val('floating_max_mm', 'mm')}, "
+            f"skate {val('foot_skate_mm_per_frame', 'mm/frame')}, friction {val('friction_cone_violation')}, "
+            f"limits {val('joint_limit_violation_deg_s', 'deg s')}, peak vGRF {val('peak_vgrf_bw', 'BW')}, "
+            f"IK RMSE {val('ik_marker_rmse_cm', 'cm')}")
 
 
 def _run(args) -> int:
