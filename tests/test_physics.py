@@ -319,3 +319,19 @@ def test_gradient_and_double_paths_agree_and_float32_is_cast(physics):
     assert y.dtype == torch.float64
     y.sum().backward()
     assert x32.grad.dtype == torch.float32 and torch.isfinite(x32.grad).all()
+
+
+def test_interpreter_exit_without_close_leaves_no_worker_behind(tmp_path):
+    script = tmp_path / "leave.py"
+    script.write_text(textwrap.dedent("""
+        from gaitdrake.physics import Physics
+        ph = Physics(workers=2)
+        print(*ph.worker_pids, flush=True)
+        KEEP = [ph]  # still referenced at exit: the atexit hook (or EOF on their pipes) stops them
+    """))
+    root = Path(__file__).resolve().parent.parent
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, cwd=root,
+                         timeout=60)
+    assert out.returncode == 0, out.stderr
+    pids = [int(p) for p in out.stdout.split()]
+    assert len(pids) == 2 and wait_gone(pids)
