@@ -10,16 +10,17 @@ to minimise, with x̂ the simulated markers after the linear scaling of `gaitdra
 
     w_marker · mean‖x̂ − x‖² / (1 cm)²  +  w_torque · mean (u/τ_max)²
     + w_power · mean |u ⊙ q̇_joint| / τ_max  +  w_smooth · mean (Δu/τ_max)²
-    + w_limits · mean (joint-limit violation in rad)²,
+    + w_limits · mean (joint-limit violation in rad)² + w_s0 · mean tanh(a)²,
 
-by L-BFGS (strong Wolfe line search) or Adam. Long trials are tracked as a sequence of windows,
+by Levenberg-Marquardt on the exact Jacobians (default, gaitdrake.track_ms), or by L-BFGS
+(strong Wolfe line search) or Adam through the torch VJP. Long trials are tracked as a sequence of windows,
 each starting from the state the previous one committed; a window optimises `overlap` extra steps
 it does not commit, so that its last committed velocities are chosen with their consequences in
 view. The torques start from an explicit PD controller toward the IK joint trajectory, which on its
 own usually lands within a few centimetres.
 
-Multiple shooting with Drake's MathematicalProgram lives in `gaitdrake.track_ms`; both return a
-`TrackResult`.
+Entry points: `track_trial(Trial)` (resampling, gait-cycle selection) and `track_markers(p_WM,
+mask, names)` at the physics rate; both return a `TrackResult`.
 """
 from __future__ import annotations
 
@@ -34,6 +35,7 @@ from .records import Rollout, Trial
 from .skeleton import MARKERS, MarkerKinematics, Skeleton
 
 METHODS = ("shooting", "multiple-shooting")
+OPTIMIZERS = ("gauss-newton", "lbfgs", "adam")
 MIN_FIRST_FRAME_MARKERS = 7  # 7 markers x 3 coordinates >= 21 DoF: the initial pose is determined
 CM2 = 1e-4  # (1 cm)² in m²: marker errors are measured in cm² so the loss is O(1)
 
@@ -46,18 +48,24 @@ class TrackConfig:
         MathematicalProgram with defect constraints, gaitdrake.track_ms).
     iterations: optimizer iterations per window (L-BFGS outer iterations or Adam steps).
     window: steps per shooting window; overlap: extra look-ahead steps optimised but not committed.
-    w_*: loss weights (see the module docstring for the normalisation of each term).
+    w_*: loss weights (see the module docstring for the normalisation of each term); w_s0 pulls
+        s₀ toward its guess, mean ((s₀ − s_ik)/bound)²: contact makes some initial velocities
+        (e.g. the ankles of a planted foot) nearly invisible in the markers, and unpulled they
+        drift to their bounds.
     s0_q_bound: max |q₀ − q_ik| (rad for angles, m for the pelvis position);
     s0_v_bound: max |v₀ − v_ik| (rad/s, m/s).
     kp: gain of the PD warm start (N m/rad); the model's implicit joint damping supplies the D term.
     fit_scaling: fit the per-axis scaling (α, β, γ) of gaitdrake.scaling inside the loss; False
         compares raw simulated markers (right for data made by our own simulator).
-    optimizer: "lbfgs" or "adam"; lr: Adam's learning rate (L-BFGS uses lr 1 with line search).
+    optimizer: "gauss-newton" (Levenberg-Marquardt on the exact step Jacobians,
+        gaitdrake.track_ms; the default: on a synthetic walk it reached 0.84 cm in 53 s where
+        L-BFGS reached 1.20 cm in 122 s), "lbfgs" (torch, strong Wolfe line search, through the
+        VJP) or "adam"; lr: Adam's learning rate.
     ftol: a window has converged when an iteration lowers its loss by less than ftol (relative).
     """
 
     method: str = "shooting"
-    iterations: int = 25
+    iterations: int = 15
     window: int = 40
     overlap: int = 10
     w_marker: float = 1.0
@@ -65,22 +73,23 @@ class TrackConfig:
     w_power: float = 1e-4
     w_smooth: float = 1e-2
     w_limits: float = 1e3
+    w_s0: float = 1e-2
     s0_q_bound: float = 0.05
     s0_v_bound: float = 0.5
     kp: float = 2000.0
     fit_scaling: bool = True
-    optimizer: str = "lbfgs"
+    optimizer: str = "gauss-newton"
     lr: float = 0.05
     ftol: float = 1e-4
 
     def __post_init__(self):
         if self.method not in METHODS:
             raise ConfigError(f"track method {self.method!r}: expected one of {METHODS}")
-        if self.optimizer not in ("lbfgs", "adam"):
-            raise ConfigError(f"track optimizer {self.optimizer!r}: expected 'lbfgs' or 'adam'")
+        if self.optimizer not in OPTIMIZERS:
+            raise ConfigError(f"track optimizer {self.optimizer!r}: expected one of {OPTIMIZERS}")
         if self.iterations < 0 or self.window < 1 or self.overlap < 0:
             raise ConfigError("track iterations must be >= 0, window >= 1 and overlap >= 0")
-        for name in ("w_marker", "w_torque", "w_power", "w_smooth", "w_limits", "s0_q_bound",
+        for name in ("w_marker", "w_torque", "w_power", "w_smooth", "w_limits", "w_s0", "s0_q_bound",
                      "s0_v_bound", "kp", "lr", "ftol"):
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"track {name} = {getattr(self, name)} must be >= 0")
@@ -190,7 +199,12 @@ def pd_warm_start(physics, x0: np.ndarray, x_ref: np.ndarray, kp: float) -> np.n
 
 
 class _Scaler:
-    """Scaling inside the loss: identity, or gaitdrake.scaling.fit over all frames so far."""
+    """Scaling inside the loss: identity, or gaitdrake.scaling.fit over the whole trial.
+
+    A window alone is too short to determine (α, β, γ) (the pelvis barely moves on some axes
+    within 0.2 s, so β and γ trade off wildly), so the fit always spans the whole trial: the
+    committed simulated frames before the window and the IK model markers after it (`context`).
+    """
 
     def __init__(self, enabled: bool):
         self.enabled = enabled
@@ -198,24 +212,28 @@ class _Scaler:
             from . import scaling
             self.scaling = scaling
 
-    def __call__(self, p_sim, p_fb, meas, mask):
-        """p_sim [T, M, 3], p_fb [T, 3], meas [T, M, 3], mask [T, M] (tensors) -> x̂, (α, β, γ)."""
+    def __call__(self, p_sim, p_fb, meas, mask, context=None):
+        """p_sim [T, M, 3], p_fb [T, 3], meas [T, M, 3], mask [T, M] (tensors); context = (before,
+        after), each None or such a 4-tuple of other frames -> x̂ [T, M, 3] and (α, β, γ) [3] each.
+        """
         import torch
 
         if not self.enabled:
             one = torch.ones(3, dtype=p_sim.dtype)
             return p_sim, (one, one, torch.zeros(3, dtype=p_sim.dtype))
-        a, b, g = self.scaling.fit(p_sim[None], p_fb[None], meas[None], mask[None])
+        before, after = context or (None, None)
+        groups = [c for c in (before, (p_sim, p_fb, meas, mask), after) if c is not None]
+        p_all, fb_all, m_all, k_all = (torch.cat([g[i] for g in groups]) for i in range(4))
+        a, b, g = self.scaling.fit(p_all[None], fb_all[None], m_all[None], k_all[None])
         x_hat = self.scaling.apply(p_sim[None], p_fb[None], a, b, g)[0]
         return x_hat, (a[0], b[0], g[0])
 
 
 def _shoot_window(physics, config: TrackConfig, x_start, u_init, meas, mask, idx, scaler,
-                  prev, free_s0: bool, u_before):
+                  context, free_s0: bool, u_before):
     """Optimise one window. x_start [42], u_init [W, 15], meas [W+1, M, 3] (frame 0 = x_start's),
-    mask [W+1, M], idx [M] model indices of the trial's markers, prev = (p_sim, p_fb, meas, mask)
-    tensors of committed frames (scaling context), u_before [15] or None (smoothness across the
-    window seam). Returns (x [W+1, 42], u [W, 15], loss history, converged).
+    mask [W+1, M], idx [M] model indices of the trial's markers, context: the scaling fit's other
+    frames (see _Scaler), u_before [15] or None (smoothness across the window seam). Returns (x [W+1, 42], u [W, 15], loss history, converged).
     """
     import torch
 
@@ -246,12 +264,7 @@ def _shoot_window(physics, config: TrackConfig, x_start, u_init, meas, mask, idx
         p = physics.markers(X[:, :L.nq])[:, idx]
         fb = X[:, L.base_xyz_q]
         rows = slice(0 if free_s0 else 1, None)  # a fixed start state's markers are not ours to fit
-        ps, fbs, ms, mk = p[rows], fb[rows], meas_t[rows], mask_t[rows]
-        if prev is not None:
-            ps, fbs = torch.cat([prev[0], ps]), torch.cat([prev[1], fbs])
-            ms, mk = torch.cat([prev[2], ms]), torch.cat([prev[3], mk])
-        x_hat, _ = scaler(ps, fbs, ms, mk)
-        x_hat = x_hat[-(X.shape[0] - rows.start):]
+        x_hat, _ = scaler(p[rows], fb[rows], meas_t[rows], mask_t[rows], context)
         m = mask_t[rows].to(torch.float64)
         err = ((x_hat - meas_t[rows]) ** 2).sum(-1)
         marker = (err * m).sum() / m.sum().clamp(min=1.0) / CM2
@@ -264,6 +277,8 @@ def _shoot_window(physics, config: TrackConfig, x_start, u_init, meas, mask, idx
         loss = (config.w_marker * marker + config.w_torque * (un ** 2).mean()
                 + config.w_power * (un * X[1:, jv]).abs().mean()
                 + config.w_limits * (viol ** 2).mean())
+        if free_s0:
+            loss = loss + config.w_s0 * (torch.tanh(a) ** 2).mean()
         if du.shape[0]:
             loss = loss + config.w_smooth * (du ** 2).mean()
         return loss, X, U
@@ -329,9 +344,17 @@ def track_shooting(physics, p_WM: np.ndarray, mask: np.ndarray, marker_names,
         x_ik = ik_states(sk, meas, mask, marker_names)
     T = meas.shape[0] - 1
     scaler = _Scaler(config.fit_scaling)
+    if config.optimizer == "gauss-newton":
+        from .track_ms import gauss_newton_window as window_fn
+    else:
+        window_fn = _shoot_window
     x_all, u_all = [x_ik[0].copy()], []
     u_pd_all = []
     history, converged = [], True
+    with torch.no_grad():  # the IK's model markers stand in for frames not yet tracked
+        X_ik = torch.from_numpy(x_ik)
+        ik_frames = (physics.markers(X_ik[:, :L.nq])[:, idx], X_ik[:, L.base_xyz_q],
+                     torch.from_numpy(meas), torch.from_numpy(mask))
     committed = None  # (p_sim, p_fb, meas, mask) tensors of committed frames
     k0 = 0
     while k0 < T:
@@ -340,9 +363,10 @@ def track_shooting(physics, p_WM: np.ndarray, mask: np.ndarray, marker_names,
         sl = slice(k0, k0 + W + 1)
         u_init = pd_warm_start(physics, x_all[-1], x_ik[sl], config.kp)
         u_pd_all.append(u_init[:commit])
-        X, U, hist, conv = _shoot_window(physics, config, x_all[-1], u_init, meas[sl], mask[sl],
-                                         idx, scaler, committed, free_s0=(k0 == 0),
-                                         u_before=u_all[-1] if u_all else None)
+        future = tuple(f[k0 + W + 1:] for f in ik_frames) if k0 + W < T else None
+        X, U, hist, conv = window_fn(physics, config, x_all[-1], u_init, meas[sl], mask[sl],
+                                     idx, scaler, (committed, future), free_s0=(k0 == 0),
+                                     u_before=u_all[-1] if u_all else None)
         history.append(hist)
         converged &= conv
         if k0 == 0:

@@ -54,14 +54,19 @@ def truth(physics):
     return ro
 
 
+def perturbed_guess(truth, scale=0.02, seed=0):
+    rng = np.random.default_rng(seed)
+    x_guess = truth.x.copy()
+    x_guess[0, :21] += rng.uniform(-scale, scale, 21)
+    x_guess[0, 21:] += rng.uniform(-10 * scale, 10 * scale, 21)
+    return x_guess
+
+
 def test_recovers_own_rollout_from_perturbed_start(physics, truth):
     """Perturbed initial state (q ±2 cm/rad, v ±0.2) and torques without the PD warm start
     (kp = 0 leaves only the damping feed-forward): the fit must still reach ≤ 2 mm."""
-    rng = np.random.default_rng(0)
-    x_guess = truth.x.copy()
-    x_guess[0, :21] += rng.uniform(-0.02, 0.02, 21)
-    x_guess[0, 21:] += rng.uniform(-0.2, 0.2, 21)
-    config = TR.TrackConfig(fit_scaling=False, kp=0.0, iterations=60, window=STEPS, overlap=0)
+    x_guess = perturbed_guess(truth)
+    config = TR.TrackConfig(fit_scaling=False, kp=0.0, iterations=20, window=STEPS, overlap=0)
     mask = np.ones(truth.markers.shape[:2], bool)
     res = TR.track_markers(truth.markers, mask, MARKERS, physics=physics, config=config,
                            x_ik=x_guess)
@@ -80,6 +85,69 @@ def test_recovers_own_rollout_from_perturbed_start(physics, truth):
     # the start state was moved only within its bounds around the guess
     dq = np.abs(ro.x[0, :21] - x_guess[0, :21])
     assert dq.max() <= config.s0_q_bound + 1e-12
+
+
+def test_lbfgs_through_the_torch_vjp_descends(physics, truth):
+    """The torch path (L-BFGS through Physics.step's VJP) from a perturbed start: the loss falls
+    and the markers get closer (a smaller budget than Gauss-Newton: descent, not the optimum)."""
+    steps = 10
+    short = dataclasses.replace(truth, x=truth.x[:steps + 1], u=truth.u[:steps],
+                                markers=truth.markers[:steps + 1],
+                                contact_force=truth.contact_force[:steps],
+                                contact_point=truth.contact_point[:steps])
+    config = TR.TrackConfig(fit_scaling=False, kp=0.0, iterations=10, window=steps, overlap=0,
+                            optimizer="lbfgs")
+    mask = np.ones(short.markers.shape[:2], bool)
+    res = TR.track_markers(short.markers, mask, MARKERS, physics=physics, config=config,
+                           x_ik=perturbed_guess(short, 0.01))
+    (hist,) = res.history
+    assert hist[-1] < 0.2 * hist[0]
+    assert res.marker_rmse_m < 0.5 * res.initial_rmse_m
+
+
+def test_gauss_newton_jacobian_matches_finite_differences(physics, truth):
+    """∂r/∂θ of the Levenberg-Marquardt residuals (markers through the step Jacobians, scaling,
+    regularisers, joint limits, s0 prior) against central differences of the double rollout."""
+    from gaitdrake.track_ms import _Residuals
+
+    W = 3
+    sk = physics.skeleton
+    config = TR.TrackConfig(w_power=1e-2, w_s0=1.0)
+    x0 = truth.x[0].copy()
+    x0[sk.layout.q_index("knee_flexion_l")] = sk.joint_lower[6] + 0.01  # near a limit
+    meas = truth.markers[:W + 1] + 0.003
+    mask = np.ones(meas.shape[:2], bool)
+    mask[2, 4] = False
+    ctx = (None, tuple(torch.from_numpy(a) for a in
+                       (truth.markers[W + 1:], truth.x[W + 1:, sk.layout.base_xyz_q],
+                        truth.markers[W + 1:], np.ones(truth.markers[W + 1:].shape[:2], bool))))
+    R = _Residuals(physics, config, x0, meas, mask, np.arange(20), TR._Scaler(True), ctx, True,
+                   np.full(15, 3.0))
+    theta = np.random.default_rng(1).normal(0.0, 0.3, R.P)
+    X, U, S = R.sensitivities(theta)
+    r, J = R(X, U, theta, S)
+    Xd, Ud = R.simulate(theta)
+    np.testing.assert_allclose(Xd, X, atol=1e-12)
+    np.testing.assert_allclose(R(Xd, Ud, theta)[0], r, atol=1e-14)
+    eps = 1e-6
+    Jfd = np.empty_like(J)
+    for i in range(R.P):
+        e = np.zeros(R.P)
+        e[i] = eps
+        Jfd[:, i] = (R(*R.simulate(theta + e), theta + e)[0]
+                     - R(*R.simulate(theta - e), theta - e)[0]) / (2 * eps)
+    # scaling is held fixed inside the linearisation (variable projection), so compare the
+    # marker rows only with it disabled; every other block must match as is
+    n_marker = 3 * int(mask[R.rows].sum())
+    np.testing.assert_allclose(J[n_marker:], Jfd[n_marker:], atol=1e-6 * np.abs(Jfd).max())
+    R.scaler = TR._Scaler(False)
+    _, J1 = R(X, U, theta, S)
+    for i in range(R.P):
+        e = np.zeros(R.P)
+        e[i] = eps
+        Jfd[:, i] = (R(*R.simulate(theta + e), theta + e)[0]
+                     - R(*R.simulate(theta - e), theta - e)[0]) / (2 * eps)
+    np.testing.assert_allclose(J1, Jfd, atol=1e-6 * np.abs(Jfd).max())
 
 
 def test_default_pipeline_ik_warm_start_windows_and_scaling(physics, truth):

@@ -1,0 +1,209 @@
+"""Jacobian-based tracking: Gauss-Newton shooting windows and multiple shooting (Drake NLP).
+
+Both use the bridge's exact step Jacobians (`Physics.step_jacobians`: A = ∂x_{k+1}/∂x_k,
+Bu = ∂x_{k+1}/∂u_k) and the analytic marker Jacobians of `MarkerKinematics`, so they see the
+curvature of the least-squares tracking problem instead of only its gradient.
+
+Gauss-Newton shooting (`gauss_newton_window`, TrackConfig.optimizer = "gauss-newton"): the same
+parameters and loss as gaitdrake.track's torch shooting, written as residuals r(θ) with the exact
+Jacobian J = ∂r/∂θ from the forward sensitivities S_{k+1} = A_k S_k + Bu_k ∂u_k/∂θ, minimised by
+Levenberg-Marquardt. Trial points are evaluated by the cheap double simulation; Jacobians
+(AutoDiffXd) only at accepted points. Differences from the torch loss: the power term is squared
+(u q̇)² instead of |u q̇| (least squares needs a smooth residual), and the scaling (α, β, γ) is
+refitted at every evaluation and held fixed inside each linearisation (variable projection: at
+the optimal scaling, its own gradient contribution vanishes).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .errors import DivergenceError
+from .skeleton import MarkerKinematics
+
+CM2 = 1e-4  # (1 cm)² in m², as in gaitdrake.track
+MAX_STEP = 0.3  # largest change of a tanh-space parameter per Gauss-Newton step
+
+
+class _Residuals:
+    """Residuals of one window and their Jacobian. See gauss_newton_window for the arguments."""
+
+    def __init__(self, physics, config, x_start, meas, mask, idx, scaler, context, free_s0, u_before):
+        sk = physics.skeleton
+        self.physics, self.config, self.sk, self.L = physics, config, sk, sk.layout
+        self.fk = MarkerKinematics(sk)
+        self.x_start, self.meas, self.mask = x_start, meas, mask
+        self.idx = np.asarray(idx)
+        self.scaler, self.context, self.free_s0, self.u_before = scaler, context, free_s0, u_before
+        self.bound = np.concatenate([np.full(self.L.nq, config.s0_q_bound),
+                                     np.full(self.L.nv, config.s0_v_bound)])
+        self.lim = sk.torque_limit
+        self.W = meas.shape[0] - 1
+        self.off = self.L.nx if free_s0 else 0  # θ = [a (first window only), w.ravel()]
+        self.P = self.off + self.W * self.L.nu
+        self.rows = np.arange(0 if free_s0 else 1, self.W + 1)
+
+    def unpack(self, theta):
+        a = theta[:self.off] if self.free_s0 else np.zeros(self.L.nx)
+        w = theta[self.off:].reshape(self.W, self.L.nu)
+        x0 = self.x_start + self.bound * np.tanh(a)
+        return x0, self.lim * np.tanh(w), a, w
+
+    def simulate(self, theta):
+        """Double rollout -> X [W+1, 42], U [W, 15], or None if the simulation diverges."""
+        x0, U, _, _ = self.unpack(theta)
+        try:
+            X = self.physics.simulate(x0[None], U[None])[0].x
+        except DivergenceError:
+            return None
+        return (X, U) if np.isfinite(X).all() else None
+
+    def sensitivities(self, theta):
+        """X [W+1, 42], U [W, 15] and S = ∂X/∂θ [W+1, 42, P] from the exact step Jacobians."""
+        x0, U, a, w = self.unpack(theta)
+        L, nu = self.L, self.L.nu
+        S = np.zeros((self.W + 1, L.nx, self.P))
+        if self.free_s0:
+            S[0, :, :L.nx] = np.diag(self.bound * (1 - np.tanh(a) ** 2))
+        du_dw = self.lim * (1 - np.tanh(w) ** 2)  # [W, 15]
+        X = np.empty((self.W + 1, L.nx))
+        X[0] = x0
+        for k in range(self.W):
+            xn, A, Bu = self.physics.step_jacobians(X[k][None], U[k][None])
+            X[k + 1] = xn[0]
+            S[k + 1] = A[0] @ S[k]
+            c = self.off + k * nu
+            S[k + 1, :, c:c + nu] += Bu[0] * du_dw[k]
+        return X, U, S
+
+    def __call__(self, X, U, theta, S=None):
+        """Residual vector r (cost = r·r) and, when S is given, J = ∂r/∂θ [len(r), P]."""
+        import torch
+
+        L, cfg, nu = self.L, self.config, self.L.nu
+        jac = S is not None
+        ps, Js = [], []
+        for k in self.rows:
+            if jac:
+                p, Jp = self.fk.positions_and_jacobian(X[k, :L.nq])
+                Js.append(Jp[self.idx])
+            else:
+                p = self.fk.positions(X[k, :L.nq])
+            ps.append(p[self.idx])
+        p = np.array(ps)
+        fb = X[self.rows][:, L.base_xyz_q]
+        meas, mask = self.meas[self.rows], self.mask[self.rows]
+        with torch.no_grad():
+            _, (al, be, ga) = self.scaler(torch.from_numpy(p), torch.from_numpy(fb),
+                                          torch.from_numpy(meas), torch.from_numpy(mask),
+                                          self.context)
+        al, be, ga = (np.asarray(v, dtype=np.float64) for v in (al, be, ga))
+        x_hat = al * (p - fb[:, None]) + be * fb[:, None] + ga
+        cm = math.sqrt(cfg.w_marker / CM2 / max(1, int(mask.sum())))
+        res = [cm * (x_hat - meas)[mask].ravel()]
+        un = U / self.lim
+        ct = math.sqrt(cfg.w_torque / un.size)
+        res.append(ct * un.ravel())
+        du = np.diff(un, axis=0)
+        if self.u_before is not None:
+            du = np.concatenate([un[:1] - self.u_before / self.lim, du])
+        cs = math.sqrt(cfg.w_smooth / max(1, du.size))
+        res.append(cs * du.ravel())
+        vj = X[1:, L.nq + L.joint_v]
+        cp = math.sqrt(cfg.w_power / un.size)
+        res.append(cp * (un * vj).ravel())
+        qj = X[:, L.joint_q]
+        viol = np.maximum(qj - self.sk.joint_upper, 0) - np.maximum(self.sk.joint_lower - qj, 0)
+        cl = math.sqrt(cfg.w_limits / viol.size)
+        res.append(cl * viol.ravel())
+        if self.free_s0:
+            a = self.unpack(theta)[2]
+            c0 = math.sqrt(cfg.w_s0 / L.nx)
+            res.append(c0 * np.tanh(a))
+        r = np.concatenate(res)
+        if not jac:
+            return r, None
+        # marker rows: ∂x̂/∂q = α (J_m − J_fb) + β J_fb, then through S_q
+        J_fb = np.zeros((3, L.nq))
+        J_fb[np.arange(3), L.base_xyz_q] = 1.0
+        Jm = np.array(Js)  # [R, M, 3, 21]
+        Jx = al[:, None] * (Jm - J_fb) + be[:, None] * J_fb
+        Jr = np.einsum("rmcq,rqp->rmcp", Jx, S[self.rows, :L.nq])[mask].reshape(-1, self.P) * cm
+        w = self.unpack(theta)[3]
+        dun = (1 - np.tanh(w) ** 2)  # ∂(u/τ_max)/∂w [W, 15]
+        W, off = self.W, self.off
+        Jt = np.zeros((W * nu, self.P))
+        Jt[np.arange(W * nu), off + np.arange(W * nu)] = dun.ravel()
+        Jsm = np.zeros((du.shape[0], nu, self.P))
+        k0 = 1 if self.u_before is not None else 0  # row k of du is un[k - k0 + 1] − un[k - k0]
+        for k in range(du.shape[0]):
+            i = k - k0  # index of the earlier torque (−1: the previous window's, a constant)
+            Jsm[k, np.arange(nu), off + (i + 1) * nu + np.arange(nu)] = dun[i + 1]
+            if i >= 0:
+                Jsm[k, np.arange(nu), off + i * nu + np.arange(nu)] = -dun[i]
+        Jpw = un[:, :, None] * S[1:, L.nq + L.joint_v]  # [W, 15, P]
+        Jpw[np.arange(W)[:, None], np.arange(nu)[None], off + np.arange(W * nu).reshape(W, nu)] \
+            += dun * vj
+        Jl = S[:, L.joint_q] * (viol != 0)[..., None]
+        blocks = [Jr, ct * Jt, cs * Jsm.reshape(-1, self.P), cp * Jpw.reshape(-1, self.P),
+                  cl * Jl.reshape(-1, self.P)]
+        if self.free_s0:
+            J0 = np.zeros((L.nx, self.P))
+            J0[np.arange(L.nx), np.arange(L.nx)] = c0 * (1 - np.tanh(a) ** 2)
+            blocks.append(J0)
+        J = np.concatenate(blocks)
+        return r, J
+
+
+def gauss_newton_window(physics, config, x_start, u_init, meas, mask, idx, scaler, context,
+                        free_s0: bool, u_before):
+    """Levenberg-Marquardt on one shooting window; arguments and return as
+    gaitdrake.track._shoot_window: x_start [42], u_init [W, 15] (N m), meas [W+1, M, 3] (m),
+    mask [W+1, M], idx [M] model marker indices, scaler, context (the scaling fit's other frames),
+    free_s0, u_before [15] or None -> (X [W+1, 42], U [W, 15], cost history, converged).
+
+    config.iterations bounds the number of Jacobian evaluations; converged = an accepted step
+    lowered the cost by less than config.ftol (relative), or the gradient vanished.
+    """
+    R = _Residuals(physics, config, x_start, meas, mask, idx, scaler, context, free_s0, u_before)
+    w0 = np.arctanh(np.clip(u_init / R.lim, -0.99, 0.99)).ravel()
+    theta = np.concatenate([np.zeros(R.off), w0])
+    first = R.simulate(theta)
+    if first is None:
+        raise DivergenceError("track: the warm-start torques make the simulation diverge")
+    r, _ = R(*first, theta)
+    cost = float(r @ r)
+    history, converged, lam = [cost], config.iterations == 0, 1e-2
+    for _ in range(config.iterations):
+        X, U, S = R.sensitivities(theta)
+        r, J = R(X, U, theta, S)
+        cost = float(r @ r)
+        H, g = J.T @ J, J.T @ r
+        if np.abs(g).max() < 1e-12:
+            converged = True
+            break
+        d = np.diag(H).copy()
+        accepted = False
+        for _ in range(10):
+            step = np.linalg.solve(H + lam * (d + 1e-6 * d.mean() + 1e-12) * np.eye(R.P), -g)
+            # A trust box in θ: the tanh maps saturate beyond |θ| ~ 2, where a long first step
+            # would strand a parameter on its bound with a vanishing gradient.
+            step[:R.off] *= min(1.0, MAX_STEP / max(np.abs(step[:R.off]).max(initial=0.0), 1e-300))
+            step = np.clip(step, -3 * MAX_STEP, 3 * MAX_STEP)
+            trial = R.simulate(theta + step)
+            new = float(np.sum(R(*trial, theta + step)[0] ** 2)) if trial is not None else math.inf
+            if new < cost:
+                accepted, lam = True, max(lam / 3.0, 1e-9)
+                break
+            lam *= 5.0
+        if not accepted:
+            converged = True  # no descent left at any damping: a (local) minimum
+            break
+        theta = theta + step
+        history.append(new)
+        if cost - new <= config.ftol * cost:
+            converged = True
+            break
+    X, U = R.simulate(theta)
+    return X, U, history, converged
