@@ -64,6 +64,30 @@ def naive_jacobian(engine, x, u):
     return out
 
 
+def ad_eval(engine, x, u, seeded: list[int], others_empty: bool):
+    """One AutoDiffXd batch step with unit derivatives on the `seeded` entries of [x, u]; the
+    other entries get empty derivative vectors (others_empty) or zero vectors of the same size.
+    Shows what the q-dependence costs under AutoDiffXd."""
+    from pydrake.autodiffutils import AutoDiffXd
+    from pydrake.common import Parallelism
+    from pydrake.systems.analysis import BatchEvalUniquePeriodicDiscreteUpdate
+
+    z = np.concatenate([x, u], axis=1)
+    k = len(seeded)
+    eye = np.eye(k)
+    z_ad = np.empty((z.shape[1], z.shape[0]), dtype=object)
+    for b in range(z.shape[0]):
+        for i in range(z.shape[1]):
+            if i in seeded:
+                z_ad[i, b] = AutoDiffXd(z[b, i], eye[seeded.index(i)])
+            else:
+                z_ad[i, b] = AutoDiffXd(z[b, i]) if others_empty else AutoDiffXd(z[b, i], np.zeros(k))
+    nx = x.shape[1]
+    BatchEvalUniquePeriodicDiscreteUpdate(engine.diagram_ad, engine.context_ad,
+                                          np.zeros((1, z.shape[0])), np.asfortranarray(z_ad[:nx]),
+                                          np.asfortranarray(z_ad[nx:]), parallelize=Parallelism(1))
+
+
 def fd_jacobian(engine, x, u, h=1e-7, central=False):
     """[42, 57] finite-difference Jacobian of one element with the double step."""
     z = np.concatenate([x, u])
@@ -133,10 +157,22 @@ def main(argv=None) -> int:
         eng = ph._local
         x, u = states(ph.skeleton, B)
         nfd = 2
+        L = ph.skeleton.layout
+        x_flight = x.copy()
+        x_flight[:, L.base_xyz_q[2]] += 1.0
+        vu = list(range(L.nq, L.nx + L.nu))
         per_element = {"double_step": B, "naive_autodiff": B, "fd_jacobian": nfd,
                        "batch_full_1thread": B, "batch_reduced_1thread": B,
-                       "batch_reduced_2threads": B, "pool_reduced_2workers": B}
+                       "batch_reduced_2threads": B, "pool_reduced_2workers": B,
+                       "batch_reduced_1thread_in_flight": B, "ad_seed_nothing": B,
+                       "ad_seed_v_u_with_empty_q": B, "ad_seed_v_u_with_zero_q": B,
+                       "ad_seed_one_q": B}
         t = interleaved({
+            "batch_reduced_1thread_in_flight": lambda: ph.step_jacobians(x_flight, u),
+            "ad_seed_nothing": lambda: ad_eval(eng, x, u, [], True),
+            "ad_seed_v_u_with_empty_q": lambda: ad_eval(eng, x, u, vu, True),
+            "ad_seed_v_u_with_zero_q": lambda: ad_eval(eng, x, u, vu, False),
+            "ad_seed_one_q": lambda: ad_eval(eng, x, u, [int(L.base_xyz_q[2])], False),
             "double_step": lambda: eng.step(x, u),
             "naive_autodiff": lambda: naive_jacobian(eng, x, u),
             "fd_jacobian": lambda: [fd_jacobian(eng, x[b], u[b]) for b in range(nfd)],
@@ -150,7 +186,8 @@ def main(argv=None) -> int:
         res["double_step_ms"] = ms["double_step"]["median_ms"]
         res["naive_autodiff_step_ms"] = ms["naive_autodiff"]["median_ms"]
         res["fd_jacobian_ms"] = ms["fd_jacobian"]["median_ms"]
-        variants = {k: ms[k] for k in ms if k.startswith(("batch", "pool"))}
+        variants = {k: ms[k] for k in ("batch_full_1thread", "batch_reduced_1thread",
+                                       "batch_reduced_2threads", "pool_reduced_2workers")}
 
         # Accuracy of the shipped method (reduced seeding) vs central differences.
         _, A, Bu = ph.step_jacobians(x[:4], u[:4])
