@@ -8,9 +8,9 @@ actuated rows (the joint torques τ). D is the joint damping declared in the mod
 
 - Marker trials: q, v, v̇ from `gaitdrake.ik`; the contact forces are unknown and estimated by a
   convex QP per frame (Drake MathematicalProgram, Clarabel): forces at the foot spheres whose lowest
-  point is within `contact_window_m` of the ground, inside Coulomb friction cones (Lorentz cones,
-  μ), minimising ‖residual base wrench‖² plus a tiny force regulariser (it picks the least-norm
-  split among spheres).
+  point is within `CONTACT_WINDOW_M` of the ground and slower than `CONTACT_SPEED_M_S`, inside
+  Coulomb friction cones (Lorentz cones, μ), minimising ‖residual base wrench‖² plus a small
+  force regulariser growing with sphere height (it picks the split among spheres).
 - Our rollouts (SAP, time step dt): the simulator's recorded contact forces are used, and the
   residual is a check of the pipeline. The dynamics are evaluated at the point consistent with
   Drake's SAP step: M(q_k)(v_{k+1} − v_k)/dt + C(q_k, v_k) v_k − τ_g(q_k) + D v_{k+1} (bias
@@ -33,7 +33,11 @@ from .errors import DataError
 from .skeleton import GRAVITY, JOINTS, MARKERS, Subject, center_of_mass, load
 
 CONTACT_WINDOW_M = 0.025  # spheres this close to the ground may carry force in the QP
+# ... and only if slower than this horizontally: a swing foot passes within 1-2 cm of the ground
+# (minimum toe clearance) at 3-5 m/s, a foot at heel strike moves at < 1 m/s
+CONTACT_SPEED_M_S = 1.5
 SKATE_CONTACT_M = 0.010  # a marker-trial sphere is "in contact" for skating below this height
+SKATE_MAX_SPEED_M_S = 2.0  # ... and slower than this (faster near-ground passes are swing)
 SKATE_SPEED_M_S = 0.10  # material-point slip speed above which a contact frame "skates"
 FLOAT_TOLERANCE_M = 0.005  # PhysDiff-style: floating counts above 5 mm
 SUPPORT_ACCEL_FRACTION = 0.2  # body needs support when COM a_z + g > 0.2 g
@@ -166,17 +170,20 @@ class _Dynamics:
 
 
 def estimate_contact_forces(dyn: _Dynamics, q, h, p_WC, heights, mu: float,
-                            regularizer: float = 1e-6) -> np.ndarray:
+                            regularizer: float = 1e-6, candidates=None) -> np.ndarray:
     """QP for one frame: contact forces [8, 3] (N, world, on the feet) minimising the base residual.
 
-    h [21]: M v̇ + C v − τ_g + D v; p_WC [8, 3] sphere lowest points; heights [8] (m).
-    Spheres above `CONTACT_WINDOW_M` get no force; the others are in Lorentz friction cones.
+    h [21]: M v̇ + C v − τ_g + D v; p_WC [8, 3] sphere lowest points; heights [8] (m);
+    candidates [8] bool: spheres allowed to carry force (default: those within
+    `CONTACT_WINDOW_M` of the ground). Forces lie in Lorentz friction cones. The regulariser grows
+    with a sphere's height, so that among equally good splits the lowest spheres carry the load.
     """
     from pydrake.solvers import ClarabelSolver, MathematicalProgram
 
     L = dyn.sk.layout
     base = np.concatenate([L.base_w_v, L.base_v_v])
-    near = np.flatnonzero(heights <= CONTACT_WINDOW_M)
+    allowed = heights <= CONTACT_WINDOW_M if candidates is None else np.asarray(candidates, bool)
+    near = np.flatnonzero(allowed)
     f = np.zeros((8, 3))
     if near.size == 0:
         return f
@@ -184,9 +191,11 @@ def estimate_contact_forces(dyn: _Dynamics, q, h, p_WC, heights, mu: float,
     b = h[base]
     prog = MathematicalProgram()
     x = prog.NewContinuousVariables(3 * near.size, "f")
-    # ‖A x − b‖² + ε‖x‖² as ½ xᵀQx + cᵀx
-    prog.AddQuadraticCost(2.0 * (A.T @ A + regularizer * np.eye(A.shape[1])), -2.0 * A.T @ b, x,
-                          is_convex=True)
+    # ‖A x − b‖² + Σ w_i ‖f_i‖² as ½ xᵀQx + cᵀx; at the window's edge a 500 N force costs
+    # as much as a 5 N residual
+    w = regularizer + 1e-4 * (np.clip(heights[near], 0, None) / CONTACT_WINDOW_M) ** 2
+    Q = A.T @ A + np.diag(np.repeat(w, 3))
+    prog.AddQuadraticCost(2.0 * Q, -2.0 * A.T @ b, x, is_convex=True)
     cone = np.array([[0.0, 0.0, mu], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
     for j in range(near.size):
         prog.AddLorentzConeConstraint(cone, np.zeros(3), x[3 * j:3 * j + 3])
@@ -438,17 +447,22 @@ def audit_trial(trial, *, mu: float = 0.8, name: str | None = None, skeleton=Non
     res, tau = np.empty((T, 6)), np.empty((T, L.nu))
     p_low, R, o = np.empty((T, 8, 3)), np.empty((T, 8, 3, 3)), np.empty((T, 8, 3))
     for k in range(T):
-        h = dyn.generalized(ik.q[k], ik.v[k], ik.vdot[k])
         p_low[k], R[k], o[k] = dyn.spheres(ik.q[k])
-        f[k] = estimate_contact_forces(dyn, ik.q[k], h, p_low[k], p_low[k, :, 2], mu)
+    heights = p_low[..., 2]
+    speed = np.linalg.norm(np.gradient(p_low[..., :2], 1.0 / trial.rate_hz, axis=0), axis=-1)
+    candidates = (heights <= CONTACT_WINDOW_M) & (speed <= CONTACT_SPEED_M_S)
+    for k in range(T):
+        h = dyn.generalized(ik.q[k], ik.v[k], ik.vdot[k])
+        f[k] = estimate_contact_forces(dyn, ik.q[k], h, p_low[k], heights[k], mu,
+                                       candidates=candidates[k])
         Jf = sum((dyn.contact_jacobian(ik.q[k], i, p_low[k, i]).T @ f[k, i]
                   for i in np.flatnonzero(np.abs(f[k]).sum(axis=1) > 0)), np.zeros(L.nv))
         gen = h - Jf
         res[k], tau[k] = gen[base], gen[L.joint_v]
-    heights = p_low[..., 2]
     m, series = _metrics(sk, t=ik.times, q=ik.q, qdot_joint=ik.v[:, L.joint_v], tau=tau, f=f,
                          p_force=p_low, heights=heights, p_WC=p_low, R=R, o=o,
-                         skate_contact=heights <= SKATE_CONTACT_M, residual_w=res,
+                         skate_contact=(heights <= SKATE_CONTACT_M) & (speed <= SKATE_MAX_SPEED_M_S),
+                         residual_w=res,
                          rate_hz=trial.rate_hz, mu=mu)
     m["grf_vs_plates"], measured = _plates_vs(trial, ik.times, series, sk.weight_n)
     if measured is not None:

@@ -170,7 +170,9 @@ def _lowpass(x: np.ndarray, rate_hz: float, cutoff_hz: float | None) -> np.ndarr
     if cutoff_hz is None or x.shape[0] < 4 or cutoff_hz >= 0.5 * rate_hz:
         return x.copy()
     b, a = butter(2, cutoff_hz / (0.5 * rate_hz))
-    return filtfilt(b, a, x, axis=0, padlen=min(3 * max(len(a), len(b)), x.shape[0] - 1))
+    # pad by about one cutoff period: the default 9 samples leave edge transients in q̈
+    pad = max(3 * max(len(a), len(b)), int(rate_hz / cutoff_hz))
+    return filtfilt(b, a, x, axis=0, padlen=min(pad, x.shape[0] - 1))
 
 
 def differentiate(q: np.ndarray, rate_hz: float, skeleton) -> tuple[np.ndarray, ...]:

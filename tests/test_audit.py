@@ -202,6 +202,41 @@ def test_3cm_float(skeleton):
     assert r.metrics["residual_force_peak_n"] == pytest.approx(skeleton.weight_n, rel=0.01)
 
 
+def test_marker_pipeline_splits_grf_between_feet(skeleton):
+    """A lateral sway that unloads each foot in turn; one 'plate' per foot reads the simulated
+    per-foot GRF and COP: the per-foot estimate from markers must follow it."""
+    L = skeleton.layout
+    q0 = skeleton.standing_q()[L.joint_q]
+    col = {n: list(L.joint_q).index(L.q_index(n)) for n in
+           ("hip_adduction_l", "hip_adduction_r", "subtalar_inversion_l", "subtalar_inversion_r")}
+
+    def ref(t):
+        q, a = q0.copy(), 0.12 * np.sin(2 * np.pi * 1.5 * t)
+        q[col["hip_adduction_l"]] += a
+        q[col["hip_adduction_r"]] -= a
+        q[col["subtalar_inversion_l"]] -= a
+        q[col["subtalar_inversion_r"]] += a
+        return q
+
+    ro = simulate(skeleton, 120, ref)
+    sim = audit_rollout(ro).series
+    assert sim["grf_l"][:, 2].min() < 1.0 and sim["grf_r"][:, 2].min() < 1.0  # each foot lifts
+
+    def per_foot(key):
+        return np.stack([np.concatenate([sim[f"{key}_{s}"], sim[f"{key}_{s}"][-1:]]) for s in "lr"])
+
+    n = ro.x.shape[0]
+    plates = ForcePlates(grf=per_foot("grf"), cop=per_foot("cop"), free_moment=np.zeros((2, n)),
+                         rate_hz=1.0 / ro.dt)
+    trial = Trial(marker_names=MARKERS, p_WM=ro.markers, mask=np.ones(ro.markers.shape[:2], bool),
+                  rate_hz=1.0 / ro.dt, height_m=1.75, mass_kg=75.0, force_plates=plates, source="sway")
+    m = audit_trial(trial, smooth_hz=20.0).metrics
+    g = m["grf_vs_plates"]
+    # measured: r_z = 0.97, RMSE_z 5.4 % BW, residual peak 8 N
+    assert g["correlation"]["z"] > 0.9 and g["rmse_pct_bw"]["z"] < 10.0
+    assert m["residual_force_peak_n"] < 20.0
+
+
 def test_ballistic_flight_is_not_floating(skeleton):
     """Feet 10-20 cm up while the whole body falls freely: no floating, and no residual."""
     q = still(skeleton)
