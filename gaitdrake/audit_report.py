@@ -202,7 +202,10 @@ def write_report(report_dir, results: Sequence[AuditResult]) -> Path:
         if normative is not None:
             label = _plot_angles(r, out / f"{stem}_angles.png", plt, normative, r.events)
             lines += ["", f"Joint angles ({label}) against the normative Free-speed band of "
-                      "Schwartz et al. 2008 (mean ± 1 SD):", "", f"![angles]({stem}_angles.png)"]
+                      "Schwartz et al. 2008 (mean ± 1 SD). The curves are the model's joint "
+                      "coordinates; the band uses Plug-in-Gait segment frames, whose pelvis is "
+                      "tilted anteriorly by about 10°, so hip flexion may sit lower by about that "
+                      "much.", "", f"![angles]({stem}_angles.png)"]
         else:
             lines += ["", f"(no normative curves at {NORMATIVE_PATH}: joint-angle band plot left out)"]
         sk = load(Subject(height_m=r.metrics["height_m"], mass_kg=r.mass_kg))
