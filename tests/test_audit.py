@@ -248,6 +248,19 @@ def test_ballistic_flight_is_not_floating(skeleton):
     assert r.metrics["residual_force_peak_n"] < 1.0
 
 
+def test_friction_limits_the_estimated_forces(skeleton):
+    """The whole body accelerating forward at 0.5 m/s² needs m a = 37.5 N of friction: available
+    with μ = 0.8, not with μ = 0.02 (at most ≈ 0.02 W = 14.7 N, so ≈ 23 N stays residual)."""
+    q = still(skeleton)
+    t = np.arange(len(q)) / 100.0
+    q[:, skeleton.layout.base_xyz_q[0]] += 0.5 * 0.5 * t**2
+    trial = marker_trial(skeleton, q)
+    assert audit_trial(trial, mu=0.8, smooth_hz=None).metrics["residual_force_peak_n"] < 1.0
+    low = audit_trial(trial, mu=0.02, smooth_hz=None).metrics
+    assert 20.0 < low["residual_force_peak_n"] < 25.0
+    assert low["friction_cone_violation"] < 1e-6  # the QP stays inside the cones
+
+
 def test_stance_foot_sliding_5mm_per_frame(skeleton):
     q = still(skeleton)
     q[:, skeleton.layout.base_xyz_q[0]] += 0.005 * np.arange(len(q))

@@ -111,3 +111,16 @@ def test_trial_ik_and_bad_inputs(skeleton):
         solve_ik(p, ones, 100.0, skeleton, marker_names=tuple(f"X{i}" for i in range(len(MARKERS))))
     with pytest.raises(DataError, match="unknown marker"):
         solve_ik(p, ones, 100.0, skeleton, weights={"NOSE": 2.0})
+
+
+def test_marker_weights(skeleton):
+    L = skeleton.layout
+    q = motion(skeleton, T=8, seed=3)
+    p = markers_of(skeleton, q)
+    p[:, MARKERS.index("C7")] += [0.05, 0.0, 0.0]  # a 5 cm misplaced marker
+    ones = np.ones(p.shape[:2], bool)
+    biased = solve_ik(p, ones, 100.0, skeleton, smooth_hz=None)
+    ignored = solve_ik(p, ones, 100.0, skeleton, smooth_hz=None, weights={"C7": 0.0})
+    err = lambda r: np.degrees(np.abs(r.q_raw - q)[:, L.joint_q]).max()
+    assert err(ignored) < 0.1 and ignored.marker_rmse_m < 1e-3
+    assert err(biased) > 1.0  # the misplaced marker drags the trunk
