@@ -224,7 +224,7 @@ def _foot_loads(f, p, sides) -> dict[str, np.ndarray]:
     return out
 
 
-def _skating(p_WC, R, o, contact, rate_hz):
+def _skating(p_WC, R, o, contact):
     """Slip of the foot material point under each contacting sphere between adjacent frames.
 
     p_WC [N, 8, 3], R [N, 8, 3, 3], o [N, 8, 3] sphere lowest points and body poses; contact
@@ -278,7 +278,7 @@ def _metrics(sk, *, t, q, qdot_joint, tau, f, p_force, heights, p_WC, R, o, skat
     floating = supported & (lowest > FLOAT_TOLERANCE_M)
     m["floating_max_mm"] = float(lowest[floating].max() * 1e3) if floating.any() else 0.0
     m["floating_frames_pct"] = float(100 * floating.mean())
-    slips = _skating(p_WC, R, o, skate_contact, rate_hz)
+    slips = _skating(p_WC, R, o, skate_contact)
     limit = SKATE_SPEED_M_S / rate_hz
     m["foot_skate_mm_per_frame"] = float(slips.mean() * 1e3) if slips.size else 0.0
     m["foot_skate_peak_mm_per_frame"] = float(slips.max() * 1e3) if slips.size else 0.0
