@@ -122,8 +122,11 @@ def _extrema_times(y: np.ndarray, valid: np.ndarray, rate_hz: float, *, maxima: 
         # Zeni's extrema are flat: a least-squares parabola over a wide window locates the
         # vertex far better than the three samples around the peak when markers are noisy
         a, b = max(k - half, 0), min(k + half + 1, len(raw))
-        tt = np.arange(a, b) - k
-        c2, c1, _ = np.polyfit(tt, raw[a:b], 2)
+        ok = valid[a:b]
+        if ok.sum() < 5:
+            continue
+        tt = (np.arange(a, b) - k)[ok]
+        c2, c1, _ = np.polyfit(tt, raw[a:b][ok], 2)  # measured samples only, not gap fill
         off = -c1 / (2 * c2) if c2 < 0 else 0.0
         out.append((k + float(np.clip(off, -half, half))) / rate_hz)
     return out

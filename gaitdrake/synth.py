@@ -1,0 +1,824 @@
+"""The built-in synthetic corpus: kinematic gait on the skeleton, driven by normative curves.
+
+Joint and pelvis angles come from the Schwartz et al. (2008) normative curves
+(gaitdrake/data/normative.json), interpolated between the five speed classes by dimensionless
+speed, with per-subject style offsets, mild left/right asymmetry and a hip amplitude scaled to
+give the requested stride length (speed x stride time). The pelvis translation, and small
+corrections of every angle, come from a per-frame inverse-kinematics solve (damped Gauss-Newton
+on the skeleton's own contact spheres) that keeps each stance foot's pivot sphere pinned where
+it landed and on the ground (rolling from sphere to sphere, heel to toe), lowers the swing foot
+smoothly to the ground at its strike, and keeps every sphere above ground. Markers are the
+skeleton's forward kinematics plus soft-tissue artefact, ~1 mm noise and occasional gaps.
+
+Clinical (Plug-in-Gait) -> model mapping, signs checked against the model's conventions:
+pelvis pitch = tilt − tilt0 (tilt0: the ASIS-PSIS tilt of the model pelvis at zero pitch, ~7°),
+hip flexion = PiG hip flexion − tilt0 (PiG measures it from the tilted pelvis frame), roll and
+yaw from the two sides' obliquity/rotation curves, knee and ankle as they are, lumbar joints
+counter-rotating the pelvis (trunk upright with a small forward lean), subtalar small.
+"""
+from __future__ import annotations
+
+import functools
+import itertools
+import json
+import math
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from .errors import DataError
+from .records import ForcePlates, GaitEvent, Trial
+from .skeleton import FEET, GRAVITY, JOINTS, MARKERS, MarkerKinematics, Subject, load
+
+NORMATIVE_PATH = Path(__file__).resolve().parent / "data" / "normative.json"
+CLASSES = ("VerySlow", "Slow", "Free", "Fast", "VeryFast")
+# Typical dimensionless speed v / sqrt(g L) of each class (L: leg length = hip joint centre
+# height). ASSUMPTION: the class midpoints of equal-width bins over 0.1-0.75, consistent with
+# Schwartz et al. 2008 grouping children by dimensionless speed; not copied from the paper.
+CLASS_SPEED = (0.16, 0.30, 0.43, 0.57, 0.70)
+# Stance fraction per class. ASSUMPTION: the usual decline of stance with speed
+# (about 0.60 at free speed; e.g. Perry & Burnfield 2010), not read from the curves.
+CLASS_STANCE = (0.66, 0.63, 0.60, 0.58, 0.56)
+# Soft-tissue artefact amplitude per marker (m): thigh and shank wobble most (Leardini et al.
+# 2005, Gait Posture 21:212 report up to 1-3 cm on the thigh; we stay mild).
+STA_AMPLITUDE_M = {"THI": 0.006, "KNE": 0.004, "TIB": 0.005, "ASI": 0.002, "PSI": 0.002,
+                   "ANK": 0.002, "HEE": 0.0015, "TOE": 0.0015, "C7": 0.002, "T10": 0.002,
+                   "CLAV": 0.002, "STRN": 0.002}
+# Weights of the per-frame IK: angles track their targets (per rad); contact rows (per m) are
+# five orders stiffer, so pins hold to ~0.01 mm while angles give way.
+W_ANGLE, W_CONTACT = 1.0, 1.0e5
+# Joint limits: stiff, but ten times softer than contact, so that where a long step cannot be
+# reached within the limits the feet still hold and the limit gives (reported in the notes).
+W_LIMIT = 1.0e4
+# Relative tracking weight of the leg that adapts (trailing in double support, or landing).
+SOFT_LEG = 0.01
+# A sphere counts as touching (joins a stance foot's pins) or lifting at this distance (m).
+TOUCH_M = 1e-6
+# Minimum foot clearance in mid swing (m); measured minimum toe clearance is 1-2 cm
+# (Winter 1992, Phys Ther 72:45).
+CLEARANCE_M = 0.01
+# Largest Gauss-Newton step (rad or m) per iteration.
+MAX_STEP = 0.2
+# Vertical heel speed at the strike (m/s); measured values are 0.1-0.5 m/s.
+HEEL_STRIKE_VZ = 0.25
+# Time constant (s) over which a constraint's correction of the angles fades once it is released.
+DEVIATION_TAU_S = 0.1
+LEG_JOINTS = ("hip_flexion", "hip_adduction", "hip_rotation", "knee_flexion",
+              "ankle_dorsiflexion", "subtalar_inversion")
+
+
+@functools.lru_cache(maxsize=1)
+def normative() -> dict:
+    """The compacted normative curves: {class: {variable: (mean [51], sd [51])}} in degrees."""
+    d = json.loads(NORMATIVE_PATH.read_text())
+    out = {c: {k: (np.array(v["mean"]), np.array(v["sd"])) for k, v in d["curves"][c].items()}
+           for c in CLASSES}
+    return {"percent": np.array(d["percent_of_cycle"], float), "curves": out,
+            "source": d["source"], "licence": d["licence"]}
+
+
+@dataclass(frozen=True)
+class SynthSubject:
+    """A synthetic walker: name, height_m (m), mass_kg (kg), asymmetry (-0.2..0.2, signed: left
+    amplitude scaled by 1 − a/2, right by 1 + a/2, left phase shifted by a/20 of a cycle),
+    style_seed (per-subject offsets of the curves, in units of their SD), trunk_lean_deg."""
+
+    name: str
+    height_m: float
+    mass_kg: float
+    asymmetry: float = 0.0
+    style_seed: int = 0
+    trunk_lean_deg: float = 3.0
+
+
+@dataclass(frozen=True)
+class SynthResult:
+    """A generated trial and its ground truth.
+
+    trial: the Trial (markers with artefact, noise and gaps; events; force plates)
+    q: [T, 21] true configurations (rad, m) in the overground frame (before any treadmill shift)
+    stance: [T, 2] bool, True while the foot (FEET order: l, r) is pinned to the ground
+    speed_m_s: achieved mean pelvis speed over whole strides (m/s); stride_length_m (m)
+    cadence_steps_per_min: exact (the generator's clock)
+    """
+
+    trial: Trial
+    q: np.ndarray
+    stance: np.ndarray
+    speed_m_s: float
+    stride_length_m: float
+    cadence_steps_per_min: float
+
+
+def _smoothstep(x):
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3 - 2 * x)
+
+
+def _class_weights(v_star: float) -> np.ndarray:
+    """[5] weights of the speed classes for dimensionless speed v_star (linear, clamped)."""
+    w = np.zeros(len(CLASSES))
+    x = float(np.clip(v_star, CLASS_SPEED[0], CLASS_SPEED[-1]))
+    i = int(np.clip(np.searchsorted(CLASS_SPEED, x) - 1, 0, len(CLASSES) - 2))
+    a = (x - CLASS_SPEED[i]) / (CLASS_SPEED[i + 1] - CLASS_SPEED[i])
+    w[i], w[i + 1] = 1 - a, a
+    return w
+
+
+class _Curves:
+    """Periodic normative curves blended by class weights: value(var, phase [N]) in rad."""
+
+    def __init__(self, weights: np.ndarray, offsets: dict, scales: dict):
+        n = normative()
+        self.pct = n["percent"] / 100.0
+        self.mean = {}
+        for var in n["curves"]["Free"]:
+            m = sum(w * n["curves"][c][var][0] for w, c in zip(weights, CLASSES))
+            sd = sum(w * n["curves"][c][var][1] for w, c in zip(weights, CLASSES))
+            avg = m.mean()
+            self.mean[var] = np.radians(avg + scales.get(var, 1.0) * (m - avg)
+                                        + offsets.get(var, 0.0) * sd.mean())
+
+    def __call__(self, var: str, phase: np.ndarray, amp: float = 1.0) -> np.ndarray:
+        y = self.mean[var]
+        avg = y.mean()
+        # the curve's last row (100 %) repeats the first: interpolate periodically on [0, 1)
+        v = np.interp(np.mod(phase, 1.0), self.pct, y)
+        return avg + amp * (v - avg)
+
+
+def _leg_length(sk) -> float:
+    """Hip joint centre height above the soles in the zero pose (m)."""
+    plant = sk.plant
+    ctx = plant.CreateDefaultContext()
+    femur = plant.GetBodyByName("femur_r") if plant.HasBodyNamed("femur_r") else None
+    hip = (plant.EvalBodyPoseInWorld(ctx, femur).translation() if femur is not None
+           else np.zeros(3))
+    low = min(plant.EvalBodyPoseInWorld(ctx, plant.get_body(s.body_index)).multiply(s.p_BS)[2]
+              - s.radius for s in sk.foot_spheres)
+    return float(hip[2] - low)
+
+
+def _tilt0(sk) -> float:
+    """PiG pelvic tilt (rad) of the model pelvis at zero pitch, from its ASIS and PSIS markers."""
+    p = MarkerKinematics(sk).positions(np.zeros(sk.layout.nq))
+    asis = 0.5 * (p[MARKERS.index("LASI")] + p[MARKERS.index("RASI")])
+    psis = 0.5 * (p[MARKERS.index("LPSI")] + p[MARKERS.index("RPSI")])
+    return math.atan2(psis[2] - asis[2], asis[0] - psis[0])
+
+
+class _Feet:
+    """Contact-sphere kinematics of both feet: centres [2, 4, 3] and Jacobians [2, 4, 3, 21]."""
+
+    def __init__(self, sk):
+        from pydrake.multibody.tree import JacobianWrtVariable
+
+        self.plant = sk.plant
+        self.ctx = self.plant.CreateDefaultContext()
+        self.kqdot = JacobianWrtVariable.kQDot
+        self.bodies = [self.plant.GetBodyByName(FEET[s]) for s in ("l", "r")]
+        self.p_BS = [np.stack([f.p_BS for f in sk.foot_spheres if f.side == s], axis=1)
+                     for s in ("l", "r")]  # [3, 4]
+        self.radius = np.array([[f.radius for f in sk.foot_spheres if f.side == s]
+                                for s in ("l", "r")])  # [2, 4]
+
+    def eval(self, q, jac: bool = True):
+        self.plant.SetPositions(self.ctx, q)
+        world = self.plant.world_frame()
+        c = np.empty((2, 4, 3))
+        J = np.empty((2, 4, 3, len(q))) if jac else None
+        for f, body in enumerate(self.bodies):
+            X = self.plant.EvalBodyPoseInWorld(self.ctx, body)
+            c[f] = (X.rotation().matrix() @ self.p_BS[f]).T + X.translation()
+            if jac:
+                Jf = self.plant.CalcJacobianTranslationalVelocity(
+                    self.ctx, self.kqdot, body.body_frame(), self.p_BS[f], world, world)
+                J[f] = Jf.reshape(4, 3, -1)  # Drake stacks the points' 3-row blocks
+        return c, J
+
+
+def _nominal(sk, subject: SynthSubject, speed: float, cadence: float, t: np.ndarray,
+             phase0: float, hip_amp: float, rng_style, rng_trial):
+    """Nominal q [T, 21] (pelvis translation zero), phases [T, 2] (l, r) and stance fraction."""
+    L = sk.layout
+    v_star = speed / math.sqrt(GRAVITY * _leg_length(sk))
+    w = _class_weights(v_star)
+    stance = float(w @ np.array(CLASS_STANCE))
+    variables = ("pelvis_tilt", "pelvis_obliquity", "pelvis_rotation", "hip_flexion",
+                 "hip_adduction", "hip_rotation", "knee_flexion", "ankle_dorsiflexion")
+    offsets = {v: 0.35 * rng_style.standard_normal() + 0.08 * rng_trial.standard_normal()
+               for v in variables}
+    scales = {v: 1.0 + 0.08 * rng_style.standard_normal() for v in variables}
+    scales["hip_flexion"] = hip_amp * scales["hip_flexion"]
+    curves = _Curves(w, offsets, scales)
+    f = cadence / 120.0  # strides per second
+    a = subject.asymmetry
+    ph_r = phase0 + f * t
+    ph_l = ph_r - 0.5 - a / 20.0
+    amp = {"r": 1 + a / 2, "l": 1 - a / 2}
+    tilt0 = _tilt0(sk)
+    q = np.zeros((len(t), L.nq))
+    tilt = 0.5 * (curves("pelvis_tilt", ph_r, amp["r"]) + curves("pelvis_tilt", ph_l, amp["l"]))
+    roll = 0.5 * (curves("pelvis_obliquity", ph_l, amp["l"]) - curves("pelvis_obliquity", ph_r, amp["r"]))
+    yaw = 0.5 * (curves("pelvis_rotation", ph_r, amp["r"]) - curves("pelvis_rotation", ph_l, amp["l"]))
+    # the curves' mean rotation/obliquity would make the walker turn or lean: keep the average 0
+    roll -= roll.mean()
+    yaw -= yaw.mean()
+    pitch = tilt - tilt0
+    q[:, L.q_index("pelvis_rx")] = roll
+    q[:, L.q_index("pelvis_ry")] = pitch
+    q[:, L.q_index("pelvis_rz")] = yaw
+    for side, ph in (("l", ph_l), ("r", ph_r)):
+        q[:, L.q_index(f"hip_flexion_{side}")] = curves("hip_flexion", ph, amp[side]) - tilt0
+        q[:, L.q_index(f"hip_adduction_{side}")] = curves("hip_adduction", ph, amp[side])
+        q[:, L.q_index(f"hip_rotation_{side}")] = curves("hip_rotation", ph, amp[side])
+        q[:, L.q_index(f"knee_flexion_{side}")] = curves("knee_flexion", ph, amp[side])
+        q[:, L.q_index(f"ankle_dorsiflexion_{side}")] = curves("ankle_dorsiflexion", ph, amp[side])
+        q[:, L.q_index(f"subtalar_inversion_{side}")] = math.radians(1.5 * rng_style.standard_normal())
+    lean = math.radians(subject.trunk_lean_deg)
+    # lumbar extension tips the trunk backwards, pelvis pitch forwards: their difference is the lean
+    q[:, L.q_index("lumbar_extension")] = pitch - lean
+    q[:, L.q_index("lumbar_bending")] = -roll
+    q[:, L.q_index("lumbar_rotation")] = -1.3 * yaw
+    lo = np.full(L.nq, -np.inf); hi = np.full(L.nq, np.inf)
+    lo[L.joint_q] = sk.joint_lower; hi[L.joint_q] = sk.joint_upper
+    return np.clip(q, lo, hi), np.stack([ph_l, ph_r], axis=1), stance
+
+
+def _solve_frame(feet, q0, target, track, lo, hi, pins, landing, floor, iters=10):
+    """Damped Gauss-Newton for one frame's configuration.
+
+    q0: [21] start; target: [21] angle targets; track: [21] tracking weights (0 for the pelvis
+    translation); lo, hi: [21] joint limits (rad); pins: {foot: {sphere: anchor [3] centre
+    position (m)}}; landing: {foot: (sphere, target centre [3] (m))}; floor: {foot: height
+    (m)}: spheres of an unpinned foot (but its landing sphere) are kept at least that high.
+    Returns (q [21], sphere centres [2, 4, 3] at q).
+    """
+    q = q0.copy()
+    n = len(q)
+    active = set()
+    for _ in range(iters):
+        c, J = feet.eval(q)
+        rows, res = [np.diag(track)], [track * (q - target)]
+        for f, spheres in pins.items():
+            for s, anchor in spheres.items():
+                rows.append(W_CONTACT * J[f, s]); res.append(W_CONTACT * (c[f, s] - anchor))
+        bottom = c[:, :, 2] - feet.radius
+        for f, (s, centre) in landing.items():
+            rows.append(W_CONTACT * J[f, s]); res.append(W_CONTACT * (c[f, s] - centre))
+        for f, h in floor.items():
+            for s in np.flatnonzero(bottom[f] < h):
+                if not (f in landing and s == landing[f][0]):
+                    active.add((f, s))
+        # a floor row once needed stays for the rest of the solve: dropping it as soon as the
+        # sphere is lifted makes Gauss-Newton flip between two states
+        for f, s in sorted(active):
+            rows.append(W_CONTACT * J[f, s, 2][None]); res.append(W_CONTACT * np.array([bottom[f, s] - floor[f]]))
+        out = np.flatnonzero((q < lo) | (q > hi))
+        if len(out):
+            E = np.zeros((len(out), n)); E[np.arange(len(out)), out] = W_LIMIT
+            rows.append(E); res.append(W_LIMIT * (q[out] - np.clip(q[out], lo[out], hi[out])))
+        A = np.vstack(rows); b = np.concatenate(res)
+        dq = np.linalg.solve(A.T @ A + 1e-8 * np.eye(n), -A.T @ b)
+        big = np.max(np.abs(dq))
+        if big > MAX_STEP:  # conflicting rows can overshoot: keep Gauss-Newton local
+            dq *= MAX_STEP / big
+        q += dq
+        if big < 1e-7:
+            break
+    c, _ = feet.eval(q, jac=False)
+    return q, c
+
+
+def _single_support(feet, target, pins, landing, floor, xyz, lo, hi):
+    """The exact solution when one pinned foot and nothing else constrains the frame: the angles
+    are their targets and the pelvis translation puts the pivot on its anchor. (None, None) when
+    that does not hold (double support, landing, a swing sphere below ground, a limit)."""
+    if len(pins) != 1 or landing or np.any(target < lo) or np.any(target > hi):
+        return None, None
+    (f, spheres), = pins.items()
+    if len(spheres) != 1:
+        return None, None
+    (s, anchor), = spheres.items()
+    q = target.copy()
+    c, _ = feet.eval(q, jac=False)
+    q[xyz] += anchor - c[f, s]
+    c = c + (anchor - c[f, s])
+    if (np.any(c[1 - f, :, 2] - feet.radius[1 - f] < floor.get(1 - f, 0.0))
+            or np.any(c[f, :, 2] - feet.radius[f] < -TOUCH_M)):
+        return None, None
+    return q, c
+
+
+def _solve_contacts(feet, start, target, wk, lo, hi, pins, landing, floor, xyz):
+    """Solve a frame with an active set of pinned spheres per stance foot (updated in place).
+
+    A sphere that would sink below the ground joins the set, pinned where it touched (the foot
+    rolls onto it); a pinned sphere leaves when, without it, it would rise while no other sphere
+    of that foot sinks (heel off, toe off). Returns (q [21], sphere centres [2, 4, 3]).
+    """
+    def solve(p):
+        q, c = _single_support(feet, target, p, landing, floor, xyz, lo, hi)
+        return (q, c) if q is not None else _solve_frame(feet, start, target, wk, lo, hi, p,
+                                                         landing, floor)
+
+    q, c = solve(pins)
+    for _ in range(8):
+        changed = False
+        for f, spheres in pins.items():
+            b = c[f, :, 2] - feet.radius[f]
+            for s in range(4):
+                if s not in spheres and b[s] < -TOUCH_M:
+                    spheres[s] = np.array([c[f, s, 0], c[f, s, 1], feet.radius[f, s]])
+                    changed = True
+        if changed:
+            q, c = solve(pins)
+            continue
+        for f, spheres in pins.items():
+            # three pinned spheres fix a foot, so the heel can only come off together with
+            # whatever else is about to lift: try single spheres first, then pairs
+            held = sorted(spheres)
+            groups = [(s,) for s in held]
+            if len(held) >= 3:
+                groups += list(itertools.combinations(held, 2))
+            for group in groups:
+                if len(group) == len(held):
+                    continue
+                trial = {g: dict(v) for g, v in pins.items()}
+                for s in group:
+                    del trial[f][s]
+                q2, c2 = solve(trial)
+                b2 = c2[f, :, 2] - feet.radius[f]
+                if (all(b2[s] > TOUCH_M for s in group)
+                        and not np.any(np.delete(b2, list(trial[f])) < -TOUCH_M)):
+                    for s in group:
+                        del spheres[s]
+                    q, c = q2, c2
+                    changed = True
+                    break
+        if not changed:
+            break
+    return q, c
+
+
+def _walk(sk, q_nom, phases, stance_frac, dt, land_window=0.12):
+    """Per-frame IK over a nominal trajectory.
+
+    q_nom: [N, 21]; phases: [N, 2] gait phase (cycles) of the l and r foot, 0 at its strike;
+    stance_frac: fraction of the cycle in stance; dt: frame step (s). The first frame must be in single support.
+    Returns q [N, 21] and stance [N, 2] bool.
+    """
+    L = sk.layout
+    feet = _Feet(sk)
+    N = len(q_nom)
+    track = np.full(L.nq, W_ANGLE); track[L.base_xyz_q] = 0.0
+    leg_q = [np.array([L.q_index(f"{j}_{side}") for j in LEG_JOINTS]) for side in ("l", "r")]
+    lo = np.full(L.nq, -np.inf); hi = np.full(L.nq, np.inf)
+    lo[L.joint_q] = sk.joint_lower; hi[L.joint_q] = sk.joint_upper
+    cyc = np.mod(phases, 1.0)
+    in_stance = cyc < stance_frac
+    if in_stance[0].all() or not in_stance[0].any():
+        raise ValueError("the walk must start in single support")
+    q = np.empty_like(q_nom)
+    # first frame: put the stance foot's lowest sphere on the ground below the pelvis
+    q0 = q_nom[0].copy()
+    c, _ = feet.eval(q0, jac=False)
+    f0 = int(np.flatnonzero(in_stance[0])[0])
+    s0 = int(np.argmin(c[f0, :, 2] - feet.radius[f0]))
+    q0[L.base_xyz_q] += np.array([0.0, 0.0, feet.radius[f0, s0]]) - np.array([0.0, 0.0, c[f0, s0, 2]])
+    pins = {f0: {s0: np.array([c[f0, s0, 0], c[f0, s0, 1], feet.radius[f0, s0]])}}
+    prev_c, prev2_c = feet.eval(q0, jac=False)[0], None
+    land = {}  # foot -> (sphere, centre [3] and velocity [3] (m, m/s) when the landing began)
+    fade = math.exp(-dt / DEVIATION_TAU_S)
+    stride_s = dt / max(float(np.median(np.diff(phases[:, 1]))), 1e-9)
+    window_s = land_window * stride_s
+    qk = q0
+    for k in range(N):
+        for f in range(2):
+            if in_stance[k, f] and f not in pins and k > 0:  # strike: pin where it touched
+                s = land[f][0] if f in land else int(np.argmin(prev_c[f, :, 2] - feet.radius[f]))
+                pins[f] = {s: np.array([prev_c[f, s, 0], prev_c[f, s, 1], feet.radius[f, s]])}
+                land.pop(f, None)
+            elif not in_stance[k, f] and f in pins:  # foot off
+                del pins[f]
+        landing = {}
+        for f in range(2):
+            if not in_stance[k, f] and cyc[k, f] > 1 - land_window:
+                if f not in land:
+                    # land on the sphere that is lowest in the curves' pose at the strike
+                    ahead = np.flatnonzero(in_stance[k:, f])
+                    k_s = k + ahead[0] if len(ahead) else N - 1
+                    c_nom, _ = feet.eval(q_nom[k_s], jac=False)  # pelvis translation 0
+                    s = int(np.argmin(c_nom[f, :, 2] - feet.radius[f]))
+                    v0 = (prev_c[f, s] - prev2_c[f, s]) / dt if prev2_c is not None else np.zeros(3)
+                    # aim where the curves would put the foot: its place relative to the pelvis
+                    # at the strike, the pelvis carried on at its present velocity
+                    xyz = L.base_xyz_q
+                    v_pel = (q[k - 1, xyz] - q[k - 2, xyz]) / dt if k > 1 else np.zeros(3)
+                    aim = q[k - 1, xyz] + v_pel * (k_s - k + 1) * dt + c_nom[f, s]
+                    land[f] = (s, prev_c[f, s].copy(), v0, aim)
+                s, p0, v0, aim = land[f]
+                tau = (cyc[k, f] - (1 - land_window)) / land_window
+                landing[f] = (s, _landing_target(p0, v0, aim, feet.radius[f, s], tau, window_s))
+        # targets carry the previous frame's deviation from the curves, fading with DEVIATION_TAU_S:
+        # constraints that start or stop (strike, foot off, landing) then move the body smoothly
+        target = q_nom[k] + (fade * (q[k - 1] - q_nom[k - 1]) if k else 0.0)
+        target[L.base_xyz_q] = 0.0
+        # the trailing foot in double support, and a landing foot, adapt with their own leg:
+        # the pelvis and the supporting leg keep the curves, so the pelvis path stays smooth
+        # The say over the pelvis passes smoothly from the trailing leg to the leading one: the
+        # supporting leg softens while the other lands, and over double support (progress p)
+        # the weights go to 1 (leading) and SOFT_LEG (trailing), so the pelvis keeps moving at a
+        # strike and a released leg carries no correction of its own.
+        wk = track.copy()
+        floor = {}
+        for f in range(2):
+            if f not in pins:  # a swing leg adapts to clear the ground
+                wk[leg_q[f]] = W_ANGLE * SOFT_LEG
+                swing = (cyc[k, f] - stance_frac) / max(1 - land_window - stance_frac, 1e-9)
+                if f in landing:  # the rest of the foot stays off the ground until the strike
+                    tau = (cyc[k, f] - (1 - land_window)) / land_window
+                    floor[f] = CLEARANCE_M * (1 - tau) ** 2
+                else:
+                    floor[f] = CLEARANCE_M * _smoothstep(swing / 0.15)
+        for f in landing:  # the supporting leg starts to give way before the strike too
+            tau = (cyc[k, f] - (1 - land_window)) / land_window
+            wk[leg_q[1 - f]] = W_ANGLE * SOFT_LEG ** (0.5 * tau)
+        if len(pins) == 2:
+            lead = int(np.argmin(cyc[k]))
+            p = cyc[k, lead] / max(cyc[k, lead] + stance_frac - cyc[k, 1 - lead], 1e-9)
+            wk[leg_q[lead]] = W_ANGLE * SOFT_LEG ** (1 - p)
+            wk[leg_q[1 - lead]] = W_ANGLE * SOFT_LEG ** (0.5 + 0.5 * p)
+        start = 2 * q[k - 1] - q[k - 2] if k > 1 else (q[k - 1] if k else q0)
+        qk, c = _solve_contacts(feet, start, target, wk, lo, hi, pins, landing, floor, L.base_xyz_q)
+        q[k] = qk
+        prev_c, prev2_c = c, prev_c
+    return q, in_stance
+
+
+def _landing_target(p0, v0, aim, radius, tau, window_s):
+    """Centre [3] (m) of a landing sphere at fraction tau of the landing window (window_s, s).
+
+    Cubic Hermite from where the sphere was (p0 [3], moving at v0 [3] m/s) to the ground
+    (centre at its radius) below `aim` [3] (m), arriving at rest horizontally (so the
+    stance pin starts without slip) and at HEEL_STRIKE_VZ downwards (so the heel does not skim
+    the ground before the strike).
+    """
+    tau = float(np.clip(tau, 0.0, 1.0))
+    h00, h10, h01 = 2 * tau**3 - 3 * tau**2 + 1, tau**3 - 2 * tau**2 + tau, -2 * tau**3 + 3 * tau**2
+    h11 = tau**3 - tau**2
+    p1 = np.array([aim[0], aim[1], radius])
+    m0, m1 = window_s * v0, np.zeros(3)
+    # vertical tangents clamped so that the descent is monotone (Fritsch & Carlson 1980): the
+    # sphere must not dip to the ground early and skim along it
+    drop = max(p0[2] - radius, 0.0)
+    m0[2] = float(np.clip(m0[2], -3 * drop, 0.0))
+    m1[2] = -min(window_s * HEEL_STRIKE_VZ, 3 * drop)
+    out = h00 * p0 + h10 * m0 + h01 * p1 + h11 * m1
+    out[2] = max(out[2], radius)
+    return out
+
+
+def _start_phase(rng) -> float:
+    """Right-foot phase at the first generated frame: mid single support, so no pin is guessed."""
+    return float(rng.uniform(0.2, 0.32))
+
+
+def _simulate(sk, subject, speed, cadence, t, phase0, hip_amp, seed):
+    rng_style = np.random.default_rng([subject.style_seed, 7])
+    rng_trial = np.random.default_rng([seed, 11])
+    q_nom, phases, stance_frac = _nominal(sk, subject, speed, cadence, t, phase0, hip_amp,
+                                          rng_style, rng_trial)
+    q, stance = _walk(sk, q_nom, phases, stance_frac, float(t[1] - t[0]))
+    return q, stance, phases, stance_frac
+
+
+def _pelvis_speed(sk, q, t) -> float:
+    """Mean horizontal pelvis speed (m/s) over the trajectory q [N, 21] at times t [N] (s)."""
+    xy = q[:, sk.layout.base_xyz_q[:2]]
+    return float(np.hypot(*(xy[-1] - xy[0])) / (t[-1] - t[0]))
+
+
+def _soft_tissue(t, f_stride, rng) -> np.ndarray:
+    """[T, 20, 3] smooth marker wobble (m): first and second stride harmonics, random phase and
+    direction per marker, amplitude by segment (STA_AMPLITUDE_M)."""
+    out = np.zeros((len(t), len(MARKERS), 3))
+    for j, name in enumerate(MARKERS):
+        key = next(k for k in STA_AMPLITUDE_M if name.endswith(k))
+        for h, a in ((1, 1.0), (2, 0.5)):
+            d = rng.standard_normal(3)
+            d /= np.linalg.norm(d)
+            phase = rng.uniform(0, 2 * np.pi)
+            out[:, j] += (a * STA_AMPLITUDE_M[key] * np.sin(2 * np.pi * h * f_stride * t + phase))[:, None] * d
+    return out
+
+
+def _events(phases, t, stance_frac) -> tuple[GaitEvent, ...]:
+    """Foot strikes (phase crosses an integer) and offs (crosses k + stance_frac), sub-frame."""
+    ev = []
+    for f, side in enumerate(("l", "r")):
+        ph = phases[:, f]
+        for kind, shift in (("foot_strike", 0.0), ("foot_off", stance_frac)):
+            x = ph - shift
+            for k in range(int(np.floor(x[0])) + 1, int(np.floor(x[-1])) + 1):
+                te = float(np.interp(k, x, t))
+                if t[0] <= te <= t[-1]:
+                    ev.append(GaitEvent(side, kind, te))
+    return tuple(sorted(ev, key=lambda e: e.time_s))
+
+
+def _force_plates(sk, q, stance, t, feet, plate_size=(0.5, 0.45), upsample=10):
+    """Two force plates under one right and the next left stance, from m (a_COM − g).
+
+    The total ground reaction is split between the feet in double support by a load share that
+    moves smoothly from the trailing to the leading foot; each foot's COP is the mean bottom
+    point of its spheres within 2 mm of the ground. Returns (ForcePlates at upsample x the
+    marker rate, description) or (None, reason) when no whole stance of each side fits.
+    """
+    from scipy.signal import butter, filtfilt, savgol_filter
+
+    plant = sk.plant
+    ctx = plant.CreateDefaultContext()
+    com = np.empty((len(t), 3))
+    cop_f = np.full((len(t), 2, 3), np.nan)
+    for k in range(len(t)):
+        plant.SetPositions(ctx, q[k])
+        com[k] = plant.CalcCenterOfMassPositionInWorld(ctx)
+        c, _ = feet.eval(q[k], jac=False)
+        for f in range(2):
+            if stance[k, f]:
+                b = c[f, :, 2] - feet.radius[f]
+                near = b < b.min() + 0.002
+                pts = c[f, near].copy()
+                pts[:, 2] = 0.0
+                cop_f[k, f] = pts.mean(axis=0)
+    dt = t[1] - t[0]
+    # a 6 Hz low-pass (the usual cut-off for gait kinematics) before differentiating twice:
+    # the kinematic walk's acceleration has steps where the rolling foot changes sphere
+    b, a = butter(4, 6.0 * 2 * dt)
+    acc = savgol_filter(filtfilt(b, a, com, axis=0), 9, 3, deriv=2, delta=dt, axis=0)
+    total = sk.mass_kg * (acc + np.array([0.0, 0.0, GRAVITY]))
+    share = stance.astype(float)
+    for k0, k1 in _runs2(stance.all(axis=1)):
+        if k0 == 0 or k1 == len(t):
+            continue
+        lead = int(np.flatnonzero(~stance[k0 - 1])[0]) if (~stance[k0 - 1]).any() else 0
+        s = _smoothstep((np.arange(k0, k1) - k0 + 0.5) / (k1 - k0))
+        share[k0:k1, lead], share[k0:k1, 1 - lead] = s, 1 - s
+    # whole stances of each side, inside the trial
+    whole = {f: [(a, b) for a, b in _runs2(stance[:, f]) if a > 0 and b < len(t)] for f in range(2)}
+    if not whole[0] or not whole[1]:
+        return None, "no whole stance of each foot within the trial: no force plates"
+    mid = len(t) // 2
+    r_stance = min(whole[1], key=lambda ab: abs(0.5 * (ab[0] + ab[1]) - mid))
+    l_after = [ab for ab in whole[0] if ab[0] > r_stance[0]] or whole[0]
+    l_stance = l_after[0]
+    plates = []
+    for f, (a, b) in ((1, r_stance), (0, l_stance)):
+        centre = np.nanmean(cop_f[a:b, f], axis=0)
+        plates.append(centre)
+    hx, hy = plate_size[0] / 2, plate_size[1] / 2
+    grf = np.zeros((2, len(t), 3))
+    cop = np.full((2, len(t), 3), np.nan)
+    for p, centre in enumerate(plates):
+        for f in range(2):
+            inside = (stance[:, f] & (np.abs(cop_f[:, f, 0] - centre[0]) < hx)
+                      & (np.abs(cop_f[:, f, 1] - centre[1]) < hy) & (share[:, f] > 0))
+            grf[p] += np.where(inside, share[:, f], 0.0)[:, None] * total
+            cop[p][inside] = cop_f[inside, f]  # plates are a step apart: one foot at a time
+    # the C3D writer wants an integer number of analog samples per marker frame
+    k_up = np.arange(len(t) * upsample) / upsample
+    k = np.arange(len(t))
+
+    def up(y):
+        return np.stack([np.interp(k_up, k, y[:, i]) for i in range(y.shape[1])], axis=1)
+
+    def up_cop(y):
+        ok = np.isfinite(y).all(axis=1)
+        out = np.full((len(k_up), 3), np.nan)
+        near = np.clip(np.round(k_up).astype(int), 0, len(t) - 1)
+        fill = ok[near]
+        if ok.sum() >= 2:
+            for i in range(3):
+                out[fill, i] = np.interp(k_up[fill], k[ok], y[ok, i])
+        return out
+
+    fp = ForcePlates(grf=np.stack([up(g) for g in grf]), cop=np.stack([up_cop(c) for c in cop]),
+                     free_moment=np.zeros((2, len(k_up))), rate_hz=upsample / dt)
+    desc = (f"force plates: 2 ({plate_size[0]} x {plate_size[1]} m areas) centred at "
+            + ", ".join(f"({c[0]:.3f}, {c[1]:.3f})" for c in plates)
+            + " m under a right then a left stance; GRF = m (a_COM - g) shared between the feet"
+              " in double support; free moment 0; COP NaN while unloaded")
+    return fp, desc
+
+
+def _runs2(b: np.ndarray) -> list[tuple[int, int]]:
+    d = np.diff(np.concatenate([[0], b.astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1)))
+
+
+def _validate(subject: SynthSubject, speed, cadence, seconds, rate_hz):
+    checks = (("height_m", subject.height_m, 1.0, 2.3), ("mass_kg", subject.mass_kg, 20.0, 200.0),
+              ("asymmetry", subject.asymmetry, -0.3, 0.3), ("speed_m_s", speed, 0.3, 2.5),
+              ("cadence_steps_per_min", cadence, 50.0, 170.0), ("seconds", seconds, 0.5, 120.0),
+              ("rate_hz", rate_hz, 50.0, 1000.0))
+    for name, v, lo, hi in checks:
+        if not (lo <= v <= hi):
+            raise DataError(f"synthetic subject {subject.name!r}: {name}={v} is outside {lo}-{hi}")
+
+
+def generate(subject: SynthSubject, speed_m_s: float, cadence_steps_per_min: float, *,
+             seconds: float = 3.0, rate_hz: float = 100.0, seed: int = 0,
+             treadmill_belt_m_s: float | None = None, force_plates: bool = True,
+             noise_m: float = 0.001, gaps: bool = True) -> SynthResult:
+    """One synthetic trial with its ground truth (see SynthResult); deterministic by seed.
+
+    speed_m_s (m/s) picks the normative class blend and, with cadence (steps/min), the stride
+    length that the hip amplitude is calibrated to; seconds (s) of data at rate_hz (Hz).
+    noise_m: RMS 3-D marker noise (m). treadmill_belt_m_s: express the markers in a lab frame
+    in which the ground (belt) moves backwards at that speed (m/s), so the pelvis barely
+    progresses; no force plates then (an instrumented treadmill is not modelled).
+    """
+    _validate(subject, speed_m_s, cadence_steps_per_min, seconds, rate_hz)
+    wall = time.perf_counter()
+    sk = load(Subject(subject.height_m, subject.mass_kg))
+    L = sk.layout
+    rng = np.random.default_rng([seed, 3])
+    f = cadence_steps_per_min / 120.0
+    phase0 = _start_phase(rng)
+    warm = (0.5 + rng.uniform(0.0, 1.0)) / f  # random phase at t = 0, transients dropped
+    dt = 1.0 / rate_hz
+    n_warm, n = int(round(warm * rate_hz)), int(round(seconds * rate_hz)) + 1
+    t_all = (np.arange(n_warm + n) - n_warm) * dt
+
+    def walk(amp):
+        # _nominal's clock is phase0 + f t: start the warm-up at phase0
+        q, stance, phases, frac = _simulate(sk, subject, speed_m_s, cadence_steps_per_min,
+                                            t_all, phase0 - f * t_all[0], amp, seed)
+        q, stance, phases = q[n_warm:], stance[n_warm:], phases[n_warm:]
+        events = _events(phases, t_all[n_warm:], frac)
+        strikes = [e.time_s for e in events if e.side == "r" and e.kind == "foot_strike"]
+        k0, k1 = ((int(round(s * rate_hz)) for s in (strikes[0], strikes[-1]))
+                  if len(strikes) >= 2 else (0, n - 1))
+        v = _pelvis_speed(sk, q[k0:k1 + 1], t_all[n_warm:][k0:k1 + 1])
+        return abs(v - speed_m_s), v, amp, q, stance, phases, frac, events
+
+    # The stride length follows from the hip amplitude, nearly in proportion but not smoothly
+    # (the feet's contact sets change with it): proportional steps on whole walks, best kept.
+    best, amp = None, 1.0
+    for _ in range(3):
+        out = walk(amp)
+        best = out if best is None or out[0] < best[0] else best
+        if best[0] < 0.02 * speed_m_s:
+            break
+        amp = float(np.clip(amp * speed_m_s / max(out[1], 1e-3), 0.6, 1.6))
+    _, v, hip_amp, q, stance, phases, stance_frac, events = best
+    t = t_all[n_warm:]
+    # lab placement: the walk crosses x = 0 at mid-trial, along y = 0 on average
+    xy = q[:, L.base_xyz_q[:2]]
+    q[:, L.base_xyz_q[:2]] -= np.array([xy[len(t) // 2, 0], xy[:, 1].mean()])
+    stride = v * 120.0 / cadence_steps_per_min
+    lo_deg, hi_deg = np.degrees(sk.joint_lower), np.degrees(sk.joint_upper)
+    over = np.maximum(np.degrees(q[:, L.joint_q]) - hi_deg, lo_deg - np.degrees(q[:, L.joint_q]))
+    limit_note = None
+    if np.any(over > 0.01):
+        j = int(np.argmax(over.max(axis=0)))
+        limit_note = (f"synthetic: joint limits exceeded on {int(np.any(over > 0.01, axis=1).sum())}"
+                      f" frame(s), most by {JOINTS[j]} ({over[:, j].max():.1f} deg): the feet's"
+                      " contact takes precedence")
+    mk = MarkerKinematics(sk)
+    p_clean = np.stack([mk.positions(qk) for qk in q])
+    rng_m = np.random.default_rng([seed, subject.style_seed, 5])
+    p = p_clean + _soft_tissue(t, f, rng_m) + rng_m.normal(0.0, noise_m / math.sqrt(3), p_clean.shape)
+    mask = np.ones(p.shape[:2], bool)
+    notes = [f"synthetic: {subject.name}, {subject.height_m:.3f} m, {subject.mass_kg:.1f} kg, "
+             f"asymmetry {subject.asymmetry:+.3f}; requested {speed_m_s:.3f} m/s at "
+             f"{cadence_steps_per_min:.2f} steps/min, achieved {v:.3f} m/s (stride {stride:.3f} m, "
+             f"hip amplitude x{hip_amp:.3f}); stance fraction {stance_frac:.3f}; seed {seed}",
+             f"synthetic: curves {normative()['source']} ({normative()['licence']})"]
+    if limit_note:
+        notes.append(limit_note)
+    if gaps:
+        n_gaps = int(rng_m.poisson(1.5))
+        made = []
+        for _ in range(n_gaps):
+            j = int(rng_m.integers(len(MARKERS)))
+            length = int(rng_m.integers(2, max(3, int(0.3 * rate_hz))))
+            a = int(rng_m.integers(0, max(1, len(t) - length)))
+            mask[a:a + length, j] = False
+            made.append(f"{MARKERS[j]} {t[a]:.2f}-{t[min(a + length, len(t)) - 1]:.2f} s")
+        if made:
+            notes.append("synthetic gaps: " + "; ".join(made))
+    fp = None
+    if force_plates and treadmill_belt_m_s is None:
+        fp, desc = _force_plates(sk, q, stance, t, _Feet(sk))
+        notes.append(desc)
+    if treadmill_belt_m_s is not None:
+        p[..., 0] -= treadmill_belt_m_s * t[:, None]
+        notes.append(f"synthetic treadmill: belt {treadmill_belt_m_s:.3f} m/s backwards in the lab")
+    p[~mask] = np.nan
+    notes.append(f"synthetic: generated in {time.perf_counter() - wall:.2f} s")
+    trial = Trial(marker_names=MARKERS, p_WM=p, mask=mask, rate_hz=rate_hz,
+                  interpolated=np.zeros_like(mask), height_m=subject.height_m,
+                  mass_kg=subject.mass_kg, subject=subject.name, events=events, force_plates=fp,
+                  source=f"synth:{subject.name}:seed{seed}", notes=tuple(notes))
+    return SynthResult(trial=trial, q=q, stance=stance, speed_m_s=v, stride_length_m=stride,
+                       cadence_steps_per_min=cadence_steps_per_min)
+
+
+def generate_trial(subject: SynthSubject, speed_m_s: float, cadence_steps_per_min: float, *,
+                   seconds: float = 3.0, rate_hz: float = 100.0, seed: int = 0,
+                   treadmill_belt_m_s: float | None = None, force_plates: bool = True) -> Trial:
+    """The Trial of `generate` (markers in m, model frame, events, optional force plates)."""
+    return generate(subject, speed_m_s, cadence_steps_per_min, seconds=seconds, rate_hz=rate_hz,
+                    seed=seed, treadmill_belt_m_s=treadmill_belt_m_s,
+                    force_plates=force_plates).trial
+
+
+def natural_cadence(speed_m_s: float, height_m: float) -> float:
+    """Cadence (steps/min) of an adult walking at speed_m_s (m/s) with height_m (m).
+
+    Stride length 1.42 m (H / 1.75 m)(v / 1.3 m/s)^0.55: a typical adult at 1.3 m/s walks at
+    ~110 steps/min, stride grows with height and sub-linearly with speed (Grieve 1968's form).
+    """
+    stride = 1.42 * (height_m / 1.75) * (speed_m_s / 1.3) ** 0.55
+    return 120.0 * speed_m_s / stride
+
+
+def corpus_plan(subjects: int = 8, trials: int = 3, seed: int = 0) -> list[dict]:
+    """The deterministic list of (subject, speed, cadence, seed) of a corpus."""
+    rng = np.random.default_rng([seed, 1])
+    plan = []
+    for i in range(subjects):
+        h = float(rng.uniform(1.50, 1.95))
+        m = float(np.clip(rng.uniform(19.0, 28.0) * h * h, 50.0, 100.0))
+        subj = SynthSubject(name=f"Synth{i + 1:02d}", height_m=round(h, 3), mass_kg=round(m, 1),
+                            asymmetry=round(float(rng.uniform(-0.1, 0.1)), 3),
+                            style_seed=int(rng.integers(1 << 30)),
+                            trunk_lean_deg=round(float(rng.uniform(1.0, 5.0)), 2))
+        free = 1.25 * math.sqrt(h / 1.75) * (1.0 + 0.08 * float(rng.standard_normal()))
+        for k in range(trials):
+            v = float(np.clip(free * rng.uniform(0.8, 1.2), 0.6, 2.0))
+            cad = natural_cadence(v, h) * (1.0 + 0.03 * float(rng.standard_normal()))
+            plan.append(dict(subject=subj, speed_m_s=round(v, 3),
+                             cadence_steps_per_min=round(cad, 2),
+                             seed=int(rng.integers(1 << 30))))
+    return plan
+
+
+def generate_corpus(out_dir, subjects: int = 8, trials: int = 3, seed: int = 0, *,
+                    force_plates: bool = True, seconds: float = 3.0,
+                    rate_hz: float = 100.0) -> list[Path]:
+    """Write a synthetic corpus as Vicon-like C3D files (mm, "SynthNN:" label prefix, events,
+    optional force plates) plus `corpus.json` (per file: subject, height, mass, asymmetry,
+    requested and achieved speed, cadence, seed). Returns the C3D paths."""
+    from .mocap import write_c3d
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths, index = [], []
+    wall = time.perf_counter()
+    for k, item in enumerate(corpus_plan(subjects, trials, seed)):
+        subj = item["subject"]
+        res = generate(subj, item["speed_m_s"], item["cadence_steps_per_min"], seconds=seconds,
+                       rate_hz=rate_hz, seed=item["seed"], force_plates=force_plates)
+        n = sum(1 for e in index if e["subject"] == subj.name) + 1
+        path = write_c3d(out / f"{subj.name}_walk{n:02d}.c3d", res.trial,
+                         subject_prefix=subj.name, units="mm")
+        paths.append(path)
+        index.append(dict(file=path.name, subject=subj.name, height_m=subj.height_m,
+                          mass_kg=subj.mass_kg, asymmetry=subj.asymmetry,
+                          speed_requested_m_s=item["speed_m_s"],
+                          speed_achieved_m_s=round(res.speed_m_s, 4),
+                          stride_length_m=round(res.stride_length_m, 4),
+                          cadence_steps_per_min=item["cadence_steps_per_min"], seed=item["seed"],
+                          frames=res.trial.num_frames, rate_hz=rate_hz,
+                          force_plates=0 if res.trial.force_plates is None
+                          else int(res.trial.force_plates.grf.shape[0])))
+    meta = dict(generator="gaitdrake.synth", subjects=subjects, trials_per_subject=trials,
+                seed=seed, seconds=seconds, generation_s=round(time.perf_counter() - wall, 2),
+                normative=normative()["source"], licence=normative()["licence"], files=index)
+    (out / "corpus.json").write_text(json.dumps(meta, indent=1))
+    return paths
+
+
+def default_corpus(cache_dir=None) -> list[Trial]:
+    """The embedded default corpus: 8 subjects x 2 trials x 3 s at 100 Hz, seed 0, as Trials.
+
+    Deterministic. With cache_dir, the trials are also written there as C3D (via
+    generate_corpus) and read back from it next time (through gaitdrake.mocap, like real data).
+    """
+    if cache_dir is not None:
+        from .mocap import read_trial
+
+        cache = Path(cache_dir)
+        index = cache / "corpus.json"
+        if index.is_file():
+            meta = json.loads(index.read_text())
+            if (meta.get("subjects"), meta.get("trials_per_subject"), meta.get("seed")) == (8, 2, 0):
+                return [read_trial(cache / e["file"]) for e in meta["files"]]
+        return [read_trial(p) for p in generate_corpus(cache, 8, 2, 0)]
+    return [generate(item["subject"], item["speed_m_s"], item["cadence_steps_per_min"],
+                     seed=item["seed"]).trial for item in corpus_plan(8, 2, 0)]
