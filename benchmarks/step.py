@@ -144,14 +144,25 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer repetitions, T = 20")
     parser.add_argument("--json", type=Path, required=True)
+    parser.add_argument("--no-malloc-tuning", action="store_true",
+                        help="run this process with glibc's default malloc cache")
     args = parser.parse_args(argv)
 
+    from gaitdrake.pool import MALLOC_TUNABLE, WorkerPool, worker_environment
+
+    # The workers get MALLOC_TUNABLE (gaitdrake.pool); give it to this process too, so that the
+    # in-process figures and the 1-worker rollout are comparable with the workers'.
+    if not args.no_malloc_tuning and "glibc.malloc.tcache_count" not in os.environ.get("GLIBC_TUNABLES", ""):
+        os.execve(sys.executable, [sys.executable, *sys.argv], worker_environment(True))
     from gaitdrake.physics import Physics
 
     rounds = 3 if args.quick else 9
     B = 16
     T = 20 if args.quick else 200
-    res: dict = {"B": B, "cores": os.cpu_count(), "load_average_start": os.getloadavg()[0]}
+    res: dict = {"B": B, "cores": os.cpu_count(), "load_average_start": os.getloadavg()[0],
+                 "GLIBC_TUNABLES": os.environ.get("GLIBC_TUNABLES", "")}
+    engine_args = (1.75, 75.0, 0.005, 9.81, "reduced", 1)
+    tuned, untuned = WorkerPool(1, engine_args, True), WorkerPool(1, engine_args, False)
     with Physics(workers=0) as ph, Physics(workers=0, seeding="full") as ph_full, \
             Physics(workers=0, threads=2) as ph_threads, Physics(workers=2) as ph2:
         eng = ph._local
@@ -166,7 +177,8 @@ def main(argv=None) -> int:
                        "batch_reduced_2threads": B, "pool_reduced_2workers": B,
                        "batch_reduced_1thread_in_flight": B, "ad_seed_nothing": B,
                        "ad_seed_v_u_with_empty_q": B, "ad_seed_v_u_with_zero_q": B,
-                       "ad_seed_one_q": B}
+                       "ad_seed_one_q": B, "pool_reduced_1worker_malloc_tuned": B,
+                       "pool_reduced_1worker_default_malloc": B}
         t = interleaved({
             "batch_reduced_1thread_in_flight": lambda: ph.step_jacobians(x_flight, u),
             "ad_seed_nothing": lambda: ad_eval(eng, x, u, [], True),
@@ -180,6 +192,8 @@ def main(argv=None) -> int:
             "batch_reduced_1thread": lambda: ph.step_jacobians(x, u),
             "batch_reduced_2threads": lambda: ph_threads.step_jacobians(x, u),
             "pool_reduced_2workers": lambda: ph2.step_jacobians(x, u),
+            "pool_reduced_1worker_malloc_tuned": lambda: tuned.map("jacobians", [(x, u, 0, 0)]),
+            "pool_reduced_1worker_default_malloc": lambda: untuned.map("jacobians", [(x, u, 0, 0)]),
         }, rounds)
         ms = {k: {"median_ms": 1e3 * v[0] / per_element[k], "min_ms": 1e3 * v[1] / per_element[k],
                   "cpu_ms_this_process": 1e3 * v[2] / per_element[k]} for k, v in t.items()}
@@ -187,7 +201,8 @@ def main(argv=None) -> int:
         res["naive_autodiff_step_ms"] = ms["naive_autodiff"]["median_ms"]
         res["fd_jacobian_ms"] = ms["fd_jacobian"]["median_ms"]
         variants = {k: ms[k] for k in ("batch_full_1thread", "batch_reduced_1thread",
-                                       "batch_reduced_2threads", "pool_reduced_2workers")}
+                                       "batch_reduced_2threads", "pool_reduced_2workers",
+                                       "pool_reduced_1worker_malloc_tuned")}
 
         # Accuracy of the shipped method (reduced seeding) vs central differences.
         _, A, Bu = ph.step_jacobians(x[:4], u[:4])
@@ -203,6 +218,8 @@ def main(argv=None) -> int:
             for b in range(4))
         res["rollout_backward_s_1worker"], cpu1 = rollout_backward(ph, B, T)
         res["rollout_backward_s_2workers"], cpu2 = rollout_backward(ph2, B, T)
+    tuned.close()
+    untuned.close()
     res["T"] = T
     if args.quick:
         res["note"] = f"--quick: T = {T} instead of 200, {rounds} rounds"
@@ -219,6 +236,8 @@ def main(argv=None) -> int:
     res["jacobian_step_ms_1core"] = variants["batch_reduced_1thread"]["median_ms"]
     res["jacobian_over_naive"] = res["jacobian_step_ms"] / res["naive_autodiff_step_ms"]
     res["jacobian_over_naive_1core"] = res["jacobian_step_ms_1core"] / res["naive_autodiff_step_ms"]
+    res["malloc_tuning_cpu_saving"] = 1 - (
+        ms["pool_reduced_1worker_malloc_tuned"]["median_ms"] / ms["pool_reduced_1worker_default_malloc"]["median_ms"])
     res["nimble_jacobian_ms"] = None
     res["nimble_fd_rel_error"] = None
     res["nimble_reason"] = ("nimblephysics is not installed in this environment (it needs numpy < 2 "

@@ -330,6 +330,24 @@ _WORKER_CODE = ("import sys, json; sys.path[:0] = json.loads(sys.argv[1]); "
                 "from gaitdrake.pool import _serve; _serve(int(sys.argv[2]), int(sys.argv[3]))")
 
 
+# AutoDiffXd allocates a derivative vector for nearly every scalar operation. glibc's per-thread
+# cache keeps only 7 free blocks per size class by default, so most frees and mallocs take the
+# slow path (~25 % of a step's samples in perf). A deeper cache made the AutoDiffXd step 10-15 %
+# cheaper in CPU time (paired runs, benchmarks/step.py measures it). The setting only changes
+# where memory comes from, never a computed value. It must be set before a process starts, so
+# it applies to the workers (and to an in-process Physics only if the user exported it).
+MALLOC_TUNABLE = "glibc.malloc.tcache_count=65535"
+
+
+def worker_environment(malloc_tuning: bool = True) -> dict:
+    """The environment for worker processes: ours, plus MALLOC_TUNABLE unless already set."""
+    env = dict(os.environ)
+    current = env.get("GLIBC_TUNABLES", "")
+    if malloc_tuning and "glibc.malloc.tcache_count" not in current:
+        env["GLIBC_TUNABLES"] = ":".join(filter(None, [current, MALLOC_TUNABLE]))
+    return env
+
+
 def _serve(read_fd: int, write_fd: int):
     """Worker process main loop: build an Engine, then answer (method, args) until told to stop
     (None) or until the parent is gone (end of file on the pipe)."""
@@ -396,7 +414,8 @@ def _shutdown(procs, links, graceful: bool = True):
 
 
 class WorkerPool:
-    """`n` persistent worker processes, each with its own Engine (built once).
+    """`n` persistent worker processes, each with its own Engine (built once); malloc_tuning:
+    start them with MALLOC_TUNABLE.
 
     `map(method, chunks)` sends one argument tuple per worker and gathers the results in order.
     Shut down by close(), garbage collection, interpreter exit, or any exception (including
@@ -404,7 +423,7 @@ class WorkerPool:
     its parent disappears.
     """
 
-    def __init__(self, n: int, engine_args: tuple):
+    def __init__(self, n: int, engine_args: tuple, malloc_tuning: bool = True):
         import json
         import sys
         from multiprocessing.connection import Connection
@@ -419,7 +438,8 @@ class WorkerPool:
             try:
                 p = subprocess.Popen([sys.executable, "-c", _WORKER_CODE, paths,
                                       str(to_child_r), str(from_child_w)],
-                                     pass_fds=(to_child_r, from_child_w), stdin=subprocess.DEVNULL)
+                                     pass_fds=(to_child_r, from_child_w), stdin=subprocess.DEVNULL,
+                                     env=worker_environment(malloc_tuning))
             finally:
                 os.close(to_child_r)
                 os.close(from_child_w)
