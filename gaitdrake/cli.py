@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from .errors import GaitdrakeError
@@ -38,6 +39,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("gaitdrake: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # `gaitdrake ... | head`: the reader left; silence the flush at interpreter exit too
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     except (GaitdrakeError, FileNotFoundError, IsADirectoryError, PermissionError, ValueError) as e:
         print(f"gaitdrake: error: {e}", file=sys.stderr)
         return 2
