@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .cycles import _runs
 from .errors import DataError
 from .records import ForcePlates, GaitEvent, Trial
 from .skeleton import FEET, GRAVITY, JOINTS, MARKERS, MarkerKinematics, Subject, load
@@ -153,9 +154,7 @@ def _leg_length(sk) -> float:
     """Hip joint centre height above the soles in the zero pose (m)."""
     plant = sk.plant
     ctx = plant.CreateDefaultContext()
-    femur = plant.GetBodyByName("femur_r") if plant.HasBodyNamed("femur_r") else None
-    hip = (plant.EvalBodyPoseInWorld(ctx, femur).translation() if femur is not None
-           else np.zeros(3))
+    hip = plant.EvalBodyPoseInWorld(ctx, plant.GetBodyByName("femur_r")).translation()
     low = min(plant.EvalBodyPoseInWorld(ctx, plant.get_body(s.body_index)).multiply(s.p_BS)[2]
               - s.radius for s in sk.foot_spheres)
     return float(hip[2] - low)
@@ -426,8 +425,6 @@ def _walk(sk, q_nom, phases, stance_frac, dt, land_window=0.12):
         # constraints that start or stop (strike, foot off, landing) then move the body smoothly
         target = q_nom[k] + (fade * (q[k - 1] - q_nom[k - 1]) if k else 0.0)
         target[L.base_xyz_q] = 0.0
-        # the trailing foot in double support, and a landing foot, adapt with their own leg:
-        # the pelvis and the supporting leg keep the curves, so the pelvis path stays smooth
         # The say over the pelvis passes smoothly from the trailing leg to the leading one: the
         # supporting leg softens while the other lands, and over double support (progress p)
         # the weights go to 1 (leading) and SOFT_LEG (trailing), so the pelvis keeps moving at a
@@ -561,14 +558,14 @@ def _force_plates(sk, q, stance, t, feet, plate_size=(0.5, 0.45), upsample=10):
     acc = savgol_filter(filtfilt(b, a, com, axis=0), 9, 3, deriv=2, delta=dt, axis=0)
     total = sk.mass_kg * (acc + np.array([0.0, 0.0, GRAVITY]))
     share = stance.astype(float)
-    for k0, k1 in _runs2(stance.all(axis=1)):
+    for k0, k1 in _runs(stance.all(axis=1)):
         if k0 == 0 or k1 == len(t):
             continue
         lead = int(np.flatnonzero(~stance[k0 - 1])[0]) if (~stance[k0 - 1]).any() else 0
         s = _smoothstep((np.arange(k0, k1) - k0 + 0.5) / (k1 - k0))
         share[k0:k1, lead], share[k0:k1, 1 - lead] = s, 1 - s
     # whole stances of each side, inside the trial
-    whole = {f: [(a, b) for a, b in _runs2(stance[:, f]) if a > 0 and b < len(t)] for f in range(2)}
+    whole = {f: [(a, b) for a, b in _runs(stance[:, f]) if a > 0 and b < len(t)] for f in range(2)}
     if not whole[0] or not whole[1]:
         return None, "no whole stance of each foot within the trial: no force plates"
     mid = len(t) // 2
@@ -612,11 +609,6 @@ def _force_plates(sk, q, stance, t, feet, plate_size=(0.5, 0.45), upsample=10):
             + " m under a right then a left stance; GRF = m (a_COM - g) shared between the feet"
               " in double support; free moment 0; COP NaN while unloaded")
     return fp, desc
-
-
-def _runs2(b: np.ndarray) -> list[tuple[int, int]]:
-    d = np.diff(np.concatenate([[0], b.astype(np.int8), [0]]))
-    return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1)))
 
 
 def _validate(subject: SynthSubject, speed, cadence, seconds, rate_hz):
@@ -667,7 +659,9 @@ def generate(subject: SynthSubject, speed_m_s: float, cadence_steps_per_min: flo
 
     # The stride length follows from the hip amplitude, nearly in proportion but not smoothly
     # (the feet's contact sets change with it): proportional steps on whole walks, best kept.
-    best, amp = None, 1.0
+    # first guess: at amplitude 1 the curves make strides of about 0.78 body heights
+    amp = float(np.clip(speed_m_s * 120.0 / cadence_steps_per_min / (0.78 * subject.height_m), 0.6, 1.6))
+    best = None
     for _ in range(3):
         out = walk(amp)
         best = out if best is None or out[0] < best[0] else best
