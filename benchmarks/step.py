@@ -161,10 +161,11 @@ def main(argv=None) -> int:
     T = 20 if args.quick else 200
     res: dict = {"B": B, "cores": os.cpu_count(), "load_average_start": os.getloadavg()[0],
                  "GLIBC_TUNABLES": os.environ.get("GLIBC_TUNABLES", "")}
-    engine_args = (1.75, 75.0, 0.005, 9.81, "reduced", 1)
+    engine_args = (1.75, 75.0, 0.005, 9.81, "symmetry", 1)
     tuned, untuned = WorkerPool(1, engine_args, True), WorkerPool(1, engine_args, False)
     with Physics(workers=0) as ph, Physics(workers=0, seeding="full") as ph_full, \
-            Physics(workers=0, threads=2) as ph_threads, Physics(workers=2) as ph2:
+            Physics(workers=0, threads=2) as ph_threads, Physics(workers=2) as ph2, \
+            Physics(workers=0, seeding="reduced") as ph_reduced:
         eng = ph._local
         x, u = states(ph.skeleton, B)
         nfd = 2
@@ -173,14 +174,15 @@ def main(argv=None) -> int:
         x_flight[:, L.base_xyz_q[2]] += 1.0
         vu = list(range(L.nq, L.nx + L.nu))
         per_element = {"double_step": B, "naive_autodiff": B, "fd_jacobian": nfd,
-                       "batch_full_1thread": B, "batch_reduced_1thread": B,
-                       "batch_reduced_2threads": B, "pool_reduced_2workers": B,
-                       "batch_reduced_1thread_in_flight": B, "ad_seed_nothing": B,
+                       "batch_full_1thread": B, "batch_symmetry_1thread": B,
+                       "batch_symmetry_2threads": B, "batch_reduced_1thread": B,
+                       "pool_symmetry_2workers": B,
+                       "batch_symmetry_1thread_in_flight": B, "ad_seed_nothing": B,
                        "ad_seed_v_u_with_empty_q": B, "ad_seed_v_u_with_zero_q": B,
-                       "ad_seed_one_q": B, "pool_reduced_1worker_malloc_tuned": B,
-                       "pool_reduced_1worker_default_malloc": B}
+                       "ad_seed_one_q": B, "pool_symmetry_1worker_malloc_tuned": B,
+                       "pool_symmetry_1worker_default_malloc": B}
         t = interleaved({
-            "batch_reduced_1thread_in_flight": lambda: ph.step_jacobians(x_flight, u),
+            "batch_symmetry_1thread_in_flight": lambda: ph.step_jacobians(x_flight, u),
             "ad_seed_nothing": lambda: ad_eval(eng, x, u, [], True),
             "ad_seed_v_u_with_empty_q": lambda: ad_eval(eng, x, u, vu, True),
             "ad_seed_v_u_with_zero_q": lambda: ad_eval(eng, x, u, vu, False),
@@ -189,22 +191,24 @@ def main(argv=None) -> int:
             "naive_autodiff": lambda: naive_jacobian(eng, x, u),
             "fd_jacobian": lambda: [fd_jacobian(eng, x[b], u[b]) for b in range(nfd)],
             "batch_full_1thread": lambda: ph_full.step_jacobians(x, u),
-            "batch_reduced_1thread": lambda: ph.step_jacobians(x, u),
-            "batch_reduced_2threads": lambda: ph_threads.step_jacobians(x, u),
-            "pool_reduced_2workers": lambda: ph2.step_jacobians(x, u),
-            "pool_reduced_1worker_malloc_tuned": lambda: tuned.map("jacobians", [(x, u, 0, 0)]),
-            "pool_reduced_1worker_default_malloc": lambda: untuned.map("jacobians", [(x, u, 0, 0)]),
+            "batch_symmetry_1thread": lambda: ph.step_jacobians(x, u),
+            "batch_symmetry_2threads": lambda: ph_threads.step_jacobians(x, u),
+            "batch_reduced_1thread": lambda: ph_reduced.step_jacobians(x, u),
+            "pool_symmetry_2workers": lambda: ph2.step_jacobians(x, u),
+            "pool_symmetry_1worker_malloc_tuned": lambda: tuned.map("jacobians", [(x, u, 0, 0)]),
+            "pool_symmetry_1worker_default_malloc": lambda: untuned.map("jacobians", [(x, u, 0, 0)]),
         }, rounds)
         ms = {k: {"median_ms": 1e3 * v[0] / per_element[k], "min_ms": 1e3 * v[1] / per_element[k],
                   "cpu_ms_this_process": 1e3 * v[2] / per_element[k]} for k, v in t.items()}
         res["double_step_ms"] = ms["double_step"]["median_ms"]
         res["naive_autodiff_step_ms"] = ms["naive_autodiff"]["median_ms"]
         res["fd_jacobian_ms"] = ms["fd_jacobian"]["median_ms"]
-        variants = {k: ms[k] for k in ("batch_full_1thread", "batch_reduced_1thread",
-                                       "batch_reduced_2threads", "pool_reduced_2workers",
-                                       "pool_reduced_1worker_malloc_tuned")}
+        variants = {k: ms[k] for k in ("batch_full_1thread", "batch_symmetry_1thread",
+                                       "batch_reduced_1thread",
+                                       "batch_symmetry_2threads", "pool_symmetry_2workers",
+                                       "pool_symmetry_1worker_malloc_tuned")}
 
-        # Accuracy of the shipped method (reduced seeding) vs central differences.
+        # Accuracy of the shipped method (default "symmetry" seeding) vs central differences.
         _, A, Bu = ph.step_jacobians(x[:4], u[:4])
         errs = []
         for b in range(4):
@@ -233,11 +237,11 @@ def main(argv=None) -> int:
     best = min(variants, key=lambda k: variants[k]["median_ms"])
     res["jacobian_step_ms"] = variants[best]["median_ms"]
     res["jacobian_method"] = best
-    res["jacobian_step_ms_1core"] = variants["batch_reduced_1thread"]["median_ms"]
+    res["jacobian_step_ms_1core"] = variants["batch_symmetry_1thread"]["median_ms"]
     res["jacobian_over_naive"] = res["jacobian_step_ms"] / res["naive_autodiff_step_ms"]
     res["jacobian_over_naive_1core"] = res["jacobian_step_ms_1core"] / res["naive_autodiff_step_ms"]
     res["malloc_tuning_cpu_saving"] = 1 - (
-        ms["pool_reduced_1worker_malloc_tuned"]["median_ms"] / ms["pool_reduced_1worker_default_malloc"]["median_ms"])
+        ms["pool_symmetry_1worker_malloc_tuned"]["median_ms"] / ms["pool_symmetry_1worker_default_malloc"]["median_ms"])
     res["nimble_jacobian_ms"] = None
     res["nimble_fd_rel_error"] = None
     res["nimble_reason"] = ("nimblephysics is not installed in this environment (it needs numpy < 2 "

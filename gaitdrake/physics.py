@@ -75,8 +75,10 @@ class Physics:
 
     subject, dt (s): the simulated body and time step. workers: None = one worker process per
     core; 0 or 1 = in-process (no subprocesses). gravity_m_s2: magnitude of gravity along −z
-    (default Drake's 9.81; tests of conservation laws set 0). seeding: "reduced" (default, the
-    exact fast Jacobian) or "full" (AutoDiffXd seeded on all 57 inputs, the naive baseline).
+    (default Drake's 9.81; tests of conservation laws set 0). seeding: how the exact Jacobian is
+    obtained, "symmetry" (default: pelvis x, y, yaw columns from the ground's symmetries),
+    "reduced" (also the torque columns derived) or "full" (AutoDiffXd seeded on all 57 inputs,
+    the naive baseline); see gaitdrake.pool.Engine.
     threads: C++ threads per process for the AutoDiffXd batch (BatchEvalUniquePeriodicDiscreteUpdate).
     `skeleton` is the double-precision skeleton (gaitdrake.skeleton.load(subject, dt)); it always
     has standard gravity.
@@ -84,7 +86,7 @@ class Physics:
     """
 
     def __init__(self, subject: Subject = Subject(), dt: float = 0.005, workers: int | None = None,
-                 *, gravity_m_s2: float = GRAVITY, seeding: str = "reduced", threads: int = 1):
+                 *, gravity_m_s2: float = GRAVITY, seeding: str = "symmetry", threads: int = 1):
         self.skeleton = load(subject, dt)
         self.subject, self.dt = subject, dt
         n = (os.cpu_count() or 1) if workers is None else int(workers)

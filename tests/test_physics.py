@@ -66,14 +66,19 @@ def test_jacobians_match_central_differences_in_contact(physics):
             assert np.linalg.norm(J[:, i] - J_fd[:, i]) <= 1e-5 * np.linalg.norm(J_fd[:, i]) + 1e-7
 
 
-def test_reduced_seeding_equals_full_seeding(physics):
+def test_derived_columns_equal_full_seeding(physics):
+    """The default ("symmetry") and "reduced" Jacobians against AutoDiffXd seeded on everything."""
     x, u = perturbed_standing(physics, 3, seed=1)
     _, A, Bu = physics.step_jacobians(x, u)
-    with Physics(workers=0, seeding="full") as full:
+    with Physics(workers=0, seeding="full") as full, Physics(workers=0, seeding="reduced") as red:
         _, A_full, Bu_full = full.step_jacobians(x, u)
-    assert np.array_equal(Bu, Bu_full)
+        _, A_red, Bu_red = red.step_jacobians(x, u)
+    assert np.array_equal(Bu, Bu_full)  # seeded in both
     for b in range(3):
+        # SAP's solver tolerance, not the derivation, limits the symmetry columns' agreement.
         assert np.linalg.norm(A[b] - A_full[b]) / np.linalg.norm(A_full[b]) < 1e-6
+        assert np.linalg.norm(A_red[b] - A_full[b]) / np.linalg.norm(A_full[b]) < 1e-6
+        assert np.linalg.norm(Bu_red[b] - Bu_full[b]) / np.linalg.norm(Bu_full[b]) < 1e-12
 
 
 def test_gradcheck_three_step_rollout_in_contact(physics):
