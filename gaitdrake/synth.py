@@ -178,10 +178,16 @@ class _Feet:
         self.ctx = self.plant.CreateDefaultContext()
         self.kqdot = JacobianWrtVariable.kQDot
         self.bodies = [self.plant.GetBodyByName(FEET[s]) for s in ("l", "r")]
+        self.femurs = [self.plant.GetBodyByName(f"femur_{s}") for s in ("l", "r")]
         self.p_BS = [np.stack([f.p_BS for f in sk.foot_spheres if f.side == s], axis=1)
                      for s in ("l", "r")]  # [3, 4]
         self.radius = np.array([[f.radius for f in sk.foot_spheres if f.side == s]
                                 for s in ("l", "r")])  # [2, 4]
+
+    def hip(self, q, f: int) -> np.ndarray:
+        """[3] hip joint centre of foot f's leg (m) in configuration q."""
+        self.plant.SetPositions(self.ctx, q)
+        return self.plant.EvalBodyPoseInWorld(self.ctx, self.femurs[f]).translation().copy()
 
     def eval(self, q, jac: bool = True):
         self.plant.SetPositions(self.ctx, q)
@@ -257,7 +263,7 @@ def _solve_frame(feet, q0, target, track, lo, hi, pins, landing, floor, iters=10
     """
     q = q0.copy()
     n = len(q)
-    active = set()
+    active, at_limit = set(), set()
     for _ in range(iters):
         c, J = feet.eval(q)
         rows, res = [np.diag(track)], [track * (q - target)]
@@ -275,10 +281,12 @@ def _solve_frame(feet, q0, target, track, lo, hi, pins, landing, floor, iters=10
         # sphere is lifted makes Gauss-Newton flip between two states
         for f, s in sorted(active):
             rows.append(W_CONTACT * J[f, s, 2][None]); res.append(W_CONTACT * np.array([bottom[f, s] - floor[f]]))
-        out = np.flatnonzero((q < lo) | (q > hi))
-        if len(out):
+        at_limit.update(np.flatnonzero((q < lo) | (q > hi)).tolist())
+        if at_limit:  # sticky as the floor rows, for the same reason
+            out = np.array(sorted(at_limit))
             E = np.zeros((len(out), n)); E[np.arange(len(out)), out] = W_LIMIT
-            rows.append(E); res.append(W_LIMIT * (q[out] - np.clip(q[out], lo[out], hi[out])))
+            bound = np.where(q[out] < 0.5 * (lo[out] + hi[out]), lo[out], hi[out])
+            rows.append(E); res.append(W_LIMIT * (q[out] - bound))
         A = np.vstack(rows); b = np.concatenate(res)
         dq = np.linalg.solve(A.T @ A + 1e-8 * np.eye(n), -A.T @ b)
         big = np.max(np.abs(dq))
@@ -416,7 +424,9 @@ def _walk(sk, q_nom, phases, stance_frac, dt, land_window=0.12):
                     # at the strike, the pelvis carried on at its present velocity
                     xyz = L.base_xyz_q
                     v_pel = (q[k - 1, xyz] - q[k - 2, xyz]) / dt if k > 1 else np.zeros(3)
-                    aim = q[k - 1, xyz] + v_pel * (k_s - k + 1) * dt + c_nom[f, s]
+                    pelvis = q[k - 1, xyz] + v_pel * (k_s - k + 1) * dt
+                    aim = pelvis + _reachable(c_nom[f, s], feet.hip(q_nom[k_s], f),
+                                              feet.radius[f, s] - pelvis[2])
                     land[f] = (s, prev_c[f, s].copy(), v0, aim)
                 s, p0, v0, aim = land[f]
                 tau = (cyc[k, f] - (1 - land_window)) / land_window
@@ -442,17 +452,29 @@ def _walk(sk, q_nom, phases, stance_frac, dt, land_window=0.12):
                     floor[f] = CLEARANCE_M * _smoothstep(swing / 0.15)
         for f in landing:  # the supporting leg starts to give way before the strike too
             tau = (cyc[k, f] - (1 - land_window)) / land_window
-            wk[leg_q[1 - f]] = W_ANGLE * SOFT_LEG ** (0.5 * tau)
+            wk[leg_q[1 - f]] = W_ANGLE * SOFT_LEG ** tau
         if len(pins) == 2:
             lead = int(np.argmin(cyc[k]))
             p = cyc[k, lead] / max(cyc[k, lead] + stance_frac - cyc[k, 1 - lead], 1e-9)
             wk[leg_q[lead]] = W_ANGLE * SOFT_LEG ** (1 - p)
-            wk[leg_q[1 - lead]] = W_ANGLE * SOFT_LEG ** (0.5 + 0.5 * p)
+            wk[leg_q[1 - lead]] = W_ANGLE * SOFT_LEG
         start = 2 * q[k - 1] - q[k - 2] if k > 1 else (q[k - 1] if k else q0)
         qk, c = _solve_contacts(feet, start, target, wk, lo, hi, pins, landing, floor, L.base_xyz_q)
         q[k] = qk
         prev_c, prev2_c = c, prev_c
     return q, in_stance
+
+
+def _reachable(c, hip, z):
+    """Where a sphere at c [3] (m, relative to the pelvis origin) lands if it must reach height
+    z (m, same frame) with the same distance from the hip centre hip [3]: a leg too short (or
+    long) for the ground swings back (or forward) instead of stretching past its length."""
+    r = c - hip
+    length = float(np.linalg.norm(r))
+    vertical = min(hip[2] - z, 0.98 * length)
+    lateral = r[1]
+    forward = math.sqrt(max(length**2 - vertical**2 - lateral**2, 0.0))
+    return np.array([hip[0] + math.copysign(forward, r[0]), c[1], z])
 
 
 def _landing_target(p0, v0, aim, radius, tau, window_s):
