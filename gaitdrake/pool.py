@@ -72,7 +72,7 @@ class Engine:
 
     def __init__(self, height_m: float, mass_kg: float, dt: float, gravity_m_s2: float,
                  seeding: str = "symmetry", threads: int = 1):
-        from .skeleton import GRAVITY, Subject, load, make_layout
+        from .skeleton import GRAVITY, Subject, _foot_spheres, load, make_layout
 
         if seeding not in SEEDINGS:
             raise ValueError(f"seeding must be one of {SEEDINGS}, not {seeding!r}")
@@ -80,8 +80,11 @@ class Engine:
         self.skeleton = load(subject, dt)
         if gravity_m_s2 == GRAVITY:
             self.diagram, self.plant = self.skeleton.diagram, self.skeleton.plant
+            scene_graph = self.skeleton.scene_graph
         else:
-            self.diagram, self.plant, _ = build_diagram(subject, dt, gravity_m_s2)
+            self.diagram, self.plant, scene_graph = build_diagram(subject, dt, gravity_m_s2)
+        # Geometry ids are unique per scene graph: a plant of our own has its own spheres.
+        self.foot_spheres = _foot_spheres(self.plant, scene_graph)
         self.layout = make_layout(self.plant)
         self.dt = dt
         self.seeding = seeding
@@ -98,14 +101,13 @@ class Engine:
 
     # ----------------------------------------------------------------- set-up
     def _setup_contacts(self):
-        sk, plant = self.skeleton, self.plant
-        self.sphere_of_geometry = {s.geometry_id: i for i, s in enumerate(sk.foot_spheres)}
-        self.foot_bodies = [plant.get_body(s.body_index) for s in sk.foot_spheres]
-        self.p_BS = np.array([s.p_BS for s in sk.foot_spheres])  # [8, 3] m
-        indices = [s.body_index for s in sk.foot_spheres]
+        spheres, plant = self.foot_spheres, self.plant
+        self.sphere_of_geometry = {s.geometry_id: i for i, s in enumerate(spheres)}
+        self.p_BS = np.array([s.p_BS for s in spheres])  # [8, 3] m
+        indices = [s.body_index for s in spheres]
         self.spheres_of_body = [(plant.get_body(i), [k for k, j in enumerate(indices) if j == i])
                                 for i in dict.fromkeys(indices)]
-        self.radius = np.array([s.radius for s in sk.foot_spheres])  # [8] m
+        self.radius = np.array([s.radius for s in spheres])  # [8] m
         L = self.layout
         self.joint_v = L.joint_v
         self.base_w_v, self.base_v_v = L.base_w_v, L.base_v_v
@@ -188,7 +190,7 @@ class Engine:
         depth = self.radius - self.sphere_centres(x_next[:L.nq])[:, 2]
         if depth.max() > MAX_PENETRATION_M:
             s = int(depth.argmax())
-            raise DivergenceError(f"{where}: foot sphere {self.skeleton.foot_spheres[s].name} "
+            raise DivergenceError(f"{where}: foot sphere {self.foot_spheres[s].name} "
                                   f"penetrates the ground by {depth[s] * 100:.1f} cm "
                                   f"(> {MAX_PENETRATION_M * 100:g} cm)")
 

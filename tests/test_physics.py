@@ -144,6 +144,10 @@ def test_flight_without_gravity_conserves_momentum():
             drift[dt] = (np.linalg.norm(P - P0) / np.linalg.norm(P0),
                          np.linalg.norm(H - H0) / np.linalg.norm(H0))
             assert np.linalg.norm(xs[0, L.nq:].numpy() - x[L.nq:]) > 0.1  # the joints did move
+            # The ground still pushes back on a plant of its own (own geometry ids).
+            _, f, _ = ph.step_with_contacts(torch.tensor(ph.skeleton.standing_x()[None]),
+                                            torch.zeros(1, 15))
+            assert f[0, :, 2].sum() > 0
     for i in range(2):  # measured: P 1.49e-2 -> 7.5e-3, H 2.75e-3 -> 1.37e-3
         assert drift[0.005][i] < 0.02
         assert 1.8 < drift[0.005][i] / drift[0.0025][i] < 2.2
