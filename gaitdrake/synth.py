@@ -53,6 +53,8 @@ W_ANGLE, W_CONTACT = 1.0, 1.0e5
 # Joint limits: stiff, but ten times softer than contact, so that where a long step cannot be
 # reached within the limits the feet still hold and the limit gives (reported in the notes).
 W_LIMIT = 1.0e4
+# A stance foot's heading (per rad): friction stops it twisting about a single contact sphere.
+W_HEADING = 1.0e4
 # Relative tracking weight of the leg that adapts (trailing in double support, or landing).
 SOFT_LEG = 0.01
 # A sphere counts as touching (joins a stance foot's pins) or lifting at this distance (m).
@@ -190,17 +192,28 @@ class _Feet:
         return self.plant.EvalBodyPoseInWorld(self.ctx, self.femurs[f]).translation().copy()
 
     def eval(self, q, jac: bool = True):
+        """q [21] -> (centres [2, 4, 3] (m), their Jacobians [2, 4, 3, 21] or None).
+
+        Also sets self.heading [2] (rad, the feet's long axes about the vertical) and, with
+        jac, self.J_heading [2, 21] (the vertical angular velocity rows, its derivative)."""
         self.plant.SetPositions(self.ctx, q)
         world = self.plant.world_frame()
         c = np.empty((2, 4, 3))
         J = np.empty((2, 4, 3, len(q))) if jac else None
+        self.heading = np.empty(2)
+        if jac:
+            self.J_heading = np.empty((2, len(q)))
         for f, body in enumerate(self.bodies):
             X = self.plant.EvalBodyPoseInWorld(self.ctx, body)
-            c[f] = (X.rotation().matrix() @ self.p_BS[f]).T + X.translation()
+            R = X.rotation().matrix()
+            c[f] = (R @ self.p_BS[f]).T + X.translation()
+            self.heading[f] = math.atan2(R[1, 0], R[0, 0])
             if jac:
                 Jf = self.plant.CalcJacobianTranslationalVelocity(
                     self.ctx, self.kqdot, body.body_frame(), self.p_BS[f], world, world)
                 J[f] = Jf.reshape(4, 3, -1)  # Drake stacks the points' 3-row blocks
+                self.J_heading[f] = self.plant.CalcJacobianAngularVelocity(
+                    self.ctx, self.kqdot, body.body_frame(), world, world)[2]
         return c, J
 
 
@@ -252,14 +265,14 @@ def _nominal(sk, subject: SynthSubject, speed: float, cadence: float, t: np.ndar
     return np.clip(q, lo, hi), np.stack([ph_l, ph_r], axis=1), stance
 
 
-def _solve_frame(feet, q0, target, track, lo, hi, pins, landing, floor, iters=10):
+def _solve_frame(feet, q0, target, track, lo, hi, pins, landing, floor, headings, iters=10):
     """Damped Gauss-Newton for one frame's configuration.
 
     q0: [21] start; target: [21] angle targets; track: [21] tracking weights (0 for the pelvis
     translation); lo, hi: [21] joint limits (rad); pins: {foot: {sphere: anchor [3] centre
     position (m)}}; landing: {foot: (sphere, target centre [3] (m))}; floor: {foot: height
-    (m)}: spheres of an unpinned foot (but its landing sphere) are kept at least that high.
-    Returns (q [21], sphere centres [2, 4, 3] at q).
+    (m)}: spheres of an unpinned foot (but its landing sphere) are kept at least that high;
+    headings: {foot: heading (rad)} held while it stands. Returns (q [21], sphere centres [2, 4, 3] at q).
     """
     q = q0.copy()
     n = len(q)
@@ -270,6 +283,9 @@ def _solve_frame(feet, q0, target, track, lo, hi, pins, landing, floor, iters=10
         for f, spheres in pins.items():
             for s, anchor in spheres.items():
                 rows.append(W_CONTACT * J[f, s]); res.append(W_CONTACT * (c[f, s] - anchor))
+            if f in headings:  # friction holds a stance foot's heading: it may not twist
+                err = math.remainder(feet.heading[f] - headings[f], 2 * math.pi)
+                rows.append(W_HEADING * feet.J_heading[f][None]); res.append(np.array([W_HEADING * err]))
         bottom = c[:, :, 2] - feet.radius
         for f, (s, centre) in landing.items():
             rows.append(W_CONTACT * J[f, s]); res.append(W_CONTACT * (c[f, s] - centre))
@@ -299,7 +315,7 @@ def _solve_frame(feet, q0, target, track, lo, hi, pins, landing, floor, iters=10
     return q, c
 
 
-def _single_support(feet, target, pins, landing, floor, xyz, lo, hi):
+def _single_support(feet, target, pins, landing, floor, headings, xyz, lo, hi):
     """The exact solution when one pinned foot and nothing else constrains the frame: the angles
     are their targets and the pelvis translation puts the pivot on its anchor. (None, None) when
     that does not hold (double support, landing, a swing sphere below ground, a limit)."""
@@ -314,12 +330,13 @@ def _single_support(feet, target, pins, landing, floor, xyz, lo, hi):
     q[xyz] += anchor - c[f, s]
     c = c + (anchor - c[f, s])
     if (np.any(c[1 - f, :, 2] - feet.radius[1 - f] < floor.get(1 - f, 0.0))
-            or np.any(c[f, :, 2] - feet.radius[f] < -TOUCH_M)):
+            or np.any(c[f, :, 2] - feet.radius[f] < -TOUCH_M)
+            or (f in headings and abs(math.remainder(feet.heading[f] - headings[f], 2 * math.pi)) > 1e-6)):
         return None, None
     return q, c
 
 
-def _solve_contacts(feet, start, target, wk, lo, hi, pins, landing, floor, xyz):
+def _solve_contacts(feet, start, target, wk, lo, hi, pins, landing, floor, headings, xyz):
     """Solve a frame with an active set of pinned spheres per stance foot (updated in place).
 
     A sphere that would sink below the ground joins the set, pinned where it touched (the foot
@@ -327,9 +344,9 @@ def _solve_contacts(feet, start, target, wk, lo, hi, pins, landing, floor, xyz):
     of that foot sinks (heel off, toe off). Returns (q [21], sphere centres [2, 4, 3]).
     """
     def solve(p):
-        q, c = _single_support(feet, target, p, landing, floor, xyz, lo, hi)
+        q, c = _single_support(feet, target, p, landing, floor, headings, xyz, lo, hi)
         return (q, c) if q is not None else _solve_frame(feet, start, target, wk, lo, hi, p,
-                                                         landing, floor)
+                                                         landing, floor, headings)
 
     q, c = solve(pins)
     for _ in range(8):
@@ -397,6 +414,8 @@ def _walk(sk, q_nom, phases, stance_frac, dt, land_window=0.12):
     q0[L.base_xyz_q] += np.array([0.0, 0.0, feet.radius[f0, s0]]) - np.array([0.0, 0.0, c[f0, s0, 2]])
     pins = {f0: {s0: np.array([c[f0, s0, 0], c[f0, s0, 1], feet.radius[f0, s0]])}}
     prev_c, prev2_c = feet.eval(q0, jac=False)[0], None
+    headings = {f0: float(feet.heading[f0])}
+    prev_heading = feet.heading.copy()
     land = {}  # foot -> (sphere, centre [3] and velocity [3] (m, m/s) when the landing began)
     fade = math.exp(-dt / DEVIATION_TAU_S)
     stride_s = dt / max(float(np.median(np.diff(phases[:, 1]))), 1e-9)
@@ -407,9 +426,11 @@ def _walk(sk, q_nom, phases, stance_frac, dt, land_window=0.12):
             if in_stance[k, f] and f not in pins and k > 0:  # strike: pin where it touched
                 s = land[f][0] if f in land else int(np.argmin(prev_c[f, :, 2] - feet.radius[f]))
                 pins[f] = {s: np.array([prev_c[f, s, 0], prev_c[f, s, 1], feet.radius[f, s]])}
+                headings[f] = prev_heading[f]
                 land.pop(f, None)
             elif not in_stance[k, f] and f in pins:  # foot off
                 del pins[f]
+                headings.pop(f, None)
         landing = {}
         for f in range(2):
             if not in_stance[k, f] and cyc[k, f] > 1 - land_window:
@@ -459,9 +480,12 @@ def _walk(sk, q_nom, phases, stance_frac, dt, land_window=0.12):
             wk[leg_q[lead]] = W_ANGLE * SOFT_LEG ** (1 - p)
             wk[leg_q[1 - lead]] = W_ANGLE * SOFT_LEG
         start = 2 * q[k - 1] - q[k - 2] if k > 1 else (q[k - 1] if k else q0)
-        qk, c = _solve_contacts(feet, start, target, wk, lo, hi, pins, landing, floor, L.base_xyz_q)
+        qk, c = _solve_contacts(feet, start, target, wk, lo, hi, pins, landing, floor, headings,
+                                L.base_xyz_q)
         q[k] = qk
         prev_c, prev2_c = c, prev_c
+        feet.eval(qk, jac=False)
+        prev_heading = feet.heading.copy()
     return q, in_stance
 
 
@@ -643,59 +667,75 @@ def _validate(subject: SynthSubject, speed, cadence, seconds, rate_hz):
             raise DataError(f"synthetic subject {subject.name!r}: {name}={v} is outside {lo}-{hi}")
 
 
-def generate(subject: SynthSubject, speed_m_s: float, cadence_steps_per_min: float, *,
-             seconds: float = 3.0, rate_hz: float = 100.0, seed: int = 0,
+def generate(subject: SynthSubject, speed_m_s: float, cadence_steps_per_min: float | None = None,
+             *, seconds: float = 3.0, rate_hz: float = 100.0, seed: int = 0,
              treadmill_belt_m_s: float | None = None, force_plates: bool = True,
              noise_m: float = 0.001, gaps: bool = True) -> SynthResult:
     """One synthetic trial with its ground truth (see SynthResult); deterministic by seed.
 
-    speed_m_s (m/s) picks the normative class blend and, with cadence (steps/min), the stride
-    length that the hip amplitude is calibrated to; seconds (s) of data at rate_hz (Hz).
-    noise_m: RMS 3-D marker noise (m). treadmill_belt_m_s: express the markers in a lab frame
-    in which the ground (belt) moves backwards at that speed (m/s), so the pelvis barely
-    progresses; no force plates then (an instrumented treadmill is not modelled).
+    speed_m_s (m/s) picks the normative class blend. cadence_steps_per_min None: the cadence
+    at which the curves' own stride (hip amplitude 1, the most self-consistent gait) gives that
+    speed; a given cadence instead scales the hip amplitude to the stride length speed x stride
+    time, which costs some consistency between the legs far from amplitude 1 (the stance leg
+    then yields more at the strikes). seconds (s) of data at rate_hz (Hz); noise_m: RMS 3-D
+    marker noise (m). treadmill_belt_m_s: express the markers in a lab frame in which the
+    ground (belt) moves backwards at that speed (m/s), so the pelvis barely progresses; no
+    force plates then (an instrumented treadmill is not modelled).
     """
-    _validate(subject, speed_m_s, cadence_steps_per_min, seconds, rate_hz)
+    natural = cadence_steps_per_min is None
+    cadence = natural_cadence(speed_m_s, subject.height_m) if natural else cadence_steps_per_min
+    _validate(subject, speed_m_s, cadence, seconds, rate_hz)
     wall = time.perf_counter()
     sk = load(Subject(subject.height_m, subject.mass_kg))
     L = sk.layout
     rng = np.random.default_rng([seed, 3])
-    f = cadence_steps_per_min / 120.0
     phase0 = _start_phase(rng)
-    warm = (0.5 + rng.uniform(0.0, 1.0)) / f  # random phase at t = 0, transients dropped
+    warm_cycles = 1.5 + rng.uniform(0.0, 1.0)  # random phase at t = 0, transients dropped
     dt = 1.0 / rate_hz
-    n_warm, n = int(round(warm * rate_hz)), int(round(seconds * rate_hz)) + 1
-    t_all = (np.arange(n_warm + n) - n_warm) * dt
+    n = int(round(seconds * rate_hz)) + 1
 
-    def walk(amp):
+    def walk(amp, cadence):
+        f = cadence / 120.0
+        n_warm = int(round(warm_cycles / f * rate_hz))
+        t_all = (np.arange(n_warm + n) - n_warm) * dt
         # _nominal's clock is phase0 + f t: start the warm-up at phase0
-        q, stance, phases, frac = _simulate(sk, subject, speed_m_s, cadence_steps_per_min,
-                                            t_all, phase0 - f * t_all[0], amp, seed)
-        q, stance, phases = q[n_warm:], stance[n_warm:], phases[n_warm:]
-        events = _events(phases, t_all[n_warm:], frac)
+        q, stance, phases, frac = _simulate(sk, subject, speed_m_s, cadence, t_all,
+                                            phase0 - f * t_all[0], amp, seed)
+        q, stance, phases, t = q[n_warm:], stance[n_warm:], phases[n_warm:], t_all[n_warm:]
+        events = _events(phases, t, frac)
         strikes = [e.time_s for e in events if e.side == "r" and e.kind == "foot_strike"]
         k0, k1 = ((int(round(s * rate_hz)) for s in (strikes[0], strikes[-1]))
                   if len(strikes) >= 2 else (0, n - 1))
-        v = _pelvis_speed(sk, q[k0:k1 + 1], t_all[n_warm:][k0:k1 + 1])
-        return abs(v - speed_m_s), v, amp, q, stance, phases, frac, events
+        v = _pelvis_speed(sk, q[k0:k1 + 1], t[k0:k1 + 1])
+        return abs(v - speed_m_s), v, amp, cadence, q, stance, phases, frac, events
 
     # The stride length follows from the hip amplitude, nearly in proportion but not smoothly
-    # (the feet's contact sets change with it): proportional steps on whole walks, best kept.
-    # first guess: at amplitude 1 the curves make strides of about 0.78 body heights
-    amp = float(np.clip(speed_m_s * 120.0 / cadence_steps_per_min / (0.78 * subject.height_m), 0.6, 1.6))
+    # (the feet's contact sets change with it), and not from the timing. Proportional steps on
+    # whole walks, the best kept. Picking the cadence, start at amplitude 1 and move the cadence
+    # first, within ±10 % of natural_cadence; else guess strides of 0.78 body heights.
     best = None
+    if natural:
+        amp, lo_c, hi_c = 1.0, 0.9 * cadence, 1.1 * cadence
+    else:
+        amp = float(np.clip(speed_m_s * 120.0 / cadence / (0.78 * subject.height_m), 0.6, 1.6))
     for _ in range(3):
-        out = walk(amp)
+        out = walk(amp, cadence)
         best = out if best is None or out[0] < best[0] else best
-        if best[0] < 0.02 * speed_m_s:
+        if best[0] < 0.015 * speed_m_s:
             break
-        amp = float(np.clip(amp * speed_m_s / max(out[1], 1e-3), 0.6, 1.6))
-    _, v, hip_amp, q, stance, phases, stance_frac, events = best
-    t = t_all[n_warm:]
+        ratio = speed_m_s / max(out[1], 1e-3)
+        if natural:
+            wanted = cadence * ratio
+            cadence = float(np.clip(wanted, lo_c, hi_c))
+            ratio = wanted / cadence
+        amp = float(np.clip(amp * ratio, 0.6, 1.6))
+    _, v, hip_amp, cadence, q, stance, phases, stance_frac, events = best
+    f = cadence / 120.0
+    t = np.arange(n) * dt
     # lab placement: the walk crosses x = 0 at mid-trial, along y = 0 on average
     xy = q[:, L.base_xyz_q[:2]]
     q[:, L.base_xyz_q[:2]] -= np.array([xy[len(t) // 2, 0], xy[:, 1].mean()])
-    stride = v * 120.0 / cadence_steps_per_min
+    stride = v * 120.0 / cadence
     lo_deg, hi_deg = np.degrees(sk.joint_lower), np.degrees(sk.joint_upper)
     over = np.maximum(np.degrees(q[:, L.joint_q]) - hi_deg, lo_deg - np.degrees(q[:, L.joint_q]))
     limit_note = None
@@ -711,7 +751,8 @@ def generate(subject: SynthSubject, speed_m_s: float, cadence_steps_per_min: flo
     mask = np.ones(p.shape[:2], bool)
     notes = [f"synthetic: {subject.name}, {subject.height_m:.3f} m, {subject.mass_kg:.1f} kg, "
              f"asymmetry {subject.asymmetry:+.3f}; requested {speed_m_s:.3f} m/s at "
-             f"{cadence_steps_per_min:.2f} steps/min, achieved {v:.3f} m/s (stride {stride:.3f} m, "
+             f"{'natural cadence' if natural else f'{cadence_steps_per_min:.2f} steps/min'}, achieved"
+             f" {v:.3f} m/s at {cadence:.2f} steps/min (stride {stride:.3f} m, "
              f"hip amplitude x{hip_amp:.3f}); stance fraction {stance_frac:.3f}; seed {seed}",
              f"synthetic: curves {normative()['source']} ({normative()['licence']})"]
     if limit_note:
@@ -741,20 +782,23 @@ def generate(subject: SynthSubject, speed_m_s: float, cadence_steps_per_min: flo
                   mass_kg=subject.mass_kg, subject=subject.name, events=events, force_plates=fp,
                   source=f"synth:{subject.name}:seed{seed}", notes=tuple(notes))
     return SynthResult(trial=trial, q=q, stance=stance, speed_m_s=v, stride_length_m=stride,
-                       cadence_steps_per_min=cadence_steps_per_min)
+                       cadence_steps_per_min=cadence)
 
 
-def generate_trial(subject: SynthSubject, speed_m_s: float, cadence_steps_per_min: float, *,
+def generate_trial(subject: SynthSubject, speed_m_s: float,
+                   cadence_steps_per_min: float | None = None, *,
                    seconds: float = 3.0, rate_hz: float = 100.0, seed: int = 0,
                    treadmill_belt_m_s: float | None = None, force_plates: bool = True) -> Trial:
-    """The Trial of `generate` (markers in m, model frame, events, optional force plates)."""
+    """The Trial of `generate` (markers in m, model frame, events, optional force plates);
+    cadence None picks the subject's natural cadence for that speed (see `generate`)."""
     return generate(subject, speed_m_s, cadence_steps_per_min, seconds=seconds, rate_hz=rate_hz,
                     seed=seed, treadmill_belt_m_s=treadmill_belt_m_s,
                     force_plates=force_plates).trial
 
 
 def natural_cadence(speed_m_s: float, height_m: float) -> float:
-    """Cadence (steps/min) of an adult walking at speed_m_s (m/s) with height_m (m).
+    """Cadence (steps/min) of an adult walking at speed_m_s (m/s) with height_m (m); the
+    generator's first guess when it picks the cadence itself.
 
     Stride length 1.42 m (H / 1.75 m)(v / 1.3 m/s)^0.55: a typical adult at 1.3 m/s walks at
     ~110 steps/min, stride grows with height and sub-linearly with speed (Grieve 1968's form).
@@ -764,7 +808,9 @@ def natural_cadence(speed_m_s: float, height_m: float) -> float:
 
 
 def corpus_plan(subjects: int = 8, trials: int = 3, seed: int = 0) -> list[dict]:
-    """The deterministic list of (subject, speed, cadence, seed) of a corpus."""
+    """The deterministic list of dict(subject, speed_m_s, cadence_steps_per_min (None: the
+    walker's natural cadence), seed) of a corpus: heights 1.50-1.95 m, BMI 19-28 (mass clipped
+    to 50-100 kg), asymmetry within ±0.1, speeds around a height-scaled free speed ± 20 %."""
     rng = np.random.default_rng([seed, 1])
     plan = []
     for i in range(subjects):
@@ -777,9 +823,8 @@ def corpus_plan(subjects: int = 8, trials: int = 3, seed: int = 0) -> list[dict]
         free = 1.25 * math.sqrt(h / 1.75) * (1.0 + 0.08 * float(rng.standard_normal()))
         for k in range(trials):
             v = float(np.clip(free * rng.uniform(0.8, 1.2), 0.6, 2.0))
-            cad = natural_cadence(v, h) * (1.0 + 0.03 * float(rng.standard_normal()))
-            plan.append(dict(subject=subj, speed_m_s=round(v, 3),
-                             cadence_steps_per_min=round(cad, 2),
+            # cadence None: each walker's own (style-dependent) stride sets it, see generate
+            plan.append(dict(subject=subj, speed_m_s=round(v, 3), cadence_steps_per_min=None,
                              seed=int(rng.integers(1 << 30))))
     return plan
 
@@ -809,7 +854,8 @@ def generate_corpus(out_dir, subjects: int = 8, trials: int = 3, seed: int = 0, 
                           speed_requested_m_s=item["speed_m_s"],
                           speed_achieved_m_s=round(res.speed_m_s, 4),
                           stride_length_m=round(res.stride_length_m, 4),
-                          cadence_steps_per_min=item["cadence_steps_per_min"], seed=item["seed"],
+                          cadence_steps_per_min=round(res.cadence_steps_per_min, 3),
+                          seed=item["seed"],
                           frames=res.trial.num_frames, rate_hz=rate_hz,
                           force_plates=0 if res.trial.force_plates is None
                           else int(res.trial.force_plates.grf.shape[0])))
