@@ -33,18 +33,21 @@ from .skeleton import GRAVITY, MARKERS, Subject, load
 
 class _LinearizedStep(torch.autograd.Function):
     """(x [B, 42], u [B, 15]) -> x_next [B, 42], already computed by the engine together with
-    its Jacobians A [B, 42, 42] and Bu [B, 42, 15]: backward is gᵀA, gᵀBu."""
+    its Jacobians A [B, 42, 42] and Bu [B, 42, 15]: backward is gᵀA, gᵀBu.
+
+    The products run in numpy's single-threaded einsum: torch's batched matmul would wake its
+    intra-op thread pool, whose spinning threads took ~15 % of the cores from the workers."""
 
     @staticmethod
     def forward(ctx, x, u, x_next, A, Bu):
-        ctx.save_for_backward(torch.from_numpy(A), torch.from_numpy(Bu))
+        ctx.A, ctx.Bu = A, Bu
         return torch.from_numpy(x_next)
 
     @staticmethod
     def backward(ctx, g):
-        A, Bu = ctx.saved_tensors
-        gx = torch.einsum("bi,bij->bj", g, A) if ctx.needs_input_grad[0] else None
-        gu = torch.einsum("bi,bij->bj", g, Bu) if ctx.needs_input_grad[1] else None
+        g = g.detach().numpy()
+        gx = torch.from_numpy(np.einsum("bi,bij->bj", g, ctx.A)) if ctx.needs_input_grad[0] else None
+        gu = torch.from_numpy(np.einsum("bi,bij->bj", g, ctx.Bu)) if ctx.needs_input_grad[1] else None
         return gx, gu, None, None, None
 
 
@@ -54,13 +57,12 @@ class _MarkerFunction(torch.autograd.Function):
     @staticmethod
     def forward(ctx, q, engine):
         p, J = engine.markers(q.detach().numpy(), True)
-        ctx.save_for_backward(torch.from_numpy(J))
+        ctx.J = J
         return torch.from_numpy(p)
 
     @staticmethod
     def backward(ctx, g):
-        (J,) = ctx.saved_tensors
-        return torch.einsum("bmk,bmkj->bj", g, J), None
+        return torch.from_numpy(np.einsum("bmk,bmkj->bj", g.detach().numpy(), ctx.J)), None
 
 
 def _as_batch(a, width: int, name: str) -> np.ndarray:

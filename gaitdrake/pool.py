@@ -315,7 +315,8 @@ class Engine:
         ∂v_next/∂yaw = K v_next − (∂v_next/∂v) K v.
         Torques ("reduced"): SAP solves for v_next given the free-motion velocity v*, defined by
         (M + dt D)(v* − v) = dt (B u − C(q, v) v − D v + τ_g(q)), and u and v enter only through
-        v*. Hence ∂v_next/∂u = (∂v_next/∂v)(∂v*/∂v)⁻¹ ∂v*/∂u = dt (∂v_next/∂v)(M − dt ∂(Cv)/∂v)⁻¹ B.
+        v*. Hence ∂v_next/∂u = (∂v_next/∂v)(∂v*/∂v)⁻¹ ∂v*/∂u
+                             = dt (∂v_next/∂v)(M − dt ∂(Cv)/∂v)⁻¹ B.
         q rows: SAP's update q_next = q + dt N(q) v_next, with N(q) K_w = −∂N/∂yaw on the RPY
         block (N(p, y + δ) = N(p, y) Rz(−δ))."""
         L = self.layout

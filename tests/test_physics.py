@@ -62,7 +62,8 @@ def test_jacobians_match_central_differences_in_contact(physics):
         J_fd = central_difference_jacobian(physics, x[b], u[b])
         assert np.linalg.norm(J - J_fd) / np.linalg.norm(J_fd) < 1e-5
         # The derived pelvis x, y, yaw columns on their own (not drowned by the big blocks).
-        for i in (3, 4, 2):
+        L = physics.skeleton.layout
+        for i in (L.q_index("pelvis_x"), L.q_index("pelvis_y"), L.q_index("pelvis_rz")):
             assert np.linalg.norm(J[:, i] - J_fd[:, i]) <= 1e-5 * np.linalg.norm(J_fd[:, i]) + 1e-7
 
 
@@ -209,7 +210,8 @@ def test_one_and_two_workers_identical_and_no_orphans(physics):
         assert torch.equal(grads[0][0], grads[1][0]) and torch.equal(grads[0][1], grads[1][1])
         with pytest.raises(DivergenceError, match="batch element 3"):
             bad = x.copy()
-            bad[3, 30] = np.nan
+            L = physics.skeleton.layout
+            bad[3, L.nq + L.v_index("knee_flexion_r")] = np.nan
             two.step(torch.tensor(bad), torch.tensor(u), t=2)
         two.step(torch.tensor(x), torch.tensor(u))  # still usable after a divergence
     for pid in pids:
