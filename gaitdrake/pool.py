@@ -385,8 +385,12 @@ MALLOC_TUNABLE = "glibc.malloc.tcache_count=65535"
 
 
 def worker_environment(malloc_tuning: bool = True) -> dict:
-    """The environment for worker processes: ours, plus MALLOC_TUNABLE unless already set."""
+    """The environment for worker processes: ours, plus MALLOC_TUNABLE unless already set, and
+    single-threaded BLAS/OpenMP (a worker is one core's worth of work; idle BLAS threads spin,
+    2.9 % of an in-process step's samples in perf)."""
     env = dict(os.environ)
+    for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        env.setdefault(name, "1")
     current = env.get("GLIBC_TUNABLES", "")
     if malloc_tuning and "glibc.malloc.tcache_count" not in current:
         env["GLIBC_TUNABLES"] = ":".join(filter(None, [current, MALLOC_TUNABLE]))
