@@ -5,13 +5,18 @@ MultibodyPlant (SAP, point contact, dt = 5 ms by default) in float64. Its backwa
 vector-Jacobian product gᵀ[A, Bu] with A = ∂x_next/∂x, Bu = ∂x_next/∂u from AutoDiffXd, computed
 in the forward pass only when a gradient is needed (otherwise the cheaper double path runs).
 
-How the Jacobian is made cheap while staying exact (measured in benchmarks/step.py):
-- Drake's C++ BatchEvalUniquePeriodicDiscreteUpdate evaluates the AutoDiffXd step for the whole
-  chunk in one call (no per-element Python in the AutoDiff path).
+What the exact Jacobian costs (benchmarks/step.py; ~4 ms per element on one core, about the
+naive fully seeded AutoDiffXd step): giving q any derivative at all makes kinematics, mass
+matrix and contact geometry AutoDiffXd and costs ~1.3 ms; each further direction only ~0.03 ms.
+So removing directions barely pays, and the speed comes from running elements side by side:
+- Drake's C++ BatchEvalUniquePeriodicDiscreteUpdate evaluates the AutoDiffXd step of a whole
+  chunk in one call (no per-element Python in the AutoDiff path, GC paused meanwhile).
 - The pelvis x, y and yaw columns are not seeded: a flat, isotropic ground makes the dynamics
   invariant to horizontal translation and equivariant to yaw, so those columns follow exactly
-  from the others (gaitdrake.pool.Engine._complete_jacobian).
-- The batch is split over persistent worker processes (gaitdrake.pool.WorkerPool).
+  from the others (gaitdrake.pool.Engine._complete_jacobian). seeding="reduced" also derives
+  the torque columns; it is as exact and measured no faster.
+- The batch is split over persistent worker processes (gaitdrake.pool.WorkerPool), one per
+  core, started with a deeper glibc malloc cache (AutoDiffXd allocates per operation).
 
 Divergence (non-finite values, penetration > 5 cm, joint rates > 50 rad/s, pelvis speed
 > 20 m/s or pelvis angular speed > 50 rad/s) raises DivergenceError("step t, batch element b:
@@ -85,6 +90,8 @@ class Physics:
     `skeleton` is the double-precision skeleton (gaitdrake.skeleton.load(subject, dt)); it always
     has standard gravity.
     Use as a context manager or call close(); workers also stop at garbage collection and exit.
+    An interrupt (Ctrl-C) or a dead worker stops the whole pool: later calls raise RuntimeError,
+    make a new Physics. A DivergenceError leaves the pool usable.
     """
 
     def __init__(self, subject: Subject = Subject(), dt: float = 0.005, workers: int | None = None,
