@@ -57,6 +57,10 @@ W_LIMIT = 1.0e4
 W_HEADING = 1.0e4
 # Relative tracking weight of the leg that adapts (trailing in double support, or landing).
 SOFT_LEG = 0.01
+# How far the supporting leg yields by the strike of the other (exponent of SOFT_LEG).
+STANCE_YIELD = 1.0
+# Per-subject style: constant offsets of each curve (in its mean SD) and amplitude scales (1 ± x).
+STYLE_SD, STYLE_SCALE = 0.35, 0.08
 # A sphere counts as touching (joins a stance foot's pins) or lifting at this distance (m).
 TOUCH_M = 1e-6
 # Minimum foot clearance in mid swing (m); measured minimum toe clearance is 1-2 cm
@@ -226,9 +230,9 @@ def _nominal(sk, subject: SynthSubject, speed: float, cadence: float, t: np.ndar
     stance = float(w @ np.array(CLASS_STANCE))
     variables = ("pelvis_tilt", "pelvis_obliquity", "pelvis_rotation", "hip_flexion",
                  "hip_adduction", "hip_rotation", "knee_flexion", "ankle_dorsiflexion")
-    offsets = {v: 0.35 * rng_style.standard_normal() + 0.08 * rng_trial.standard_normal()
+    offsets = {v: STYLE_SD * rng_style.standard_normal() + 0.08 * rng_trial.standard_normal()
                for v in variables}
-    scales = {v: 1.0 + 0.08 * rng_style.standard_normal() for v in variables}
+    scales = {v: 1.0 + STYLE_SCALE * rng_style.standard_normal() for v in variables}
     scales["hip_flexion"] = hip_amp * scales["hip_flexion"]
     curves = _Curves(w, offsets, scales)
     f = cadence / 120.0  # strides per second
@@ -473,12 +477,12 @@ def _walk(sk, q_nom, phases, stance_frac, dt, land_window=0.12):
                     floor[f] = CLEARANCE_M * _smoothstep(swing / 0.15)
         for f in landing:  # the supporting leg starts to give way before the strike too
             tau = (cyc[k, f] - (1 - land_window)) / land_window
-            wk[leg_q[1 - f]] = W_ANGLE * SOFT_LEG ** tau
+            wk[leg_q[1 - f]] = W_ANGLE * SOFT_LEG ** (STANCE_YIELD * tau)
         if len(pins) == 2:
             lead = int(np.argmin(cyc[k]))
             p = cyc[k, lead] / max(cyc[k, lead] + stance_frac - cyc[k, 1 - lead], 1e-9)
             wk[leg_q[lead]] = W_ANGLE * SOFT_LEG ** (1 - p)
-            wk[leg_q[1 - lead]] = W_ANGLE * SOFT_LEG
+            wk[leg_q[1 - lead]] = W_ANGLE * SOFT_LEG ** (STANCE_YIELD + (1 - STANCE_YIELD) * p)
         start = 2 * q[k - 1] - q[k - 2] if k > 1 else (q[k - 1] if k else q0)
         qk, c = _solve_contacts(feet, start, target, wk, lo, hi, pins, landing, floor, headings,
                                 L.base_xyz_q)

@@ -227,3 +227,21 @@ def test_generate_corpus_writes_c3d_that_reads_back(tmp_path):
     assert len(back.events) == len(truth.events)
     assert back.force_plates is not None and back.force_plates.grf.shape[0] == 2
     assert np.allclose(back.force_plates.grf, truth.force_plates.grf, atol=0.5)
+
+
+def test_synthetic_trial_through_prepare_and_datasets(walks):
+    from gaitdrake.dataset import CycleDataset, WindowDataset, prepare
+
+    subj, v, _, res = walks[0]
+    (p,) = prepare([res.trial], dt=0.005)
+    assert p.subject == subj.name and p.x.shape[1:] == (20, 3)
+    assert all(abs(c.cadence_steps_per_min - res.cadence_steps_per_min) < 1e-6 for c in p.cycles)
+    # gaps the generator made are either interpolated (short) or still masked, never dropped
+    short = [n for n in p.trial.notes if n.startswith("fill_gaps")]
+    assert bool(short) == (not res.trial.mask.all())
+    win = WindowDataset([p], length=200, stride=100)
+    item = win[0]
+    assert float(item["cadence"]) == pytest.approx(res.cadence_steps_per_min)
+    assert abs(float(item["speed"]) - v) / v < 0.06
+    cyc = CycleDataset([p], steps=64)
+    assert len(cyc) == len(p.cycles) and cyc[0]["x"].shape == (64, 20, 3)
