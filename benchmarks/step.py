@@ -23,19 +23,21 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
-def interleaved(fns: dict, rounds: int) -> dict:
+def interleaved(fns: dict, rounds: int, pids: dict) -> dict:
     """{name: (median wall s, min wall s, median CPU s)} of each fn(), run round-robin so that
-    a burst of load from other processes hits every method alike."""
+    a burst of load from other processes hits every method alike. CPU time is this process's
+    plus that of the worker processes pids[name] (if any): unlike wall time it hardly depends
+    on what else the machine runs."""
     wall = {k: [] for k in fns}
     cpu = {k: [] for k in fns}
     for r in range(rounds):
         names = list(fns)
         names = names[r % len(names):] + names[:r % len(names)]
         for k in names:
-            w, c = time.perf_counter(), time.process_time()
+            w, c = time.perf_counter(), process_cpu_s(pids.get(k, []))
             fns[k]()
             wall[k].append(time.perf_counter() - w)
-            cpu[k].append(time.process_time() - c)
+            cpu[k].append(process_cpu_s(pids.get(k, [])) - c)
     return {k: (statistics.median(wall[k]), min(wall[k]), statistics.median(cpu[k])) for k in fns}
 
 
@@ -197,9 +199,11 @@ def main(argv=None) -> int:
             "pool_symmetry_2workers": lambda: ph2.step_jacobians(x, u),
             "pool_symmetry_1worker_malloc_tuned": lambda: tuned.map("jacobians", [(x, u, 0, 0)]),
             "pool_symmetry_1worker_default_malloc": lambda: untuned.map("jacobians", [(x, u, 0, 0)]),
-        }, rounds)
+        }, rounds, {"pool_symmetry_2workers": ph2.worker_pids,
+                    "pool_symmetry_1worker_malloc_tuned": tuned.pids,
+                    "pool_symmetry_1worker_default_malloc": untuned.pids})
         ms = {k: {"median_ms": 1e3 * v[0] / per_element[k], "min_ms": 1e3 * v[1] / per_element[k],
-                  "cpu_ms_this_process": 1e3 * v[2] / per_element[k]} for k, v in t.items()}
+                  "cpu_ms": 1e3 * v[2] / per_element[k]} for k, v in t.items()}
         res["double_step_ms"] = ms["double_step"]["median_ms"]
         res["naive_autodiff_step_ms"] = ms["naive_autodiff"]["median_ms"]
         res["fd_jacobian_ms"] = ms["fd_jacobian"]["median_ms"]
@@ -240,8 +244,13 @@ def main(argv=None) -> int:
     res["jacobian_step_ms_1core"] = variants["batch_symmetry_1thread"]["median_ms"]
     res["jacobian_over_naive"] = res["jacobian_step_ms"] / res["naive_autodiff_step_ms"]
     res["jacobian_over_naive_1core"] = res["jacobian_step_ms_1core"] / res["naive_autodiff_step_ms"]
-    res["malloc_tuning_cpu_saving"] = 1 - (
-        ms["pool_symmetry_1worker_malloc_tuned"]["median_ms"] / ms["pool_symmetry_1worker_default_malloc"]["median_ms"])
+    res["malloc_tuning_cpu_saving"] = 1 - (ms["pool_symmetry_1worker_malloc_tuned"]["cpu_ms"]
+                                           / ms["pool_symmetry_1worker_default_malloc"]["cpu_ms"])
+    # The same comparisons in CPU time (this process + its workers), which other processes on
+    # a shared machine disturb far less than wall time.
+    res["jacobian_step_cpu_ms_1core"] = ms["batch_symmetry_1thread"]["cpu_ms"]
+    res["naive_autodiff_step_cpu_ms"] = ms["naive_autodiff"]["cpu_ms"]
+    res["jacobian_over_naive_cpu"] = res["jacobian_step_cpu_ms_1core"] / res["naive_autodiff_step_cpu_ms"]
     res["nimble_jacobian_ms"] = None
     res["nimble_fd_rel_error"] = None
     res["nimble_reason"] = ("nimblephysics is not installed in this environment (it needs numpy < 2 "
