@@ -155,7 +155,9 @@ def main(argv=None) -> int:
     # The workers get MALLOC_TUNABLE (gaitdrake.pool); give it to this process too, so that the
     # in-process figures and the 1-worker rollout are comparable with the workers'.
     if not args.no_malloc_tuning and "glibc.malloc.tcache_count" not in os.environ.get("GLIBC_TUNABLES", ""):
-        os.execve(sys.executable, [sys.executable, *sys.argv], worker_environment(True))
+        rest = sys.argv[1:] if argv is None else list(argv)
+        os.execve(sys.executable, [sys.executable, str(Path(__file__).resolve()), *rest],
+                  worker_environment(True))
     from gaitdrake.physics import Physics
 
     rounds = 3 if args.quick else 9
