@@ -327,7 +327,8 @@ def _shoot_window(physics, config: TrackConfig, x_start, u_init, meas, mask, idx
 
 def track_shooting(physics, p_WM: np.ndarray, mask: np.ndarray, marker_names,
                    config: TrackConfig = TrackConfig(), x_ik: np.ndarray | None = None) -> TrackResult:
-    """Track markers by windowed direct shooting.
+    """Track markers window by window (direct shooting, or multiple shooting per window when
+    config.method is "multiple-shooting").
 
     p_WM: [T+1, M, 3] marker positions (m), one frame per physics step (rate 1/physics dt);
     mask: [T+1, M] True = measured; marker_names: [M] names from gaitdrake.skeleton.MARKERS;
@@ -344,7 +345,9 @@ def track_shooting(physics, p_WM: np.ndarray, mask: np.ndarray, marker_names,
         x_ik = ik_states(sk, meas, mask, marker_names)
     T = meas.shape[0] - 1
     scaler = _Scaler(config.fit_scaling)
-    if config.optimizer == "gauss-newton":
+    if config.method == "multiple-shooting":
+        from .track_ms import multiple_shooting_window as window_fn
+    elif config.optimizer == "gauss-newton":
         from .track_ms import gauss_newton_window as window_fn
     else:
         window_fn = _shoot_window
@@ -381,12 +384,12 @@ def track_shooting(physics, p_WM: np.ndarray, mask: np.ndarray, marker_names,
         k0 += commit
     u = np.array(u_all)
     rollout, rmse, scale = finish(physics, x_all[0], u, meas, mask, marker_names, scaler,
-                                  {"method": "shooting"})
+                                  {"method": config.method, "optimizer": config.optimizer})
     pd = physics.simulate(x_ik[0][None], np.concatenate(u_pd_all)[None])[0]
     init_rmse = marker_rmse(_scaled(physics, pd.x, idx, meas, mask, scaler)[0], meas, mask)
     return TrackResult(rollout=rollout, marker_rmse_m=rmse, converged=bool(converged),
                        seconds=time.perf_counter() - t_start, scaling=scale,
-                       initial_rmse_m=init_rmse, method="shooting", history=history)
+                       initial_rmse_m=init_rmse, method=config.method, history=history)
 
 
 def marker_rmse(x_hat: np.ndarray, meas: np.ndarray, mask: np.ndarray) -> float:
@@ -442,9 +445,6 @@ def track_markers(p_WM: np.ndarray, mask: np.ndarray, marker_names, *, physics=N
         from .physics import Physics
         physics = Physics(workers=0)
     try:
-        if config.method == "multiple-shooting":
-            from .track_ms import track_multiple_shooting
-            return track_multiple_shooting(physics, p_WM, mask, marker_names, config, x_ik=x_ik)
         return track_shooting(physics, p_WM, mask, marker_names, config, x_ik=x_ik)
     finally:
         if own:

@@ -207,3 +207,155 @@ def gauss_newton_window(physics, config, x_start, u_init, meas, mask, idx, scale
             break
     X, U = R.simulate(theta)
     return X, U, history, converged
+
+
+def defect_function(physics):
+    """The multiple-shooting defect z = [x_k (42), u_k (15), x_{k+1} (42)] -> [42], for
+    MathematicalProgram.AddConstraint: w ⊙ (x_{k+1} − f(x_k, u_k)) in double, and in AutoDiffXd
+    with the gradient w ⊙ [−A, −Bu, I] ∂z from Physics.step_jacobians.
+
+    Velocity rows are weighted by w = dt (m/s -> m): they hold contact-stiffness terms ~dt k/m,
+    hundreds of times the position rows', which left SNOPT's basis ill-conditioned (its exit 44).
+    """
+    import torch
+    from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
+
+    L = physics.skeleton.layout
+    nx, nu = L.nx, L.nu
+    row = np.concatenate([np.ones(L.nq), np.full(L.nv, physics.skeleton.dt)])
+
+    def defect(z):
+        if z.dtype != object:
+            with torch.no_grad():
+                f = physics.step(torch.from_numpy(z[None, :nx]),
+                                 torch.from_numpy(z[None, nx:nx + nu]))[0].numpy()
+            return row * (z[nx + nu:] - f)
+        v, G = ExtractValue(z).ravel(), ExtractGradient(z)
+        f, A, Bu = physics.step_jacobians(v[None, :nx], v[None, nx:nx + nu])
+        D = row[:, None] * np.hstack([-A[0], -Bu[0], np.eye(nx)])
+        return InitializeAutoDiff(row * (v[nx + nu:] - f[0]), D @ G).ravel()
+    return defect
+
+
+def multiple_shooting_window(physics, config, x_start, u_init, meas, mask, idx, scaler, context,
+                             free_s0: bool, u_before):
+    """Multiple shooting of one window as a Drake MathematicalProgram, solved by SNOPT (IPOPT
+    when SNOPT is unavailable). Arguments and return as gauss_newton_window.
+
+    Decision variables X_0..X_W [42] and U_0..U_{W−1} [15] (bounded by the torque limits; X_0 by
+    s0_q_bound/s0_v_bound around x_start when free, else fixed); defect constraints
+    X_{k+1} − f(X_k, U_k) = 0 with gradient [−A, −Bu, I] from Physics.step_jacobians; the cost is
+    the Gauss-Newton window's r·r (markers through MarkerKinematics' Jacobian, torque,
+    smoothness, squared power, s0 prior) with the scaling fitted once to the warm start over the
+    whole trial and held fixed, and the joint limits as bounds. config.iterations × 10 is SNOPT's
+    major-iteration limit (an SQP iteration is one linearisation of every defect, like one
+    Gauss-Newton iteration, but SNOPT needs many more of them). The returned X is re-simulated
+    from X_0 with the optimal U, so it is physically consistent even if some defect is left.
+    """
+    import torch
+    from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
+    from pydrake.solvers import IpoptSolver, MathematicalProgram, SnoptSolver, SolverOptions
+
+    sk, L, cfg = physics.skeleton, physics.skeleton.layout, config
+    W, nx, nu, nq = u_init.shape[0], L.nx, L.nu, L.nq
+    lim = sk.torque_limit
+    X_init = physics.simulate(x_start[None], u_init[None])[0].x
+    R = _Residuals(physics, config, x_start, meas, mask, idx, scaler, context, free_s0, u_before)
+    fk = MarkerKinematics(sk)
+    rows = R.rows
+    p0 = np.array([fk.positions(X_init[k, :nq])[R.idx] for k in rows])
+    with torch.no_grad():
+        _, abg = scaler(torch.from_numpy(p0), torch.from_numpy(X_init[rows][:, L.base_xyz_q]),
+                        torch.from_numpy(meas[rows]), torch.from_numpy(mask[rows]), context)
+    al, be, ga = (np.asarray(v, dtype=np.float64) for v in abg)
+    J_fb = np.zeros((3, nq))
+    J_fb[np.arange(3), L.base_xyz_q] = 1.0
+    cm2 = cfg.w_marker / CM2 / max(1, int(mask[rows].sum()))
+
+    prog = MathematicalProgram()
+    X = prog.NewContinuousVariables(W + 1, nx, "x")
+    U = prog.NewContinuousVariables(W, nu, "u")
+    bound = R.bound if free_s0 else np.zeros(nx)
+    prog.AddBoundingBoxConstraint(x_start - bound, x_start + bound, X[0])
+    for k in range(W):
+        prog.AddBoundingBoxConstraint(-lim, lim, U[k])
+    for k in range(1, W + 1):
+        prog.AddBoundingBoxConstraint(sk.joint_lower, sk.joint_upper, X[k, L.joint_q])
+
+    defect = defect_function(physics)
+
+    def marker_cost(k):
+        m = mask[k]
+
+        def cost(q):
+            ad = q.dtype == object
+            qv = ExtractValue(q).ravel() if ad else q
+            p, Jp = fk.positions_and_jacobian(qv)
+            p, Jp = p[R.idx][m], Jp[R.idx][m]
+            fb = qv[L.base_xyz_q]
+            r = al * (p - fb) + be * fb + ga - meas[k][m]
+            c = cm2 * float(np.sum(r * r))
+            if not ad:
+                return c
+            Jx = al[:, None] * (Jp - J_fb) + be[:, None] * J_fb
+            g = 2 * cm2 * np.einsum("mc,mcq->q", r, Jx)
+            return InitializeAutoDiff(np.array([c]), g[None] @ ExtractGradient(q))[0, 0]
+        return cost
+
+    for k in range(W):
+        prog.AddConstraint(defect, np.zeros(nx), np.zeros(nx),
+                           np.concatenate([X[k], U[k], X[k + 1]]), description=f"defect_{k}")
+    for k in rows:
+        if mask[k].any():
+            prog.AddCost(marker_cost(k), X[k, :nq], description=f"markers_{k}")
+    D = np.diag(1.0 / lim ** 2)
+    ct2, cs2 = cfg.w_torque / (W * nu), cfg.w_smooth / max(1, (W - 1 + (u_before is not None)) * nu)
+    cp2 = cfg.w_power / (W * nu)
+    for k in range(W):
+        prog.AddQuadraticCost(2 * ct2 * D, np.zeros(nu), U[k])
+        if k + 1 < W:
+            prog.AddQuadraticCost(2 * cs2 * np.block([[D, -D], [-D, D]]), np.zeros(2 * nu),
+                                  np.concatenate([U[k], U[k + 1]]))
+
+        def power(z):  # cp² Σ (u/τ_max · q̇)², z = [u (15), joint rates of the next state (15)]
+            ad = z.dtype == object
+            zv = ExtractValue(z).ravel() if ad else z
+            a, b = zv[:nu] / lim, zv[nu:]
+            c = cp2 * float(np.sum((a * b) ** 2))
+            if not ad:
+                return c
+            g = np.concatenate([2 * cp2 * a * b * b / lim, 2 * cp2 * a * a * b])
+            return InitializeAutoDiff(np.array([c]), g[None] @ ExtractGradient(z))[0, 0]
+        prog.AddCost(power, np.concatenate([U[k], X[k + 1, nq + L.joint_v]]))
+    if u_before is not None:
+        prog.AddQuadraticCost(2 * cs2 * D, -2 * cs2 * D @ u_before, U[0])
+    if free_s0:
+        B2 = np.diag(cfg.w_s0 / nx / R.bound ** 2)
+        prog.AddQuadraticCost(2 * B2, -2 * B2 @ x_start, X[0])
+
+    guess = np.zeros(prog.num_vars())
+    prog.SetDecisionVariableValueInVector(X, X_init, guess)
+    prog.SetDecisionVariableValueInVector(U, u_init, guess)
+
+    def window_cost(x0, U_):  # the Gauss-Newton window's r·r, comparable across methods
+        a = np.arctanh(np.clip((x0 - x_start) / R.bound, -1 + 1e-12, 1 - 1e-12))
+        w = np.arctanh(np.clip(U_ / lim, -1 + 1e-12, 1 - 1e-12)).ravel()
+        X_ = physics.simulate(x0[None], U_[None])[0].x
+        r = R(X_, U_, np.concatenate([a if free_s0 else np.zeros(0), w]))[0]
+        return X_, float(r @ r)
+
+    initial = window_cost(x_start, u_init)[1]
+    snopt = SnoptSolver()
+    solver = snopt if snopt.available() and snopt.enabled() else IpoptSolver()
+    options = SolverOptions()
+    if solver is snopt:
+        options.SetOption(snopt.solver_id(), "Major iterations limit", 10 * max(1, cfg.iterations))
+        options.SetOption(snopt.solver_id(), "Major optimality tolerance", 1e-5)
+        options.SetOption(snopt.solver_id(), "Superbasics limit", 5000)
+    else:
+        options.SetOption(solver.solver_id(), "max_iter", 10 * max(1, cfg.iterations))
+    result = solver.Solve(prog, guess, options)
+    U_opt = np.clip(result.GetSolution(U), -lim, lim)
+    x0 = result.GetSolution(X[0])
+    X_sim, final = window_cost(x0, U_opt)
+    return X_sim, U_opt, [initial, final], bool(result.is_success())

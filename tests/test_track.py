@@ -253,3 +253,41 @@ def test_cli_tracks_a_rollout_file_and_rejects_bad_input(physics, truth, tmp_pat
     assert main(["track", str(tmp_path / "junk.npz"), "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "junk.npz" in err and "Traceback" not in err
+
+
+def test_multiple_shooting_defect_gradient_matches_finite_differences(physics, truth):
+    """The defect constraint's AutoDiffXd gradient (from Physics.step_jacobians) against central
+    differences of its double evaluation, through a non-identity input gradient."""
+    from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
+    from gaitdrake.track_ms import defect_function
+
+    defect = defect_function(physics)
+    z = np.concatenate([truth.x[5], truth.u[5], truth.x[6] + 1e-3])
+    G = np.random.default_rng(2).normal(size=(z.size, 4))  # z = z0 + G s, seeded on s
+    out = defect(InitializeAutoDiff(z, G).ravel())
+    value = ExtractValue(out).ravel()
+    np.testing.assert_allclose(value, defect(z), atol=1e-14)
+    # x_{k+1} enters with weight 1 (q) / dt (v): a known truth for the constant part
+    dt = physics.skeleton.dt
+    np.testing.assert_allclose(value - defect(np.concatenate([z[:57], truth.x[6]])),
+                               np.concatenate([np.full(21, 1e-3), np.full(21, 1e-3 * dt)]),
+                               atol=1e-12)
+    eps = 1e-6
+    fd = np.stack([(defect(z + eps * G[:, j]) - defect(z - eps * G[:, j])) / (2 * eps)
+                   for j in range(G.shape[1])], axis=1)
+    np.testing.assert_allclose(ExtractGradient(out), fd, atol=1e-6 * np.abs(fd).max())
+
+
+def test_multiple_shooting_improves_a_short_window(physics, truth):
+    """SNOPT on the defect-constrained program, 4 steps from a perturbed start: the tracked
+    (re-simulated) markers end closer to the data than the warm start's."""
+    steps = 4
+    config = TR.TrackConfig(method="multiple-shooting", fit_scaling=False, kp=0.0, iterations=3,
+                            window=steps, overlap=0)
+    markers = truth.markers[:steps + 1]
+    res = TR.track_markers(markers, np.ones(markers.shape[:2], bool), MARKERS, physics=physics,
+                           config=config, x_ik=perturbed_guess(truth, 0.01)[:steps + 1])
+    assert res.method == "multiple-shooting"
+    assert res.marker_rmse_m < 0.5 * res.initial_rmse_m
+    again = physics.simulate(res.rollout.x[:1], res.rollout.u[None])[0]
+    np.testing.assert_allclose(again.x, res.rollout.x, atol=1e-12)

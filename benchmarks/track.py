@@ -1,0 +1,124 @@
+"""Tracking benchmark: marker RMSE and wall time of each tracking method.
+
+1. short: 20 steps of our own simulator (PD-driven motion from standing, tests/test_track.py's
+   truth) tracked from a perturbed start; an exact fit exists, so the RMSE measures the optimizer.
+2. cycle: one full gait cycle of a synthetic walk (gaitdrake.synth; 1.75 m, 75 kg, 1.2 m/s at
+   the natural cadence), tracked from its IK; acceptance target ≤ 1.0 cm marker RMSE.
+
+Run: .venv/bin/python benchmarks/track.py [--json OUT] [--skip-cycle] [--methods a,b]
+Methods: gauss-newton (shooting, Levenberg-Marquardt), lbfgs (shooting, torch), and
+multiple-shooting when gaitdrake.track_ms provides it.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))
+
+
+def method_config(name: str, base):
+    if name == "multiple-shooting":
+        return dataclasses.replace(base, method="multiple-shooting")
+    return dataclasses.replace(base, method="shooting", optimizer=name)
+
+
+def short_problem(physics, methods, iterations: int) -> dict:
+    from gaitdrake import track as TR
+    from gaitdrake.skeleton import MARKERS
+    from test_track import pd_motion, perturbed_guess
+
+    truth = pd_motion(physics, 20)
+    guess = perturbed_guess(truth, 0.01)
+    mask = np.ones(truth.markers.shape[:2], bool)
+    out = {}
+    for m in methods:
+        base = TR.TrackConfig(fit_scaling=False, kp=0.0, iterations=iterations, window=20,
+                              overlap=0)
+        t = time.perf_counter()
+        res = TR.track_markers(truth.markers, mask, MARKERS, physics=physics,
+                               config=method_config(m, base), x_ik=guess)
+        out[m] = {"marker_rmse_mm": 1e3 * res.marker_rmse_m,
+                  "initial_rmse_mm": 1e3 * res.initial_rmse_m,
+                  "seconds": time.perf_counter() - t, "converged": res.converged,
+                  "evaluations": sum(len(h) for h in res.history)}
+        print(f"short 20 steps  {m:18s} RMSE {out[m]['marker_rmse_mm']:.3f} mm "
+              f"(start {out[m]['initial_rmse_mm']:.1f} mm)  {out[m]['seconds']:.1f} s", flush=True)
+    return out
+
+
+def cycle_problem(physics, methods, config_changes: dict) -> dict:
+    from gaitdrake import synth
+    from gaitdrake import track as TR
+
+    subject = synth.SynthSubject("bench", 1.75, 75.0)
+    cadence = synth.natural_cadence(1.2, 1.75)
+    trial = synth.generate_trial(subject, 1.2, cadence, seconds=2.5, seed=0)
+    out = {"trial": trial.source, "speed_m_s": 1.2, "cadence_steps_per_min": cadence}
+    for m in methods:
+        config = method_config(m, dataclasses.replace(TR.TrackConfig(), **config_changes))
+        t = time.perf_counter()
+        res = TR.track_trial(trial, physics=physics, config=config, cycles=1)
+        sec = time.perf_counter() - t
+        ro = res.rollout
+        d = np.linalg.norm(ro.markers - np.nan_to_num(ro.measured), axis=2)
+        ok = np.isfinite(ro.measured).all(axis=2)
+        per_frame = np.sqrt(np.array([np.mean(d[k][ok[k]] ** 2) for k in range(len(d))]))
+        out[m] = {"marker_rmse_cm": 100 * res.marker_rmse_m,
+                  "initial_rmse_cm": 100 * res.initial_rmse_m,
+                  "max_frame_rmse_cm": float(100 * per_frame.max()),
+                  "steps": int(ro.u.shape[0]), "seconds_per_cycle": sec,
+                  "converged": res.converged, "config": dataclasses.asdict(config),
+                  "meets_1cm": bool(res.marker_rmse_m <= 0.01)}
+        print(f"gait cycle ({ro.u.shape[0]} steps) {m:18s} RMSE {100 * res.marker_rmse_m:.2f} cm "
+              f"(warm start {100 * res.initial_rmse_m:.2f} cm, worst frame "
+              f"{100 * per_frame.max():.2f} cm)  {sec:.0f} s/cycle", flush=True)
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", type=Path, help="write the results here")
+    ap.add_argument("--methods", default="gauss-newton,lbfgs,multiple-shooting")
+    ap.add_argument("--short-methods", default=None, help="methods of the short problem")
+    ap.add_argument("--cycle-methods", default="gauss-newton", help="methods of the gait cycle")
+    ap.add_argument("--skip-short", action="store_true")
+    ap.add_argument("--skip-cycle", action="store_true")
+    ap.add_argument("--short-iterations", type=int, default=15)
+    ap.add_argument("--window", type=int, default=None)
+    ap.add_argument("--overlap", type=int, default=None)
+    ap.add_argument("--iterations", type=int, default=None)
+    args = ap.parse_args(argv)
+    from gaitdrake.physics import Physics
+
+    physics = Physics(workers=0)
+    result = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
+                          "load_avg_start": os.getloadavg()}}
+    short_methods = (args.short_methods or args.methods).split(",")
+    if not args.skip_short:
+        result["short"] = short_problem(physics, short_methods, args.short_iterations)
+    if not args.skip_cycle:
+        changes = {k: v for k, v in (("window", args.window), ("overlap", args.overlap),
+                                     ("iterations", args.iterations)) if v is not None}
+        result["cycle"] = cycle_problem(physics, args.cycle_methods.split(","), changes)
+    result["machine"]["load_avg_end"] = os.getloadavg()
+    physics.close()
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2))
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
