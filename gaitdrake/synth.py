@@ -61,6 +61,8 @@ SOFT_LEG = 0.01
 STANCE_YIELD = 1.0
 # Per-subject style: constant offsets of each curve (in its mean SD) and amplitude scales (1 ± x).
 STYLE_SD, STYLE_SCALE = 0.35, 0.08
+# Weight (per m) pulling the pelvis to coast at its mean velocity through double support.
+PELVIS_COAST = 0.3
 # A sphere counts as touching (joins a stance foot's pins) or lifting at this distance (m).
 TOUCH_M = 1e-6
 # Minimum foot clearance in mid swing (m); measured minimum toe clearance is 1-2 cm
@@ -424,6 +426,7 @@ def _walk(sk, q_nom, phases, stance_frac, dt, land_window=0.12):
     fade = math.exp(-dt / DEVIATION_TAU_S)
     stride_s = dt / max(float(np.median(np.diff(phases[:, 1]))), 1e-9)
     window_s = land_window * stride_s
+    stride_frames = max(1, int(round(stride_s / dt)))
     qk = q0
     for k in range(N):
         for f in range(2):
@@ -483,6 +486,15 @@ def _walk(sk, q_nom, phases, stance_frac, dt, land_window=0.12):
             p = cyc[k, lead] / max(cyc[k, lead] + stance_frac - cyc[k, 1 - lead], 1e-9)
             wk[leg_q[lead]] = W_ANGLE * SOFT_LEG ** (1 - p)
             wk[leg_q[1 - lead]] = W_ANGLE * SOFT_LEG ** (STANCE_YIELD + (1 - STANCE_YIELD) * p)
+        if k > 1 and PELVIS_COAST and (len(pins) == 2 or landing):
+            # while both feet (or a landing foot) pull on it, the pelvis rather coasts on
+            # horizontally at its mean velocity of the last stride and the legs adapt: the
+            # legs' curves disagree most in double support. (Extrapolating the last frame's
+            # velocity instead feeds back on itself and can run away.)
+            m = min(k - 1, stride_frames)
+            xy = L.base_xyz_q[:2]
+            wk[xy] = W_ANGLE * PELVIS_COAST
+            target[xy] = q[k - 1, xy] + (q[k - 1, xy] - q[k - 1 - m, xy]) / m
         start = 2 * q[k - 1] - q[k - 2] if k > 1 else (q[k - 1] if k else q0)
         qk, c = _solve_contacts(feet, start, target, wk, lo, hi, pins, landing, floor, headings,
                                 L.base_xyz_q)
@@ -661,6 +673,20 @@ def _force_plates(sk, q, stance, t, feet, plate_size=(0.5, 0.45), upsample=10):
     return fp, desc
 
 
+def _check_walk(sk, q, dt, subject, speed, seed):
+    """Refuse a walk the per-frame IK did not hold together (it can, far from the curves'
+    natural stride): non-finite values, a pelvis surging beyond 3 x speed + 1 m/s, or a foot
+    sphere more than 2 mm below the ground."""
+    xyz = sk.layout.base_xyz_q
+    surge = float(np.max(np.abs(np.diff(q[:, xyz[:2]], axis=0)))) / dt if len(q) > 1 else 0.0
+    feet = _Feet(sk)
+    low = min(float(np.min(feet.eval(qk, jac=False)[0][..., 2] - feet.radius)) for qk in q)
+    if not np.isfinite(q).all() or surge > 3 * speed + 1.0 or low < -0.002:
+        raise DataError(f"synthetic subject {subject.name!r} (seed {seed}, {speed:.3f} m/s): the "
+                        f"walk did not hold together (pelvis {surge:.2f} m/s, lowest foot point "
+                        f"{1e3 * low:.1f} mm); try another seed, speed or cadence")
+
+
 def _validate(subject: SynthSubject, speed, cadence, seconds, rate_hz):
     checks = (("height_m", subject.height_m, 1.0, 2.3), ("mass_kg", subject.mass_kg, 20.0, 200.0),
               ("asymmetry", subject.asymmetry, -0.3, 0.3), ("speed_m_s", speed, 0.3, 2.5),
@@ -735,6 +761,7 @@ def generate(subject: SynthSubject, speed_m_s: float, cadence_steps_per_min: flo
         amp = float(np.clip(amp * ratio, 0.6, 1.6))
     _, v, hip_amp, cadence, q, stance, phases, stance_frac, events = best
     f = cadence / 120.0
+    _check_walk(sk, q, dt, subject, speed_m_s, seed)
     t = np.arange(n) * dt
     # lab placement: the walk crosses x = 0 at mid-trial, along y = 0 on average
     xy = q[:, L.base_xyz_q[:2]]
@@ -833,6 +860,19 @@ def corpus_plan(subjects: int = 8, trials: int = 3, seed: int = 0) -> list[dict]
     return plan
 
 
+def _generate_item(item: dict, seconds: float, rate_hz: float, force_plates: bool):
+    """(SynthResult, redraws) of a corpus_plan item; a walk that does not hold together is
+    redrawn with the next seed (at most twice), and the redraw is recorded by the caller."""
+    for retry in range(3):
+        try:
+            return generate(item["subject"], item["speed_m_s"], item["cadence_steps_per_min"],
+                            seconds=seconds, rate_hz=rate_hz, seed=item["seed"] + retry,
+                            force_plates=force_plates), retry
+        except DataError:
+            if retry == 2:
+                raise
+
+
 def generate_corpus(out_dir, subjects: int = 8, trials: int = 3, seed: int = 0, *,
                     force_plates: bool = True, seconds: float = 3.0,
                     rate_hz: float = 100.0) -> list[Path]:
@@ -847,8 +887,7 @@ def generate_corpus(out_dir, subjects: int = 8, trials: int = 3, seed: int = 0, 
     wall = time.perf_counter()
     for k, item in enumerate(corpus_plan(subjects, trials, seed)):
         subj = item["subject"]
-        res = generate(subj, item["speed_m_s"], item["cadence_steps_per_min"], seconds=seconds,
-                       rate_hz=rate_hz, seed=item["seed"], force_plates=force_plates)
+        res, retry = _generate_item(item, seconds, rate_hz, force_plates)
         n = sum(1 for e in index if e["subject"] == subj.name) + 1
         path = write_c3d(out / f"{subj.name}_walk{n:02d}.c3d", res.trial,
                          subject_prefix=subj.name, units="mm")
@@ -859,7 +898,7 @@ def generate_corpus(out_dir, subjects: int = 8, trials: int = 3, seed: int = 0, 
                           speed_achieved_m_s=round(res.speed_m_s, 4),
                           stride_length_m=round(res.stride_length_m, 4),
                           cadence_steps_per_min=round(res.cadence_steps_per_min, 3),
-                          seed=item["seed"],
+                          seed=item["seed"] + retry, redrawn=retry,
                           frames=res.trial.num_frames, rate_hz=rate_hz,
                           force_plates=0 if res.trial.force_plates is None
                           else int(res.trial.force_plates.grf.shape[0])))
@@ -886,5 +925,4 @@ def default_corpus(cache_dir=None) -> list[Trial]:
             if (meta.get("subjects"), meta.get("trials_per_subject"), meta.get("seed")) == (8, 2, 0):
                 return [read_trial(cache / e["file"]) for e in meta["files"]]
         return [read_trial(p) for p in generate_corpus(cache, 8, 2, 0)]
-    return [generate(item["subject"], item["speed_m_s"], item["cadence_steps_per_min"],
-                     seed=item["seed"]).trial for item in corpus_plan(8, 2, 0)]
+    return [_generate_item(item, 3.0, 100.0, True)[0].trial for item in corpus_plan(8, 2, 0)]

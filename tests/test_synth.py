@@ -100,8 +100,12 @@ def test_cadence_known_speed_and_stride_consistent(walks):
         assert np.allclose(np.diff(strikes), 120.0 / cad, rtol=1e-9)
         cyc = detect_cycles(replace(res.trial, events=()))  # from heel/toe kinematics only
         assert len(cyc) >= 4
+        # the trial's cadence within 1 %; single strides within 1.5 % (Zeni's extrema move by
+        # a few ms from stride to stride: 1 % of a stride is 10 ms)
+        mean = np.mean([c.cadence_steps_per_min for c in cyc])
+        assert abs(mean - cad) / cad < 0.01, subj.name
         for c in cyc:
-            assert abs(c.cadence_steps_per_min - cad) / cad < 0.01, (subj.name, c)
+            assert abs(c.cadence_steps_per_min - cad) / cad < 0.015, (subj.name, c)
         assert abs(res.speed_m_s - v) / v < 0.05, subj.name
         assert abs(np.mean([c.speed_m_s for c in cyc]) - res.speed_m_s) / v < 0.03
         # stride length in proportion to body height: the tall walker's is longer
@@ -219,7 +223,7 @@ def test_generate_corpus_writes_c3d_that_reads_back(tmp_path):
     assert entry["file"] == paths[0].name and meta["licence"].startswith("CC BY-SA")
     item = Y.corpus_plan(1, 1, seed=2)[0]
     truth = Y.generate(item["subject"], item["speed_m_s"], item["cadence_steps_per_min"],
-                       seconds=2.0, seed=item["seed"]).trial
+                       seconds=2.0, seed=entry["seed"]).trial
     back = mocap.read_trial(paths[0])
     assert back.subject == item["subject"].name and back.marker_names == MARKERS
     assert np.array_equal(back.mask, truth.mask)
@@ -245,3 +249,15 @@ def test_synthetic_trial_through_prepare_and_datasets(walks):
     assert abs(float(item["speed"]) - v) / v < 0.06
     cyc = CycleDataset([p], steps=64)
     assert len(cyc) == len(p.cycles) and cyc[0]["x"].shape == (64, 20, 3)
+
+
+def test_a_walk_that_does_not_hold_together_is_refused(skeleton):
+    q = np.tile(skeleton.standing_q(), (5, 1))
+    Y._check_walk(skeleton, q, 0.01, SMALL, 1.0, 0)  # standing: fine
+    q[:, skeleton.layout.q_index("pelvis_z")] -= 0.01  # feet 1 cm into the ground
+    with pytest.raises(Y.DataError, match="Small.*seed 0.*lowest foot point"):
+        Y._check_walk(skeleton, q, 0.01, SMALL, 1.0, 0)
+    q[:, skeleton.layout.q_index("pelvis_z")] += 0.01
+    q[3:, skeleton.layout.q_index("pelvis_x")] += 0.5  # a 50 m/s surge
+    with pytest.raises(Y.DataError, match="pelvis 50.00 m/s"):
+        Y._check_walk(skeleton, q, 0.01, SMALL, 1.0, 0)
