@@ -522,7 +522,11 @@ class WorkerPool:
         links = self._links[:len(chunks)]
         try:
             for link, args in zip(links, chunks):
-                link[0].send((method, args))
+                try:
+                    link[0].send((method, args))
+                except OSError:  # its reading end is closed: the worker is gone
+                    self.close(graceful=False)
+                    raise RuntimeError("a physics worker process died unexpectedly") from None
             results, first_error = [], None
             for link in links:
                 try:  # drain every reply so the pipes stay in step after an error

@@ -280,6 +280,7 @@ def test_workers_stop_on_garbage_collection_and_on_a_dead_worker():
     pids = ph.worker_pids
     x = np.tile(ph.skeleton.standing_x(), (2, 1))
     os.kill(pids[0], signal.SIGKILL)
+    ph._pool._procs[0].wait(timeout=10)  # dead (and reaped) before we write: the send fails
     with pytest.raises(RuntimeError, match="died unexpectedly"):
         ph.step_jacobians(x, np.zeros((2, 15)))
     assert wait_gone(pids)  # the surviving worker was shut down too
