@@ -3,11 +3,14 @@
 Joint and pelvis angles come from the Schwartz et al. (2008) normative curves
 (gaitdrake/data/normative.json), interpolated between the five speed classes by dimensionless
 speed, with per-subject style offsets, mild left/right asymmetry and a hip amplitude scaled to
-give the requested stride length (speed x stride time). The pelvis translation, and small
-corrections of every angle, come from a per-frame inverse-kinematics solve (damped Gauss-Newton
-on the skeleton's own contact spheres) that keeps each stance foot's pivot sphere pinned where
-it landed and on the ground (rolling from sphere to sphere, heel to toe), lowers the swing foot
-smoothly to the ground at its strike, and keeps every sphere above ground. Markers are the
+give the stride length speed x stride time (or, by default in the corpus, at the cadence that
+the curves' own stride gives). The pelvis translation, and small corrections of every angle,
+come from a per-frame inverse-kinematics solve (damped Gauss-Newton on the skeleton's own
+contact spheres): each stance foot's touching spheres stay pinned where they touched, on the
+ground and at the foot's heading (it rolls heel to toe, never slides or twists), a swing foot
+clears the ground by 1 cm and is brought down to rest at its strike within the leg's reach, the
+legs share the corrections in double support while the pelvis coasts at its mean velocity, and
+joint limits hold (where they cannot, with the feet, the notes say so). Markers are the
 skeleton's forward kinematics plus soft-tissue artefact, ~1 mm noise and occasional gaps.
 
 Clinical (Plug-in-Gait) -> model mapping, signs checked against the model's conventions:
