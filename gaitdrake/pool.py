@@ -433,9 +433,12 @@ def _serve(read_fd: int, write_fd: int):
             return
 
 
-def _shutdown(procs, links, graceful: bool = True):
+def _shutdown(owner_pid: int, procs, links, graceful: bool = True):
     """Stop the workers: ask politely (graceful) or terminate at once (a worker may be busy
-    or blocked writing a reply nobody will read), then make sure every process is reaped."""
+    or blocked writing a reply nobody will read), then make sure every process is reaped.
+    In a forked child (e.g. a DataLoader worker) the pool is a copy: leave the workers alone."""
+    if os.getpid() != owner_pid:
+        return
     if graceful:
         for send, _ in links:
             try:
@@ -479,7 +482,7 @@ class WorkerPool:
 
         self._procs, self._links = [], []
         # Runs on close(), on garbage collection and at interpreter exit, whichever is first.
-        self._finalizer = weakref.finalize(self, _shutdown, self._procs, self._links)
+        self._finalizer = weakref.finalize(self, _shutdown, os.getpid(), self._procs, self._links)
         paths = json.dumps([p for p in sys.path if p])
         for _ in range(n):
             to_child_r, to_child_w = os.pipe()
@@ -545,5 +548,5 @@ class WorkerPool:
     def close(self, graceful: bool = True):
         """Stop and reap the workers (idempotent)."""
         if self._finalizer.alive:
-            self._finalizer.detach()
-            _shutdown(self._procs, self._links, graceful)
+            _, _, (owner, procs, links), _ = self._finalizer.detach()
+            _shutdown(owner, procs, links, graceful)

@@ -273,6 +273,14 @@ def wait_gone(pids, timeout=10.0):
 def test_workers_stop_on_garbage_collection_and_on_a_dead_worker():
     ph = Physics(workers=2)
     pids = ph.worker_pids
+    child = os.fork()
+    if child == 0:  # a forked copy (think DataLoader worker) dropping its Physics: no effect
+        del ph
+        gc.collect()
+        os._exit(0)
+    os.waitpid(child, 0)
+    x = np.tile(ph.skeleton.standing_x(), (2, 1))
+    assert ph.step_jacobians(x, np.zeros((2, 15)))[0].shape == (2, 42)
     del ph
     gc.collect()
     assert wait_gone(pids)
