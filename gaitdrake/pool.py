@@ -482,7 +482,8 @@ class WorkerPool:
 
         self._procs, self._links = [], []
         # Runs on close(), on garbage collection and at interpreter exit, whichever is first.
-        self._finalizer = weakref.finalize(self, _shutdown, os.getpid(), self._procs, self._links)
+        self._owner_pid = os.getpid()
+        self._finalizer = weakref.finalize(self, _shutdown, self._owner_pid, self._procs, self._links)
         paths = json.dumps([p for p in sys.path if p])
         for _ in range(n):
             to_child_r, to_child_w = os.pipe()
@@ -522,6 +523,9 @@ class WorkerPool:
         """Run engine.method(*chunk) on worker i for chunks[i]; results in order."""
         if not self._links:
             raise RuntimeError("the physics worker pool is closed")
+        if os.getpid() != self._owner_pid:
+            raise RuntimeError("this Physics's workers belong to the process that created it; "
+                               "create a Physics in the forked process instead")
         links = self._links[:len(chunks)]
         try:
             for link, args in zip(links, chunks):

@@ -274,11 +274,16 @@ def test_workers_stop_on_garbage_collection_and_on_a_dead_worker():
     ph = Physics(workers=2)
     pids = ph.worker_pids
     child = os.fork()
-    if child == 0:  # a forked copy (think DataLoader worker) dropping its Physics: no effect
+    if child == 0:  # a forked copy (think DataLoader worker): refuses work, dropping it is harmless
+        try:
+            ph.step_jacobians(np.tile(ph.skeleton.standing_x(), (2, 1)), np.zeros((2, 15)))
+            code = 1
+        except RuntimeError:
+            code = 0
         del ph
         gc.collect()
-        os._exit(0)
-    os.waitpid(child, 0)
+        os._exit(code)
+    assert os.waitpid(child, 0)[1] == 0
     x = np.tile(ph.skeleton.standing_x(), (2, 1))
     assert ph.step_jacobians(x, np.zeros((2, 15)))[0].shape == (2, 42)
     del ph
