@@ -226,8 +226,15 @@ def main(argv=None) -> int:
         res["naive_vs_shipped_rel_diff"] = max(
             float(np.linalg.norm(np.concatenate([A[b], Bu[b]], 1) - naive_J[b]) / np.linalg.norm(naive_J[b]))
             for b in range(4))
-        res["rollout_backward_s_1worker"], cpu1 = rollout_backward(ph, B, T)
-        res["rollout_backward_s_2workers"], cpu2 = rollout_backward(ph2, B, T)
+        # In A B B A order, so that a load drifting during the runs hits both alike.
+        runs = {1: [], 2: []}
+        for n in (1, 2, 2, 1):
+            runs[n].append(rollout_backward(ph if n == 1 else ph2, B, T))
+        res["rollout_backward_s_1worker"] = statistics.mean(w for w, _ in runs[1])
+        res["rollout_backward_s_2workers"] = statistics.mean(w for w, _ in runs[2])
+        cpu1 = statistics.mean(c for _, c in runs[1])
+        cpu2 = statistics.mean(c for _, c in runs[2])
+        res["rollout_runs_s"] = {"1worker": [w for w, _ in runs[1]], "2workers": [w for w, _ in runs[2]]}
     tuned.close()
     untuned.close()
     res["T"] = T
