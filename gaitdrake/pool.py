@@ -103,6 +103,7 @@ class Engine:
     def _setup_contacts(self):
         spheres, plant = self.foot_spheres, self.plant
         self.sphere_of_geometry = {s.geometry_id: i for i, s in enumerate(spheres)}
+        (self.ground_id,) = plant.GetCollisionGeometriesForBody(plant.world_body())
         self.p_BS = np.array([s.p_BS for s in spheres])  # [8, 3] m
         indices = [s.body_index for s in spheres]
         self.spheres_of_body = [(plant.get_body(i), [k for k, j in enumerate(indices) if j == i])
@@ -205,7 +206,8 @@ class Engine:
 
     def contacts(self) -> tuple[np.ndarray, np.ndarray]:
         """Contact results of the step last evaluated: force [8, 3] (N, on each sphere from the
-        ground, world) and point [8, 3] (m, NaN when not in contact)."""
+        ground, world) and point [8, 3] (m, NaN when not touching the ground). A contact between
+        the two feet is no ground reaction and is left out of both."""
         force = np.zeros((len(self.radius), 3))
         point = np.full((len(self.radius), 3), np.nan)
         results = self.plant.get_contact_results_output_port().Eval(self.plant_context)
@@ -213,10 +215,12 @@ class Engine:
             info = results.point_pair_contact_info(i)
             pair = info.point_pair()
             # contact_force() acts on body B; the sphere may be either geometry of the pair.
-            if pair.id_B in self.sphere_of_geometry:
+            if pair.id_A == self.ground_id:
                 s, sign = self.sphere_of_geometry[pair.id_B], 1.0
-            else:
+            elif pair.id_B == self.ground_id:
                 s, sign = self.sphere_of_geometry[pair.id_A], -1.0
+            else:
+                continue
             force[s] += sign * info.contact_force()
             point[s] = info.contact_point()
         return force, point

@@ -360,3 +360,18 @@ def test_interpreter_exit_without_close_leaves_no_worker_behind(tmp_path):
     assert out.returncode == 0, out.stderr
     pids = [int(p) for p in out.stdout.split()]
     assert len(pids) == 2 and wait_gone(pids)
+
+
+def test_foot_on_foot_contact_is_not_a_ground_reaction(physics):
+    sk = physics.skeleton
+    L = sk.layout
+    x = sk.standing_x()
+    x[L.base_xyz_q[2]] += 0.3  # off the ground
+    x[L.q_index("hip_adduction_l")] = x[L.q_index("hip_adduction_r")] = 0.06  # feet overlap
+    eng = physics._local
+    eng.context.SetDiscreteState(x)
+    eng.port.FixValue(eng.context, np.zeros(15))
+    results = eng.plant.get_contact_results_output_port().Eval(eng.plant_context)
+    assert results.num_point_pair_contacts() >= 1  # Drake sees the feet touching
+    _, f, p = physics.step_with_contacts(torch.tensor(x[None]), torch.zeros(1, 15))
+    assert torch.all(f == 0) and torch.all(torch.isnan(p))
