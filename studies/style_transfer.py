@@ -4,8 +4,9 @@ and measure the cadence of the simulated gait from its foot strikes.
 
     python studies/style_transfer.py --config studies/configs/style_transfer.toml --out runs/style_transfer
 
-Foot strike: the total normal contact force on a foot's spheres rising above 10 % body weight
-after having been below 2 % (simulation contact forces, not markers). Cadence = 60 (n − 1) /
+Foot strike: a foot's total normal contact force rising above 2 % body weight after at least
+0.1 s without contact (gaps < 30 ms bridged: touchdown chatter is not a step) and reaching 10 %
+(simulation contact forces, not markers). Cadence = 60 (n − 1) /
 (t_n − t_1) over the n strikes of both feet (steps/min); windows with fewer than two strikes
 have no measurable cadence and are counted separately. Writes OUT/run/ (the training run),
 OUT/style_transfer.json, OUT/results.md and OUT/cadence.png.
@@ -21,19 +22,32 @@ from pathlib import Path
 import numpy as np
 
 
-def foot_strikes(contact_force: np.ndarray, dt: float, weight_n: float) -> list[float]:
-    """contact_force [T, 8, 3] (N, FEET x FOOT_SPHERES order) -> sorted strike times (s)."""
+def foot_strikes(contact_force: np.ndarray, dt: float, weight_n: float,
+                 min_swing_s: float = 0.1, bridge_s: float = 0.03) -> list[float]:
+    """contact_force [T, 8, 3] (N, FEET x FOOT_SPHERES order) -> sorted strike times (s).
+
+    A foot is in contact while its total normal force exceeds 2 % BW, with unloaded gaps shorter
+    than bridge_s bridged (stiff point contact makes a foot chatter at touchdown). A strike is
+    the start of a contact that follows at least min_swing_s without contact and reaches 10 % BW.
+    """
     fz = contact_force[:, :, 2]
+    swing, bridge = int(round(min_swing_s / dt)), max(1, int(round(bridge_s / dt)))
     strikes = []
     for side in (slice(0, 4), slice(4, 8)):
         f = fz[:, side].sum(axis=1) / weight_n
-        loaded = f[0] > 0.10
-        for k in range(1, len(f)):
-            if not loaded and f[k] > 0.10:
-                strikes.append(k * dt)
-                loaded = True
-            elif loaded and f[k] < 0.02:
-                loaded = False
+        on = np.flatnonzero(f > 0.02)
+        if on.size == 0:
+            continue
+        # contact intervals: runs of loaded steps joined across gaps shorter than `bridge`
+        breaks = np.flatnonzero(np.diff(on) > bridge)
+        starts = np.r_[on[0], on[breaks + 1]]
+        ends = np.r_[on[breaks], on[-1]]
+        for a, (s0, e0) in enumerate(zip(starts, ends)):
+            gap = s0 - (ends[a - 1] + 1) if a else s0  # steps without contact before
+            if a == 0 and s0 == 0:
+                continue  # in contact from the start: not a strike
+            if gap >= swing and f[s0:e0 + 1].max() > 0.10:
+                strikes.append(s0 * dt)
     return sorted(strikes)
 
 
