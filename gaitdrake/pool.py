@@ -381,10 +381,11 @@ _WORKER_CODE = ("import sys, json; sys.path[:0] = json.loads(sys.argv[1]); "
 
 # AutoDiffXd allocates a derivative vector for nearly every scalar operation. glibc's per-thread
 # cache keeps only 7 free blocks per size class by default, so most frees and mallocs take the
-# slow path (~25 % of a step's samples in perf). A deeper cache made the AutoDiffXd step 10-15 %
-# cheaper in CPU time (paired runs, benchmarks/step.py measures it). The setting only changes
-# where memory comes from, never a computed value. It must be set before a process starts, so
-# it applies to the workers (and to an in-process Physics only if the user exported it).
+# slow path (~25 % of a step's samples in perf). A deeper cache made the AutoDiffXd step 8-13 %
+# cheaper in CPU time in paired runs on a loaded machine (benchmarks/step.py compares it too;
+# its run-to-run noise is about as large) for +6 MB per worker. The setting only changes where
+# memory comes from, never a computed value. It must be set before a process starts, so it
+# applies to the workers (and to an in-process Physics only if the user exported it).
 MALLOC_TUNABLE = "glibc.malloc.tcache_count=65535"
 
 
