@@ -240,18 +240,13 @@ def synthesize(run_dir, n: int, out_dir, *, condition: dict | None = None, frame
     finally:
         if own:
             physics.close()
+    from .mocap import write_c3d
+
     paths = []
-    try:
-        from .mocap import write_c3d
-    except ImportError:
-        write_c3d = None
     for i, r in enumerate(rolls):
-        r = replace(r, meta={"condition": condition or {}, "seed": seed})
         p = r.save(out_dir / f"sample_{i:02d}.npz")
-        paths.append(p)
-        if write_c3d is not None:
-            trial = Trial(marker_names=MARKERS, p_WM=r.markers, mask=np.ones(r.markers.shape[:2], bool),
-                          rate_hz=1.0 / r.dt, height_m=r.height_m, mass_kg=r.mass_kg,
-                          subject=f"sample_{i:02d}", source=str(p))
-            paths.append(Path(write_c3d(out_dir / f"sample_{i:02d}.c3d", trial) or out_dir / f"sample_{i:02d}.c3d"))
+        trial = Trial(marker_names=MARKERS, p_WM=r.markers, mask=np.ones(r.markers.shape[:2], bool),
+                      rate_hz=1.0 / r.dt, height_m=r.height_m, mass_kg=r.mass_kg,
+                      subject=f"sample_{i:02d}", source=str(p))
+        paths += [p, Path(write_c3d(out_dir / f"sample_{i:02d}.c3d", trial))]
     return paths

@@ -9,10 +9,12 @@
 Shapes: B batch, T frames (T − 1 simulator steps of dt), M = 20 markers (skeleton.MARKERS order).
 The physics boundary (states, torques, markers) is float64; the networks are float32.
 
-Controller "pd" (the default, see README/report for the measurement): joint targets
+Controller "mlp" (the default: on the built-in corpus it reached 8.98 cm against 9.22-9.62 cm
+for "pd" after the same 80-90 iterations, studies/reconstruction.py): u = τ_max tanh(MLP(s, z, t)).
+Controller "pd": joint targets
 q*(z, t[, c]) strictly inside the joint limits plus a state-feedback feedforward τ_ff(s, z, t),
-u = τ_max tanh((k_p (q* − q) − k_d q̇ + τ_ff) / τ_max). Controller "mlp": u = τ_max tanh(MLP(s, z, t)).
-At initialisation both heads output (almost) zero, so the PD policy holds the standing pose.
+u = τ_max tanh((k_p (q* − q) − k_d q̇ + τ_ff) / τ_max). At initialisation the heads output
+(almost) zero: the PD policy holds the standing pose, the MLP policy applies no torque.
 
 kind = "kinematic": the same encoder, decoder = MLP(z, PE(t)[, c]) → marker positions around the
 standing template, then the same scaling fit; no physics.
@@ -47,7 +49,7 @@ class ModelConfig:
     """
 
     kind: str = "physics"
-    controller: str = "pd"
+    controller: str = "mlp"
     z_dim: int = 8
     d_model: int = 64
     n_heads: int = 4

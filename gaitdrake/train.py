@@ -261,7 +261,8 @@ def _epoch_batches(n: int, cfg, global_epoch: int, dist: Dist) -> list[list[int]
 
 def train(cfg, out_dir: str | Path, *, resume: bool = False, data=None, physics=None,
           stop_after_epochs: int | None = None, progress: bool = True, finalize: bool = True) -> dict:
-    """Train the model of `cfg` (a gaitdrake.config.RunConfig) into out_dir.
+    """Train the model of `cfg` (a gaitdrake.config.RunConfig) into out_dir. With resume=True the
+    run continues from out_dir/checkpoint.pt under the config stored there (cfg may be None).
 
     data: optional (train, val, test) lists of Prepared (default: load_data(cfg)); physics: an
     open gaitdrake.physics.Physics to reuse (default: one is made and closed here).
@@ -347,8 +348,9 @@ def train(cfg, out_dir: str | Path, *, resume: bool = False, data=None, physics=
                        stage=pos.stage, length=stage.length, seconds=round(pos.seconds, 3))
             pos.best_val_rmse_cm = min(pos.best_val_rmse_cm, val["val_rmse_cm"])
             pos.history.append({k: val[k] for k in ("iteration", "epoch", "val_rmse_cm")})
-            bar.write(f"epoch {pos.global_epoch} (T={stage.length}): val RMSE "
-                      f"{val['val_rmse_cm']:.2f} ± {val['val_rmse_cm_sd']:.2f} cm") if dist.main else None
+            if dist.main:
+                bar.write(f"epoch {pos.global_epoch} (T={stage.length}): val RMSE "
+                          f"{val['val_rmse_cm']:.2f} ± {val['val_rmse_cm_sd']:.2f} cm")
             pos.epoch += 1
             pos.global_epoch += 1
             if pos.epoch >= stage.epochs:

@@ -148,7 +148,7 @@ def test_controller_torques_bounded(skeleton, controller):
 
 def test_pd_controller_holds_standing_at_init(skeleton):
     """A fresh PD policy outputs torques toward the standing pose: zero at standing."""
-    model = GaitVAE(ModelConfig(kind="physics", **TINY), skeleton)
+    model = GaitVAE(ModelConfig(kind="physics", controller="pd", **TINY), skeleton)
     s = torch.tensor(skeleton.standing_x())[None]
     with torch.no_grad():
         for p in list(model.controller.target[-1].parameters()) + list(model.controller.policy[-1].parameters()):
