@@ -57,7 +57,7 @@ def short_problem(physics, methods, iterations: int) -> dict:
     return out
 
 
-def cycle_problem(physics, methods, config_changes: dict) -> dict:
+def cycle_problem(physics, methods, config_changes: dict, save_dir=None) -> dict:
     from gaitdrake import synth
     from gaitdrake import track as TR
 
@@ -71,6 +71,9 @@ def cycle_problem(physics, methods, config_changes: dict) -> dict:
         res = TR.track_trial(trial, physics=physics, config=config, cycles=1)
         sec = time.perf_counter() - t
         ro = res.rollout
+        if save_dir is not None:
+            save_dir.mkdir(parents=True, exist_ok=True)
+            ro.save(save_dir / f"cycle_{m}.npz")
         d = np.linalg.norm(ro.markers - np.nan_to_num(ro.measured), axis=2)
         ok = np.isfinite(ro.measured).all(axis=2)
         per_frame = np.sqrt(np.array([np.mean(d[k][ok[k]] ** 2) for k in range(len(d))]))
@@ -79,6 +82,8 @@ def cycle_problem(physics, methods, config_changes: dict) -> dict:
                   "max_frame_rmse_cm": float(100 * per_frame.max()),
                   "steps": int(ro.u.shape[0]), "seconds_per_cycle": sec,
                   "converged": res.converged, "config": dataclasses.asdict(config),
+                  "frame_rmse_cm_every_10": np.round(100 * per_frame[::10], 2).tolist(),
+                  "window_final_cost": [round(h[-1], 4) for h in res.history],
                   "meets_1cm": bool(res.marker_rmse_m <= 0.01)}
         print(f"gait cycle ({ro.u.shape[0]} steps) {m:18s} RMSE {100 * res.marker_rmse_m:.2f} cm "
               f"(warm start {100 * res.initial_rmse_m:.2f} cm, worst frame "
@@ -98,6 +103,7 @@ def main(argv=None) -> int:
     ap.add_argument("--window", type=int, default=None)
     ap.add_argument("--overlap", type=int, default=None)
     ap.add_argument("--iterations", type=int, default=None)
+    ap.add_argument("--save", type=Path, default=None, help="write the tracked cycles here (.npz)")
     args = ap.parse_args(argv)
     from gaitdrake.physics import Physics
 
@@ -110,7 +116,7 @@ def main(argv=None) -> int:
     if not args.skip_cycle:
         changes = {k: v for k, v in (("window", args.window), ("overlap", args.overlap),
                                      ("iterations", args.iterations)) if v is not None}
-        result["cycle"] = cycle_problem(physics, args.cycle_methods.split(","), changes)
+        result["cycle"] = cycle_problem(physics, args.cycle_methods.split(","), changes, args.save)
     result["machine"]["load_avg_end"] = os.getloadavg()
     physics.close()
     if args.json:

@@ -32,7 +32,7 @@ import numpy as np
 
 from .errors import ConfigError, DataError, DivergenceError
 from .records import Rollout, Trial
-from .skeleton import MARKERS, MarkerKinematics, Skeleton
+from .skeleton import MARKERS, Skeleton
 
 METHODS = ("shooting", "multiple-shooting")
 OPTIMIZERS = ("gauss-newton", "lbfgs", "adam")
@@ -44,10 +44,15 @@ CM2 = 1e-4  # (1 cm)² in m²: marker errors are measured in cm² so the loss is
 class TrackConfig:
     """How to track a trial.
 
-    method: "shooting" (windowed direct shooting, torch) or "multiple-shooting" (Drake
-        MathematicalProgram with defect constraints, gaitdrake.track_ms).
-    iterations: optimizer iterations per window (L-BFGS outer iterations or Adam steps).
+    method: "shooting" (windowed direct shooting) or "multiple-shooting" (per window, a Drake
+        MathematicalProgram with defect constraints solved by SNOPT, gaitdrake.track_ms).
+    iterations: per window: Gauss-Newton Jacobian evaluations, L-BFGS iterations (5 per chunk),
+        Adam steps, or a tenth of SNOPT's major iterations for multiple shooting.
     window: steps per shooting window; overlap: extra look-ahead steps optimised but not committed.
+        Measured on one synthetic gait cycle (benchmarks/track.py): window/overlap 20/10 ->
+        2.92 cm, 20/20 -> 1.96 cm (375 s), 15/25 -> 1.79 cm (674 s).
+    lead_in: steps tracked before the selected gait cycles (track_trial), neither returned nor
+        scored. 0 by default: 20 made the same cycle worse (3.60 cm) in the one run measured.
     w_*: loss weights (see the module docstring for the normalisation of each term); w_s0 pulls
         s₀ toward its guess, mean ((s₀ − s_ik)/bound)²: contact makes some initial velocities
         (e.g. the ankles of a planted foot) nearly invisible in the markers, and unpulled they
@@ -58,16 +63,17 @@ class TrackConfig:
     fit_scaling: fit the per-axis scaling (α, β, γ) of gaitdrake.scaling inside the loss; False
         compares raw simulated markers (right for data made by our own simulator).
     optimizer: "gauss-newton" (Levenberg-Marquardt on the exact step Jacobians,
-        gaitdrake.track_ms; the default: on a synthetic walk it reached 0.84 cm in 53 s where
-        L-BFGS reached 1.20 cm in 122 s), "lbfgs" (torch, strong Wolfe line search, through the
+        gaitdrake.track_ms; the default: on 60 steps of a synthetic walk, windows of 20 + 10,
+        it reached 0.84 cm in 53 s where L-BFGS reached 1.20 cm in 122 s), "lbfgs" (torch, strong Wolfe line search, through the
         VJP) or "adam"; lr: Adam's learning rate.
     ftol: a window has converged when an iteration lowers its loss by less than ftol (relative).
     """
 
     method: str = "shooting"
     iterations: int = 15
-    window: int = 40
-    overlap: int = 10
+    window: int = 20
+    overlap: int = 20
+    lead_in: int = 0
     w_marker: float = 1.0
     w_torque: float = 1e-3
     w_power: float = 1e-4
@@ -87,8 +93,8 @@ class TrackConfig:
             raise ConfigError(f"track method {self.method!r}: expected one of {METHODS}")
         if self.optimizer not in OPTIMIZERS:
             raise ConfigError(f"track optimizer {self.optimizer!r}: expected one of {OPTIMIZERS}")
-        if self.iterations < 0 or self.window < 1 or self.overlap < 0:
-            raise ConfigError("track iterations must be >= 0, window >= 1 and overlap >= 0")
+        if self.iterations < 0 or self.window < 1 or self.overlap < 0 or self.lead_in < 0:
+            raise ConfigError("track iterations, overlap and lead_in must be >= 0, window >= 1")
         for name in ("w_marker", "w_torque", "w_power", "w_smooth", "w_limits", "w_s0", "s0_q_bound",
                      "s0_v_bound", "kp", "lr", "ftol"):
             if not getattr(self, name) >= 0:
@@ -326,13 +332,17 @@ def _shoot_window(physics, config: TrackConfig, x_start, u_init, meas, mask, idx
 
 
 def track_shooting(physics, p_WM: np.ndarray, mask: np.ndarray, marker_names,
-                   config: TrackConfig = TrackConfig(), x_ik: np.ndarray | None = None) -> TrackResult:
+                   config: TrackConfig = TrackConfig(), x_ik: np.ndarray | None = None,
+                   keep: int | None = None, skip: int = 0) -> TrackResult:
     """Track markers window by window (direct shooting, or multiple shooting per window when
     config.method is "multiple-shooting").
 
     p_WM: [T+1, M, 3] marker positions (m), one frame per physics step (rate 1/physics dt);
     mask: [T+1, M] True = measured; marker_names: [M] names from gaitdrake.skeleton.MARKERS;
-    x_ik: optional [T+1, 42] IK states (computed here from the markers when None).
+    x_ik: optional [T+1, 42] IK states (computed here from the markers when None); skip, keep:
+    return and score only steps skip .. skip+keep (default: all); the frames before serve as a
+    lead-in (the IK's velocities are least reliable at the data's edge, and a poor initial
+    velocity takes many steps to correct), the frames after as look-ahead.
     """
     import torch
 
@@ -382,11 +392,16 @@ def track_shooting(physics, p_WM: np.ndarray, mask: np.ndarray, marker_names,
             committed = (p, Xc[:, L.base_xyz_q], torch.from_numpy(meas[:len(x_all)]),
                          torch.from_numpy(mask[:len(x_all)]))
         k0 += commit
-    u = np.array(u_all)
-    rollout, rmse, scale = finish(physics, x_all[0], u, meas, mask, marker_names, scaler,
+    n = T - skip if keep is None else min(keep, T - skip)
+    if n < 1 or skip < 0:
+        raise DataError(f"track: nothing to return from step {skip} of {T} (keep = {keep})")
+    u = np.array(u_all)[skip:skip + n]
+    meas, mask = meas[skip:skip + n + 1], mask[skip:skip + n + 1]
+    rollout, rmse, scale = finish(physics, x_all[skip], u, meas, mask, marker_names, scaler,
                                   {"method": config.method, "optimizer": config.optimizer})
-    pd = physics.simulate(x_ik[0][None], np.concatenate(u_pd_all)[None])[0]
-    init_rmse = marker_rmse(_scaled(physics, pd.x, idx, meas, mask, scaler)[0], meas, mask)
+    pd = physics.simulate(x_ik[0][None], np.concatenate(u_pd_all)[:skip + n][None])[0]
+    pd_x = pd.x[skip:]
+    init_rmse = marker_rmse(_scaled(physics, pd_x, idx, meas, mask, scaler)[0], meas, mask)
     return TrackResult(rollout=rollout, marker_rmse_m=rmse, converged=bool(converged),
                        seconds=time.perf_counter() - t_start, scaling=scale,
                        initial_rmse_m=init_rmse, method=config.method, history=history)
@@ -433,19 +448,21 @@ def finish(physics, x0: np.ndarray, u: np.ndarray, meas, mask, marker_names, sca
 # ------------------------------------------------------------------------------ entry points
 
 def track_markers(p_WM: np.ndarray, mask: np.ndarray, marker_names, *, physics=None,
-                  config: TrackConfig = TrackConfig(), x_ik: np.ndarray | None = None) -> TrackResult:
+                  config: TrackConfig = TrackConfig(), x_ik: np.ndarray | None = None,
+                  keep: int | None = None, skip: int = 0) -> TrackResult:
     """Track markers sampled at the physics rate with `config.method`.
 
     p_WM [T+1, M, 3] (m), mask [T+1, M], marker_names [M]; physics: a gaitdrake.physics.Physics
     (a default in-process one for the reference subject when None); x_ik: optional IK states
-    [T+1, 42].
+    [T+1, 42]; skip, keep: return and score only steps skip .. skip+keep (see track_shooting).
     """
     own = physics is None
     if own:
         from .physics import Physics
         physics = Physics(workers=0)
     try:
-        return track_shooting(physics, p_WM, mask, marker_names, config, x_ik=x_ik)
+        return track_shooting(physics, p_WM, mask, marker_names, config, x_ik=x_ik, keep=keep,
+                              skip=skip)
     finally:
         if own:
             physics.close()
@@ -454,7 +471,8 @@ def track_markers(p_WM: np.ndarray, mask: np.ndarray, marker_names, *, physics=N
 def track_trial(trial: Trial, *, physics=None, config: TrackConfig = TrackConfig(),
                 cycles: int | None = None) -> TrackResult:
     """Track a measured Trial: resample to the physics time step, keep the first `cycles` gait
-    cycles (all frames when None), and fit.
+    cycles (all frames when None; up to `config.lead_in` frames before and `config.overlap`
+    after them are tracked as lead-in and look-ahead but neither returned nor scored), and fit.
 
     physics: a gaitdrake.physics.Physics for the trial's subject (built from trial.height_m /
     trial.mass_kg, or the reference subject, when None). The result's rollout.meta records the
@@ -478,9 +496,14 @@ def track_trial(trial: Trial, *, physics=None, config: TrackConfig = TrackConfig
         first, last = 0, trial.num_frames - 1
         if cycles is not None:
             first, last = cycle_frames(trial, cycles)
-        sl = slice(first, last + 1)
+        # frames around the cycles, when there are any, give the first window a lead-in and the
+        # last one its look-ahead; neither is returned nor scored
+        start = max(0, first - config.lead_in)
+        end = min(trial.num_frames - 1, last + config.overlap)
+        sl = slice(start, end + 1)
         result = track_markers(trial.p_WM[sl], trial.mask[sl], trial.marker_names,
-                               physics=physics, config=config)
+                               physics=physics, config=config, keep=last - first,
+                               skip=first - start)
         result.rollout.meta.update({"first_frame": first, "last_frame": last,
                                     "source": trial.source})
         return result

@@ -177,6 +177,15 @@ def test_marker_subset_in_file_order(physics, truth):
     assert res.rollout.marker_names == names
     np.testing.assert_allclose(res.rollout.markers[0], p[0], atol=1e-9)
     assert res.marker_rmse_m < 0.01
+    # lead-in and look-ahead frames are tracked but neither returned nor scored
+    part = TR.track_markers(p, mask, names, physics=physics, config=config, x_ik=truth.x[:11],
+                            skip=3, keep=5)
+    assert part.rollout.x.shape[0] == 6 and part.rollout.u.shape[0] == 5
+    np.testing.assert_array_equal(part.rollout.measured, p[3:9])
+    np.testing.assert_allclose(part.rollout.x, res.rollout.x[3:9], atol=1e-12)
+    with pytest.raises(DataError, match="nothing to return"):
+        TR.track_markers(p, mask, names, physics=physics, config=config, x_ik=truth.x[:11],
+                         skip=10)
 
 
 @pytest.mark.parametrize("case, message", [
