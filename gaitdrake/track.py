@@ -109,7 +109,8 @@ class TrackResult:
         masked); marker_rmse_m: RMS over measured (frame, marker) pairs of the 3-D distance between
         simulated and measured markers (m); converged: every window's optimizer stopped on `ftol`
         before its iteration cap; seconds: wall time; scaling: (α, β, γ) [3] each;
-    initial_rmse_m: the same RMSE of the PD warm start before optimisation;
+    initial_rmse_m: the same RMSE for the warm-start (PD) torques replayed open loop from the IK
+        initial state (for a single window, exactly the warm start before optimisation);
     history: per window, the loss after each iteration; method: which method made it.
     """
 
