@@ -27,6 +27,15 @@ from .mocap import LabPlates, LabRecording
 from .records import GaitEvent, Trial
 
 LENGTH_UNITS = {"mm": 1e-3, "cm": 1e-2, "dm": 1e-1, "m": 1.0, "in": 0.0254, "inch": 0.0254}
+
+
+def output_units(path: Path, suffix: str, units: str, trial: Trial) -> tuple[float, np.ndarray]:
+    """Check a writer's file name and units; return (file units per metre, valid [T, M] bool)."""
+    if path.suffix.lower() != suffix:
+        raise DataError(f"{path}: a {suffix[1:].upper()} file name must end in {suffix}")
+    if units not in ("mm", "m"):
+        raise DataError(f"{path}: units must be 'mm' or 'm', not {units!r}")
+    return 1.0 / LENGTH_UNITS[units], trial.mask & np.isfinite(trial.p_WM).all(axis=2)
 MIN_COP_FORCE_N = 20.0  # below this |Fz| the COP is numerically meaningless
 
 # Groups in which Vicon and other pipelines list model outputs stored as POINT channels.
@@ -405,13 +414,8 @@ def write_c3d(path: str | Path, trial: Trial, *, subject_prefix: str = "", units
     import ezc3d
 
     path = Path(path)
-    if path.suffix.lower() != ".c3d":
-        raise DataError(f"{path}: a C3D file name must end in .c3d")
-    if units not in ("mm", "m"):
-        raise DataError(f"{path}: units must be 'mm' or 'm', not {units!r}")
-    k = 1.0 / LENGTH_UNITS[units]
+    k, valid = output_units(path, ".c3d", units, trial)
     T, M = trial.mask.shape
-    valid = trial.mask & np.isfinite(trial.p_WM).all(axis=2)
     xyz = np.where(valid[..., None], trial.p_WM, 0.0) * k
     pts = np.ones((4, M, T))
     pts[:3] = np.transpose(xyz, (2, 1, 0))

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .c3d import LENGTH_UNITS
+from .c3d import LENGTH_UNITS, output_units
 from .errors import DataError
 from .mocap import LabRecording
 from .records import Trial
@@ -112,13 +112,8 @@ def _is_float(s: str) -> bool:
 def write_trc(path: str | Path, trial: Trial, *, units: str = "mm") -> Path:
     """Write `trial` (model frame) as a TRC file in `units` ("mm" or "m"); gaps are blank fields."""
     path = Path(path)
-    if path.suffix.lower() != ".trc":
-        raise DataError(f"{path}: a TRC file name must end in .trc")
-    if units not in ("mm", "m"):
-        raise DataError(f"{path}: units must be 'mm' or 'm', not {units!r}")
-    k = 1.0 / LENGTH_UNITS[units]
+    k, valid = output_units(path, ".trc", units, trial)
     T, M = trial.mask.shape
-    valid = trial.mask & np.isfinite(trial.p_WM).all(axis=2)
     rate = trial.rate_hz
     out = [f"PathFileType\t4\t(X/Y/Z)\t{path.name}",
            "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\t"

@@ -151,7 +151,8 @@ def test_flight_without_gravity_conserves_momentum():
             assert f[0, :, 2].sum() > 0
     for i in range(2):  # measured: P 1.49e-2 -> 7.5e-3, H 2.75e-3 -> 1.37e-3
         assert drift[0.005][i] < 0.02
-        assert 1.8 < drift[0.005][i] / drift[0.0025][i] < 2.2
+        # first-order integration error: halving dt halves the drift
+        assert drift[0.005][i] / drift[0.0025][i] == pytest.approx(2.0, abs=0.2)
 
 
 def test_standing_contact_forces_carry_body_weight(physics):
