@@ -73,6 +73,8 @@ class TrainConfig:
     workers: physics worker processes (None = one per core, 0 = in-process).
     budget_seconds: stop after the epoch in which this wall time is exceeded (0 = no limit).
     val_windows / test_windows: cap on windows scored per validation / final test (0 = all).
+    record_every: every this many epochs, write recordings/epoch_NNN.rrd (Rerun) of the first
+    validation reconstructions with the loss curves so far (0 = only the final recording).
     """
 
     stages: tuple[Stage, ...] = (Stage(20, 2), Stage(50, 2), Stage(100, 2))
@@ -86,6 +88,7 @@ class TrainConfig:
     val_windows: int = 0
     test_windows: int = 0
     eval_length: int = 100
+    record_every: int = 0
 
 
 @dataclass(frozen=True)

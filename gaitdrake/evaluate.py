@@ -120,26 +120,35 @@ def finalize(run_dir: Path, model, cfg, test_set, physics, pos) -> dict:
 
 
 def _extras(run_dir: Path, rollouts: list) -> dict:
-    """The Rerun recording and the physics audit, when those modules exist."""
-    done = {}
+    """The Rerun recording and the physics audit of the final test reconstructions."""
+    from .audit import audit_rollout, write_report
+    from .recording import record_rollouts, run_losses
+
     if not rollouts:
-        return done
-    try:
-        from .recording import record_rollouts
-    except ImportError:
-        record_rollouts = None
-    if record_rollouts is not None:
-        done["recording"] = str(record_rollouts(run_dir / "reconstructions.rrd", rollouts,
-                                                [f"test_{i:02d}" for i in range(len(rollouts))]))
-    try:
-        from .audit import audit_rollout, write_report
-    except ImportError:
-        audit_rollout = None
-    if audit_rollout is not None:
-        write_report(run_dir / "audit", [audit_rollout(r, name=f"test_{i:02d}")
-                                         for i, r in enumerate(rollouts)])
-        done["audit"] = str(run_dir / "audit")
-    return done
+        return {}
+    names = [f"test_{i:02d}" for i in range(len(rollouts))]
+    record_rollouts(run_dir / "reconstructions.rrd", rollouts, names,
+                    losses=run_losses(run_dir) or None)
+    write_report(run_dir / "audit", [audit_rollout(r, name=n) for r, n in zip(rollouts, names)])
+    return {"recording": str(run_dir / "reconstructions.rrd"), "audit": str(run_dir / "audit")}
+
+
+def record_epoch(run_dir: Path, model, cfg, dataset, physics, epoch: int, n: int = 2) -> Path | None:
+    """RUN_DIR/recordings/epoch_NNN.rrd: the first n validation windows reconstructed (posterior
+    mean, gradient-free physics) beside their data, with the training curves so far.
+    None for the kinematic baseline, which has no simulated state to record."""
+    from torch.utils.data import Subset
+
+    from .recording import record_rollouts, run_losses
+
+    ev = evaluate_windows(model, cfg, Subset(dataset, range(min(n, len(dataset)))), physics, keep=n)
+    rollouts = [r for r in ev["rollouts"] if not isinstance(r, dict)]
+    if not rollouts:
+        return None
+    path = Path(run_dir) / "recordings" / f"epoch_{epoch:03d}.rrd"
+    path.parent.mkdir(exist_ok=True)
+    return record_rollouts(path, rollouts, [f"val_{i:02d}" for i in range(len(rollouts))],
+                           losses=run_losses(run_dir) or None)
 
 
 def plot_run(run_dir: Path, recon: list, dt: float) -> None:

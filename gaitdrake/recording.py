@@ -21,6 +21,8 @@ Losses are on the sequence timeline "iteration" (select it in the viewer's time 
 from __future__ import annotations
 
 import contextlib
+import json
+import sys
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -588,3 +590,36 @@ def _check_rollout(r: Rollout, sk, root: str) -> None:
         problems.append(f"dt = {r.dt} s is not positive")
     if problems:
         raise DataError(f"rollout {root!r}: " + "; ".join(problems))
+
+
+# metrics.jsonl fields that index a row rather than measure anything
+BOOKKEEPING = frozenset({"kind", "iteration", "epoch", "stage", "length", "seconds"})
+
+
+def run_losses(run_dir) -> dict[str, np.ndarray]:
+    """Training curves of RUN_DIR/metrics.jsonl: {"<kind>/<field>": [N, 2] (iteration, value)}
+    for every numeric field of its rows (kind = "train" per iteration, "val" per epoch)."""
+    path = Path(run_dir) / "metrics.jsonl"
+    if not path.is_file():
+        return {}
+    curves: dict[str, list] = {}
+    bad = 0
+    for line in path.read_text().splitlines():
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            bad += 1  # a run killed mid-write leaves a torn last line
+            continue
+        if not isinstance(row, dict) or not isinstance(row.get("iteration"), int):
+            bad += 1
+            continue
+        kind = str(row.get("kind", "train"))
+        for key, value in row.items():
+            if key in BOOKKEEPING or isinstance(value, bool) or not isinstance(value, (int, float)):
+                continue
+            curves.setdefault(f"{kind}/{key}", []).append((row["iteration"], value))
+    if bad:
+        print(f"gaitdrake: {path}: skipped {bad} unreadable line(s)", file=sys.stderr)
+    return {k: np.array(v, dtype=float) for k, v in curves.items()}

@@ -360,6 +360,11 @@ def train(cfg, out_dir: str | Path, *, resume: bool = False, data=None, physics=
             if dist.main:
                 _append(metrics_path, val)
                 save_checkpoint(ck_path, cfg, model, noise, optimizer, pos)
+                every = cfg.train.record_every
+                if every and pos.global_epoch % every == 0:
+                    from .evaluate import record_epoch
+
+                    record_epoch(out, model, cfg, val_ds, physics, pos.global_epoch)
             result = val
             epochs_run += 1
             if stop_after_epochs is not None and epochs_run >= stop_after_epochs and not pos.done:

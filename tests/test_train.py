@@ -163,3 +163,16 @@ def test_evaluate_and_synthesize_on_a_tiny_run(data, skeleton, tmp_path):
     np.testing.assert_allclose(r.markers[-1], fk.positions(r.x[-1, :21]), atol=1e-9)
     assert (tmp_path / "syn" / "sample_01.c3d").exists()
     assert main(["evaluate", str(tmp_path / "nope"), "--data", str(c3d)]) == 2
+
+
+def test_training_writes_recordings_at_the_chosen_interval(data, tmp_path):
+    from gaitdrake.recording import read_recording
+
+    cfg = tiny_cfg("physics", stages=[{"length": 4, "epochs": 2}], eval_length=6,
+                   batches_per_epoch=1, record_every=2)
+    run = tmp_path / "run"
+    T.train(cfg, run, data=data, progress=False, finalize=False)
+    assert sorted(p.name for p in (run / "recordings").iterdir()) == ["epoch_002.rrd"]
+    entities = read_recording(run / "recordings" / "epoch_002.rrd")
+    assert any(k.startswith("/world/val_00/") or k.startswith("world/val_00/") for k in entities)
+    assert any("training/" in k for k in entities)  # the loss curves so far

@@ -6,18 +6,14 @@ with the run's metrics.jsonl curves as training losses.
 """
 from __future__ import annotations
 
-import json
 import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 
 from ..errors import DataError
 
 TRIAL_SUFFIXES = (".c3d", ".trc")
-# metrics.jsonl fields that index a row rather than measure anything
-BOOKKEEPING = frozenset({"kind", "iteration", "epoch", "stage", "length", "seconds"})
 
 
 def register(sub) -> None:
@@ -37,7 +33,7 @@ def register(sub) -> None:
 
 
 def _view(args) -> int:
-    from ..recording import record_rollouts, record_trial
+    from ..recording import record_rollouts, record_trial, run_losses
     from ..records import Rollout
 
     path: Path = args.path
@@ -93,35 +89,6 @@ def newest_reconstructions(run_dir: Path, last: int) -> list[Path]:
         raise DataError(f"{run_dir}: not a run folder (no reconstructions/ inside) and no "
                         "rollout .npz files in it")
     return files[-last:]
-
-
-def run_losses(run_dir: Path) -> dict[str, np.ndarray]:
-    """Training curves of RUN_DIR/metrics.jsonl: {"<kind>/<field>": [N, 2] (iteration, value)}
-    for every numeric field of its rows (kind = "train" per iteration, "val" per epoch)."""
-    path = run_dir / "metrics.jsonl"
-    if not path.is_file():
-        return {}
-    curves: dict[str, list] = {}
-    bad = 0
-    for line in path.read_text().splitlines():
-        if not line.strip():
-            continue
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError:
-            bad += 1  # a run killed mid-write leaves a torn last line
-            continue
-        if not isinstance(row, dict) or not isinstance(row.get("iteration"), int):
-            bad += 1
-            continue
-        kind = str(row.get("kind", "train"))
-        for key, value in row.items():
-            if key in BOOKKEEPING or isinstance(value, bool) or not isinstance(value, (int, float)):
-                continue
-            curves.setdefault(f"{kind}/{key}", []).append((row["iteration"], value))
-    if bad:
-        print(f"gaitdrake: {path}: skipped {bad} unreadable line(s)", file=sys.stderr)
-    return {k: np.array(v, dtype=float) for k, v in curves.items()}
 
 
 def _read_trial(path: Path):
