@@ -557,18 +557,32 @@ def generate_corpus(out_dir, subjects: int = 8, trials: int = 3, seed: int = 0, 
                           frames=res.trial.num_frames, rate_hz=rate_hz,
                           force_plates=0 if res.trial.force_plates is None
                           else int(res.trial.force_plates.grf.shape[0])))
-    meta = dict(generator="gaitdrake.synth", subjects=subjects, trials_per_subject=trials,
+    meta = dict(generator="gaitdrake.synth", generator_digest=generator_digest(),
+                subjects=subjects, trials_per_subject=trials,
                 seed=seed, seconds=seconds, generation_s=round(time.perf_counter() - wall, 2),
                 normative=normative()["source"], licence=normative()["licence"], files=index)
     (out / "corpus.json").write_text(json.dumps(meta, indent=1))
     return paths
 
 
+def generator_digest() -> str:
+    """SHA-256 (first 16 hex digits) of the generator's code and normative data: a cached corpus
+    written by another version of the walker is stale."""
+    import hashlib
+
+    here = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for f in (here / "synth.py", here / "synth_contact.py", NORMATIVE_PATH):
+        h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
 def default_corpus(cache_dir=None) -> list[Trial]:
     """The embedded default corpus: 8 subjects x 2 trials x 3 s at 100 Hz, seed 0, as Trials.
 
     Deterministic. With cache_dir, the trials are also written there as C3D (via
-    generate_corpus) and read back from it next time (through gaitdrake.mocap, like real data).
+    generate_corpus) and read back from it next time (through gaitdrake.mocap, like real data),
+    unless the cache was written by another version of the generator (`generator_digest`).
     """
     if cache_dir is not None:
         from .mocap import read_trial
@@ -577,7 +591,9 @@ def default_corpus(cache_dir=None) -> list[Trial]:
         index = cache / "corpus.json"
         if index.is_file():
             meta = json.loads(index.read_text())
-            if (meta.get("subjects"), meta.get("trials_per_subject"), meta.get("seed")) == (8, 2, 0):
+            key = (meta.get("subjects"), meta.get("trials_per_subject"), meta.get("seed"),
+                   meta.get("generator_digest"))
+            if key == (8, 2, 0, generator_digest()):
                 return [read_trial(cache / e["file"]) for e in meta["files"]]
         return [read_trial(p) for p in generate_corpus(cache, 8, 2, 0)]
     return [_generate_item(item, 3.0, 100.0, True)[0].trial for item in corpus_plan(8, 2, 0)]

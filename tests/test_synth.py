@@ -261,3 +261,15 @@ def test_a_walk_that_does_not_hold_together_is_refused(skeleton):
     q[3:, skeleton.layout.q_index("pelvis_x")] += 0.5  # a 50 m/s surge
     with pytest.raises(Y.DataError, match="pelvis 50.00 m/s"):
         Y._check_walk(skeleton, q, 0.01, SMALL, 1.0, 0)
+
+
+def test_default_corpus_cache_is_keyed_on_the_generator(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(Y, "generate_corpus", lambda out, *a, **k: calls.append(out) or [])
+    (tmp_path / "corpus.json").write_text(json.dumps(
+        {"subjects": 8, "trials_per_subject": 2, "seed": 0, "generator_digest": "stale", "files": []}))
+    assert Y.default_corpus(tmp_path) == [] and calls == [tmp_path]  # stale: regenerated
+    (tmp_path / "corpus.json").write_text(json.dumps(
+        {"subjects": 8, "trials_per_subject": 2, "seed": 0,
+         "generator_digest": Y.generator_digest(), "files": []}))
+    assert Y.default_corpus(tmp_path) == [] and calls == [tmp_path]  # current: read back
