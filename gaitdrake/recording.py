@@ -2,7 +2,7 @@
 
 Entity layout (one tree per trial or rollout, so several share one recording):
 
-    world                                   ViewCoordinates RIGHT_HAND_Z_UP (static), ground/
+    world                                   ViewCoordinates FLU (static; Drake: X forward, Y left, Z up), ground/
     world/<name>/skeleton/<body>            Transform3D X_WB per frame (forward kinematics of x)
     world/<name>/skeleton/<body>/<visual>   static X_BG + Boxes3D / Capsules3D / Ellipsoids3D
     world/<name>/markers/{measured,simulated,error}   Points3D with labels (unmeasured markers
@@ -117,7 +117,7 @@ def log_rollout(rec, rollout: Rollout, root: str) -> None:
     labels = list(rollout.marker_names) or (list(MARKERS) if M == len(MARKERS)
                                             else [f"m{i}" for i in range(M)])
     world, plots = f"world/{root}", f"plots/{root}"
-    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    rec.log("world", rr.ViewCoordinates.FLU, static=True)
 
     body_names, p_WB, R_WB = body_poses(sk, rollout.x[:, :nq])
     quat = _quat_xyzw(R_WB)
@@ -150,7 +150,7 @@ def log_trial(rec, trial: Trial, root: str) -> None:
     root = _path(root)
     world, plots = f"world/{root}", f"plots/{root}"
     t = trial.times()
-    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    rec.log("world", rr.ViewCoordinates.FLU, static=True)
     colors = None
     if trial.interpolated is not None and np.any(trial.interpolated):
         colors = np.where(trial.interpolated[..., None], INTERPOLATED_RGB, MEASURED_RGB)
@@ -330,7 +330,7 @@ def _open(path: Path, application_id: str):
     except RuntimeError as e:
         raise DataError(f"{path}: cannot write recording ({e})") from None
     try:
-        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        rec.log("world", rr.ViewCoordinates.FLU, static=True)
         yield rec
         rec.flush()
     except BaseException:

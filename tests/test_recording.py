@@ -89,7 +89,7 @@ def test_entities_timeline_and_blueprint(recorded, standing, skeleton):
     import rerun as rr
 
     path, ents, _ = recorded
-    z_up = [[d.value for d in rr.ViewCoordinates.RIGHT_HAND_Z_UP.coordinates]]
+    z_up = [[d.value for d in rr.ViewCoordinates.FLU.coordinates]]  # Drake: X fwd, Y left, Z up
     assert ents["world"].static["ViewCoordinates:xyz"] == z_up
     assert "world/ground" in ents
     for name in ("stand", "fly"):
