@@ -7,6 +7,9 @@ all trained by the same code on the same budget.
 The config is a run config (gaitdrake.config tables) plus [[study.variants]], each with a `name`
 and table overrides (e.g. model = {kind = "kinematic"}). Writes OUT/<variant>/ (a full run
 folder each), OUT/results.md (the table, with the training budget) and OUT/reconstruction.png.
+With --track-windows K, the first K test windows are also fitted by trajectory optimisation
+(gaitdrake.track), the lower bound of the physics VAE's error: the amortisation gap goes into
+results.md and OUT/amortisation_gap.json.
 """
 from __future__ import annotations
 
@@ -17,6 +20,8 @@ import re
 import sys
 import tomllib
 from pathlib import Path
+
+import numpy as np
 
 
 def merge(base: dict, over: dict) -> dict:
@@ -51,11 +56,44 @@ def slug(name: str) -> str:
     return re.sub(r"[^a-z0-9]+", "_", name.lower()).strip("_")
 
 
+def amortisation_gap(run_dir: Path, k: int) -> dict:
+    """RMSE (cm) of the trained VAE (posterior mean) and of trajectory optimisation
+    (gaitdrake.track.track_markers) on the same first k test windows of the run's data."""
+    import torch
+    from torch.utils.data import Subset
+
+    from gaitdrake.evaluate import evaluate_windows
+    from gaitdrake.physics import Physics
+    from gaitdrake.skeleton import MARKERS
+    from gaitdrake.track import track_markers
+    from gaitdrake.train import load_data, load_model, windows
+
+    model, cfg, _ = load_model(run_dir)
+    test = load_data(cfg)[2]
+    ds = windows(test, cfg.train.eval_length, cfg, k, cfg.seed)
+    out = {"vae_rmse_cm": [], "track_rmse_cm": [], "track_seconds": []}
+    with Physics(dt=cfg.model.dt, workers=cfg.train.workers) as ph:
+        for i in range(min(k, len(ds))):
+            out["vae_rmse_cm"] += evaluate_windows(model, cfg, Subset(ds, [i]), ph)["rmse_cm"]
+            item = ds[i]
+            mask = item["mask"].numpy()
+            x = torch.where(item["mask"][..., None], item["x"], torch.nan).numpy()
+            res = track_markers(x, mask, MARKERS, physics=ph)
+            out["track_rmse_cm"].append(100 * res.marker_rmse_m)
+            out["track_seconds"].append(res.seconds)
+            print(f"window {i}: VAE {out['vae_rmse_cm'][-1]:.2f} cm, tracking "
+                  f"{out['track_rmse_cm'][-1]:.2f} cm in {res.seconds:.0f} s")
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--config", type=Path, default=Path(__file__).parent / "configs" / "reconstruction.toml")
     p.add_argument("--out", type=Path, default=Path("runs/reconstruction"))
     p.add_argument("--only", nargs="*", help="run only these variants (names)")
+    p.add_argument("--track-windows", type=int, default=0, metavar="K",
+                   help="also track the first K test windows by trajectory optimisation "
+                        "(gaitdrake.track; minutes per window) and report the amortisation gap")
     args = p.parse_args(argv)
     import matplotlib
 
@@ -93,6 +131,15 @@ def main(argv=None) -> int:
     lines += ["", f"Windows of {rows[0][2]['eval_length_frames'] if rows else '?'} frames (5 ms). "
               "Budget = what each run used (2 shared CPU cores); a run stops at the end of its "
               "curriculum or after the epoch in which `train.budget_seconds` is exceeded."]
+    physics_rows = [(name, cfg) for name, cfg, _ in rows if cfg.model.kind == "physics"]
+    if args.track_windows > 0 and physics_rows:
+        name, _ = physics_rows[0]
+        gap = amortisation_gap(args.out / slug(name), args.track_windows)
+        (args.out / "amortisation_gap.json").write_text(json.dumps(gap, indent=2))
+        lines += ["", f"Amortisation gap ({name}, first {len(gap['vae_rmse_cm'])} test windows): "
+                  f"VAE {np.mean(gap['vae_rmse_cm']):.2f} cm vs per-window trajectory "
+                  f"optimisation {np.mean(gap['track_rmse_cm']):.2f} cm "
+                  f"({np.mean(gap['track_seconds']):.0f} s per window; gaitdrake.track defaults)."]
     (args.out / "results.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     if rows:
