@@ -135,14 +135,16 @@ class Physics:
             raise ValueError(f"x has {x.shape[0]} batch elements but u has {u.shape[0]}")
         return self._run_engine("jacobians", x, u, t, contacts)
 
-    def _run_engine(self, method, x, u, t, contacts):
+    def _run_engine(self, method, x, u, *args):
+        """Engine.<method>(x, u, *args, offset) over the batch: in-process, or split into
+        contiguous chunks over the workers and concatenated back."""
         if self._closed:
             raise RuntimeError("Physics is closed")
         B = x.shape[0]
         if self._pool is None or B <= 1:
-            return getattr(self._local, method)(x, u, t, 0, contacts)
+            return getattr(self._local, method)(x, u, *args, 0)
         bounds = np.linspace(0, B, min(self._pool.size, B) + 1).round().astype(int)
-        chunks = [(x[lo:hi], u[lo:hi], t, int(lo), contacts) for lo, hi in zip(bounds[:-1], bounds[1:])]
+        chunks = [(x[lo:hi], u[lo:hi], *args, int(lo)) for lo, hi in zip(bounds[:-1], bounds[1:])]
         parts = self._pool.map(method, chunks)
         if isinstance(parts[0], tuple):
             return tuple(np.concatenate([p[i] for p in parts]) for i in range(len(parts[0])))
@@ -217,13 +219,7 @@ class Physics:
         if u.ndim != 3 or u.shape[0] != x0.shape[0] or u.shape[2] != L.nu:
             raise ValueError(f"u must have shape [{x0.shape[0]}, T, {L.nu}], got {list(u.shape)}")
         B = x0.shape[0]
-        if self._pool is None or B <= 1:
-            xs, force, point, markers = self._local.simulate(x0, u, 0)
-        else:
-            bounds = np.linspace(0, B, min(self._pool.size, B) + 1).round().astype(int)
-            parts = self._pool.map("simulate", [(x0[lo:hi], u[lo:hi], int(lo))
-                                                for lo, hi in zip(bounds[:-1], bounds[1:])])
-            xs, force, point, markers = (np.concatenate([p[i] for p in parts]) for i in range(4))
+        xs, force, point, markers = self._run_engine("simulate", x0, u)
         return [Rollout(x=xs[b], u=u[b].copy(), contact_force=force[b], contact_point=point[b],
                         markers=markers[b], dt=self.dt, height_m=self.subject.height_m,
                         mass_kg=self.subject.mass_kg, marker_names=MARKERS)

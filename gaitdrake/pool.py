@@ -72,7 +72,7 @@ class Engine:
 
     def __init__(self, height_m: float, mass_kg: float, dt: float, gravity_m_s2: float,
                  seeding: str = "symmetry", threads: int = 1):
-        from .skeleton import GRAVITY, Subject, _foot_spheres, load, make_layout
+        from .skeleton import GRAVITY, MarkerKinematics, Subject, _foot_spheres, load, make_layout
 
         if seeding not in SEEDINGS:
             raise ValueError(f"seeding must be one of {SEEDINGS}, not {seeding!r}")
@@ -93,6 +93,7 @@ class Engine:
         self.plant_context = self.plant.GetMyContextFromRoot(self.context)
         self.port = self.diagram.get_input_port(0)
         self.kin_context = self.plant.CreateDefaultContext()
+        self._mk = MarkerKinematics(self.skeleton)  # markers of the standard-gravity skeleton
         self.diagram_ad = self.diagram.ToAutoDiffXd()
         self.context_ad = self.diagram_ad.CreateDefaultContext()
         self.port.FixValue(self.context, np.zeros(self.layout.nu))
@@ -225,14 +226,17 @@ class Engine:
             point[s] = info.contact_point()
         return force, point
 
-    def step(self, x: np.ndarray, u: np.ndarray, t: int = 0, offset: int = 0,
-             contacts: bool = False):
-        """x [B, 42], u [B, 15] -> x_next [B, 42] (+ force [B, 8, 3] N, point [B, 8, 3] m)."""
+    def step(self, x: np.ndarray, u: np.ndarray, t: int = 0, contacts: bool = False,
+             offset: int = 0):
+        """x [B, 42], u [B, 15] -> x_next [B, 42] (+ force [B, 8, 3] N, point [B, 8, 3] m).
+
+        offset: index of x[0] in the caller's whole batch (for error messages)."""
         self.check_inputs(x, u, t, offset)
         B = x.shape[0]
         out = np.empty_like(x)
-        force = np.zeros((B, len(self.radius), 3))
-        point = np.full((B, len(self.radius), 3), np.nan)
+        if contacts:
+            force = np.zeros((B, len(self.radius), 3))
+            point = np.full((B, len(self.radius), 3), np.nan)
         for b in range(B):
             out[b] = self._double_update(x[b], u[b], t, b + offset)
             if contacts:
@@ -243,23 +247,21 @@ class Engine:
     def simulate(self, x0: np.ndarray, u: np.ndarray, offset: int = 0):
         """x0 [B, 42], u [B, T, 15] -> x [B, T+1, 42], force/point [B, T, 8, 3], markers
         [B, T+1, 20, 3] (m)."""
-        from .skeleton import MarkerKinematics
-
-        mk = MarkerKinematics(self.skeleton)
         B, T = u.shape[:2]
         xs = np.empty((B, T + 1, x0.shape[1]))
         xs[:, 0] = x0
         force = np.zeros((B, T, len(self.radius), 3))
         point = np.full((B, T, len(self.radius), 3), np.nan)
         for t in range(T):
-            xs[:, t + 1], force[:, t], point[:, t] = self.step(xs[:, t], u[:, t], t, offset, True)
+            xs[:, t + 1], force[:, t], point[:, t] = self.step(xs[:, t], u[:, t], t, True, offset)
         nq = self.layout.nq
-        markers = np.array([[mk.positions(xs[b, k, :nq]) for k in range(T + 1)] for b in range(B)])
+        markers = np.array([[self._mk.positions(xs[b, k, :nq]) for k in range(T + 1)]
+                            for b in range(B)])
         return xs, force, point, markers
 
     # ----------------------------------------------------------------- Jacobians
-    def jacobians(self, x: np.ndarray, u: np.ndarray, t: int = 0, offset: int = 0,
-                  contacts: bool = False):
+    def jacobians(self, x: np.ndarray, u: np.ndarray, t: int = 0, contacts: bool = False,
+                  offset: int = 0):
         """x [B, 42], u [B, 15] -> x_next [B, 42], A = ∂x_next/∂x [B, 42, 42],
         Bu = ∂x_next/∂u [B, 42, 15] (+ contact force/point [B, 8, 3] when `contacts`)."""
         from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
@@ -290,7 +292,7 @@ class Engine:
                     parallelize=Parallelism(self.threads))
             except RuntimeError as e:
                 # Batch evaluation does not say which element failed: the double path may.
-                self.step(x, u, t, offset)
+                self.step(x, u, t, False, offset)
                 raise DivergenceError(f"step {t}, batch elements {offset}..{offset + B - 1}: "
                                       f"AutoDiffXd step failed ({e})") from None
             for b in range(B):
@@ -306,7 +308,7 @@ class Engine:
             self.check_next(x_next[b], t, b + offset)
         out = (x_next, J[:, :, :L.nx].copy(), J[:, :, L.nx:].copy())
         if contacts:
-            _, force, point = self.step(x, u, t, offset, True)
+            _, force, point = self.step(x, u, t, True, offset)
             out = out + (force, point)
         return out
 
@@ -361,10 +363,6 @@ class Engine:
 
     def markers(self, q: np.ndarray, jacobian: bool):
         """q [B, 21] -> p_WM [B, 20, 3] (m) (+ ∂p_WM/∂q [B, 20, 3, 21])."""
-        from .skeleton import MarkerKinematics
-
-        if not hasattr(self, "_mk"):
-            self._mk = MarkerKinematics(self.skeleton)
         if jacobian:
             pj = [self._mk.positions_and_jacobian(qb) for qb in q]
             return np.array([p for p, _ in pj]), np.array([j for _, j in pj])
