@@ -150,7 +150,7 @@ def main(argv=None) -> int:
                         help="run this process with glibc's default malloc cache")
     args = parser.parse_args(argv)
 
-    from gaitdrake.pool import MALLOC_TUNABLE, WorkerPool, worker_environment
+    from gaitdrake.pool import WorkerPool, worker_environment
 
     # The workers get MALLOC_TUNABLE (gaitdrake.pool); give it to this process too, so that the
     # in-process figures and the 1-worker rollout are comparable with the workers'.

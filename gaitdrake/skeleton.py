@@ -338,7 +338,6 @@ class MarkerKinematics:
     def positions(self, q: np.ndarray) -> np.ndarray:
         """q: [21] -> p_WM: [M, 3] marker positions in world (m)."""
         self.plant.SetPositions(self.context, q)
-        world = self.plant.world_frame()
         return np.stack([f.CalcPoseInWorld(self.context).translation() for f in self.frames])
 
     def positions_and_jacobian(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
