@@ -355,6 +355,9 @@ def track_shooting(physics, p_WM: np.ndarray, mask: np.ndarray, marker_names,
     if x_ik is None:
         x_ik = ik_states(sk, meas, mask, marker_names)
     T = meas.shape[0] - 1
+    n = T - skip if keep is None else min(keep, T - skip)
+    if n < 1 or skip < 0:  # before any optimisation, not after it
+        raise DataError(f"track: nothing to return from step {skip} of {T} (keep = {keep})")
     scaler = _Scaler(config.fit_scaling)
     if config.method == "multiple-shooting":
         from .track_ms import multiple_shooting_window as window_fn
@@ -385,17 +388,17 @@ def track_shooting(physics, p_WM: np.ndarray, mask: np.ndarray, marker_names,
         converged &= conv
         if k0 == 0:
             x_all[0] = X[0]
+        new_from = 0 if committed is None else len(x_all)  # only new rows need their markers
         x_all.extend(X[1:commit + 1])
         u_all.extend(U[:commit])
         with torch.no_grad():
-            Xc = torch.from_numpy(np.array(x_all))
-            p = physics.markers(Xc[:, :L.nq])[:, idx]
-            committed = (p, Xc[:, L.base_xyz_q], torch.from_numpy(meas[:len(x_all)]),
+            Xn = torch.from_numpy(np.array(x_all[new_from:]))
+            p_new, fb_new = physics.markers(Xn[:, :L.nq])[:, idx], Xn[:, L.base_xyz_q]
+            if committed is not None:
+                p_new, fb_new = torch.cat([committed[0], p_new]), torch.cat([committed[1], fb_new])
+            committed = (p_new, fb_new, torch.from_numpy(meas[:len(x_all)]),
                          torch.from_numpy(mask[:len(x_all)]))
         k0 += commit
-    n = T - skip if keep is None else min(keep, T - skip)
-    if n < 1 or skip < 0:
-        raise DataError(f"track: nothing to return from step {skip} of {T} (keep = {keep})")
     u = np.array(u_all)[skip:skip + n]
     meas, mask = meas[skip:skip + n + 1], mask[skip:skip + n + 1]
     rollout, rmse, scale = finish(physics, x_all[skip], u, meas, mask, marker_names, scaler,
