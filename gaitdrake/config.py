@@ -198,6 +198,12 @@ def validate(cfg: RunConfig) -> None:
         raise ConfigError(f"model.kind must be 'physics' or 'kinematic', got {cfg.model.kind!r}")
     if cfg.model.controller not in ("pd", "mlp"):
         raise ConfigError(f"model.controller must be 'pd' or 'mlp', got {cfg.model.controller!r}")
+    if cfg.model.scaling not in ("fit", "translation"):
+        raise ConfigError(f"model.scaling must be 'fit' or 'translation', got {cfg.model.scaling!r}")
+    n = len(cfg.model.condition)
+    if len(cfg.model.condition_mean) != n or len(cfg.model.condition_scale) != n:
+        raise ConfigError(f"model.condition {cfg.model.condition} needs one condition_mean and "
+                          "one condition_scale per name")
     for s in cfg.train.stages:
         if s.length < 3 or s.epochs < 1:
             raise ConfigError(f"train.stages: length must be >= 3 and epochs >= 1, got {s}")

@@ -28,6 +28,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from . import scaling
+
 PELVIS_MARKERS = ("LASI", "RASI", "LPSI", "RPSI")
 
 
@@ -393,7 +395,7 @@ class GaitVAE(nn.Module):
         x_hat = p
         if x is not None:
             alpha, beta, gamma = self.scale(p, p_fb, x, mask)
-            x_hat = apply_scaling(p, p_fb, alpha, beta, gamma)
+            x_hat = scaling.apply(p, p_fb, alpha, beta, gamma)
         xdot_hat = torch.gradient(x_hat, spacing=self.cfg.dt, dim=1)[0]
         return Decoded(x_hat, xdot_hat, p, p_fb, state, u, alpha, beta, gamma)
 
@@ -401,8 +403,6 @@ class GaitVAE(nn.Module):
         """(α, β, γ) [B, 3] fitting p [B,T,M,3] (with floating base p_fb [B,T,3]) to x."""
         x = x.to(p.dtype)
         if self.cfg.scaling == "fit":
-            from . import scaling
-
             return scaling.fit(p, p_fb, x, mask)
         m = mask.to(p.dtype)[..., None]
         gamma = ((x - p) * m).sum(dim=(1, 2)) / m.sum(dim=(1, 2)).clamp(min=1)
@@ -431,9 +431,3 @@ class GaitVAE(nn.Module):
                 raise ValueError(f"this model is conditioned on {self.cfg.condition}; give {missing}")
             c = self.condition({k: torch.full((n,), float(condition[k])) for k in self.cfg.condition})
         return self.decode(z, frames, physics, c=c)
-
-
-def apply_scaling(p, p_fb, alpha, beta, gamma):
-    """x̂ = α (p − p_fb) + β p_fb + γ per axis; p [B,T,M,3], p_fb [B,T,3], α, β, γ [B, 3]."""
-    a, b, g = alpha[:, None, None], beta[:, None, None], gamma[:, None, None]
-    return a * (p - p_fb[:, :, None]) + b * p_fb[:, :, None] + g

@@ -176,3 +176,12 @@ def test_training_writes_recordings_at_the_chosen_interval(data, tmp_path):
     entities = read_recording(run / "recordings" / "epoch_002.rrd")
     assert any(k.startswith("/world/val_00/") or k.startswith("world/val_00/") for k in entities)
     assert any("training/" in k for k in entities)  # the loss curves so far
+
+
+def test_config_rejects_unknown_scaling_and_unmatched_condition_statistics():
+    from gaitdrake.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="model.scaling"):
+        C.from_dict({"model": {"scaling": "fitt"}})
+    with pytest.raises(ConfigError, match="condition_mean"):
+        C.from_dict({"model": {"condition": ["cadence"], "condition_mean": [110.0]}})
