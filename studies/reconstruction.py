@@ -63,16 +63,15 @@ def amortisation_gap(run_dir: Path, k: int) -> dict:
     from torch.utils.data import Subset
 
     from gaitdrake.evaluate import evaluate_windows
-    from gaitdrake.physics import Physics
     from gaitdrake.skeleton import MARKERS
     from gaitdrake.track import track_markers
-    from gaitdrake.train import load_data, load_model, windows
+    from gaitdrake.train import Dist, load_data, load_model, make_physics, windows
 
     model, cfg, _ = load_model(run_dir)
     test = load_data(cfg)[2]
     ds = windows(test, cfg.train.eval_length, cfg, k, cfg.seed)
     out = {"vae_rmse_cm": [], "track_rmse_cm": [], "track_seconds": []}
-    with Physics(dt=cfg.model.dt, workers=cfg.train.workers) as ph:
+    with make_physics(cfg, Dist()) as ph:  # the run's own subject and time step
         for i in range(min(k, len(ds))):
             out["vae_rmse_cm"] += evaluate_windows(model, cfg, Subset(ds, [i]), ph)["rmse_cm"]
             item = ds[i]
