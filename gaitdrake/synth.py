@@ -559,7 +559,7 @@ def generate_corpus(out_dir, subjects: int = 8, trials: int = 3, seed: int = 0, 
                           else int(res.trial.force_plates.grf.shape[0])))
     meta = dict(generator="gaitdrake.synth", generator_digest=generator_digest(),
                 subjects=subjects, trials_per_subject=trials,
-                seed=seed, seconds=seconds, generation_s=round(time.perf_counter() - wall, 2),
+                seed=seed, seconds=seconds, rate_hz=rate_hz, force_plates=force_plates, generation_s=round(time.perf_counter() - wall, 2),
                 normative=normative()["source"], licence=normative()["licence"], files=index)
     (out / "corpus.json").write_text(json.dumps(meta, indent=1))
     return paths
@@ -582,7 +582,8 @@ def default_corpus(cache_dir=None) -> list[Trial]:
 
     Deterministic. With cache_dir, the trials are also written there as C3D (via
     generate_corpus) and read back from it next time (through gaitdrake.mocap, like real data),
-    unless the cache was written by another version of the generator (`generator_digest`).
+    unless the cache was written by another version of the generator (`generator_digest`), with
+    other corpus settings, or has lost a file.
     """
     if cache_dir is not None:
         from .mocap import read_trial
@@ -591,9 +592,11 @@ def default_corpus(cache_dir=None) -> list[Trial]:
         index = cache / "corpus.json"
         if index.is_file():
             meta = json.loads(index.read_text())
-            key = (meta.get("subjects"), meta.get("trials_per_subject"), meta.get("seed"),
-                   meta.get("generator_digest"))
-            if key == (8, 2, 0, generator_digest()):
+            key = tuple(meta.get(k) for k in ("subjects", "trials_per_subject", "seed", "seconds",
+                                              "rate_hz", "force_plates", "generator_digest"))
+            files = [cache / e["file"] for e in meta.get("files", [])]
+            if key == (8, 2, 0, 3.0, 100.0, True, generator_digest()) and all(
+                    f.is_file() for f in files):
                 return [read_trial(cache / e["file"]) for e in meta["files"]]
         return [read_trial(p) for p in generate_corpus(cache, 8, 2, 0)]
     return [_generate_item(item, 3.0, 100.0, True)[0].trial for item in corpus_plan(8, 2, 0)]

@@ -267,9 +267,15 @@ def test_default_corpus_cache_is_keyed_on_the_generator(tmp_path, monkeypatch):
     calls = []
     monkeypatch.setattr(Y, "generate_corpus", lambda out, *a, **k: calls.append(out) or [])
     (tmp_path / "corpus.json").write_text(json.dumps(
-        {"subjects": 8, "trials_per_subject": 2, "seed": 0, "generator_digest": "stale", "files": []}))
+        {"subjects": 8, "trials_per_subject": 2, "seed": 0, "seconds": 3.0, "rate_hz": 100.0,
+         "force_plates": True, "generator_digest": "stale", "files": []}))
     assert Y.default_corpus(tmp_path) == [] and calls == [tmp_path]  # stale: regenerated
     (tmp_path / "corpus.json").write_text(json.dumps(
-        {"subjects": 8, "trials_per_subject": 2, "seed": 0,
-         "generator_digest": Y.generator_digest(), "files": []}))
+        {"subjects": 8, "trials_per_subject": 2, "seed": 0, "seconds": 3.0, "rate_hz": 100.0,
+         "force_plates": True, "generator_digest": Y.generator_digest(), "files": []}))
     assert Y.default_corpus(tmp_path) == [] and calls == [tmp_path]  # current: read back
+    meta = json.loads((tmp_path / "corpus.json").read_text())
+    (tmp_path / "corpus.json").write_text(json.dumps({**meta, "seconds": 5.0}))
+    assert Y.default_corpus(tmp_path) == [] and calls == [tmp_path] * 2  # other settings
+    (tmp_path / "corpus.json").write_text(json.dumps({**meta, "files": [{"file": "gone.c3d"}]}))
+    assert Y.default_corpus(tmp_path) == [] and calls == [tmp_path] * 3  # a file is missing
