@@ -249,7 +249,7 @@ def _metrics(sk, *, t, q, qdot_joint, tau, f, p_force, heights, p_WC, R, o, skat
     L = sk.layout
     W = sk.weight_n
     n = q.shape[0]
-    com = np.stack([center_of_mass(sk, qk) for qk in q])
+    com = center_of_mass(sk, q).reshape(-1, 3)
     M_pelvis, F_res = residual_w[:, :3], residual_w[:, 3:]
     # moment about the COM: M_C = M_P + (p_P − p_C) × F
     M_com = M_pelvis + np.cross(q[:, L.base_xyz_q] - com, F_res)

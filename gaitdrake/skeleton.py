@@ -359,11 +359,15 @@ class MarkerKinematics:
 
 
 def center_of_mass(skeleton: Skeleton, q: np.ndarray) -> np.ndarray:
-    """q: [21] -> p_WCom [3] (m)."""
+    """q: [21] or [T, 21] -> p_WCom [3] or [T, 3] (m), one plant context for the whole batch."""
     plant = skeleton.plant
     ctx = plant.CreateDefaultContext()
-    plant.SetPositions(ctx, q)
-    return plant.CalcCenterOfMassPositionInWorld(ctx)
+    qs = np.atleast_2d(q)
+    com = np.empty((qs.shape[0], 3))
+    for k, qk in enumerate(qs):
+        plant.SetPositions(ctx, qk)
+        com[k] = plant.CalcCenterOfMassPositionInWorld(ctx)
+    return com if np.ndim(q) == 2 else com[0]
 
 
 def info(subject: Subject) -> dict:
