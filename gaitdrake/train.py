@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from . import config as config_mod
-from .errors import DivergenceError
+from .errors import ConfigError, DivergenceError
 from .loss import LearnedNoise, elbo_loss, rmse_cm
 
 CHECKPOINT = "checkpoint.pt"
@@ -285,7 +285,12 @@ def train(cfg, out_dir: str | Path, *, resume: bool = False, data=None, physics=
         raise FileNotFoundError(f"{ck_path}: nothing to resume")
     if resume:
         ck = torch.load(ck_path, map_location="cpu", weights_only=False)
-        cfg = config_mod.from_dict(ck["config"])
+        stored = config_mod.from_dict(ck["config"])
+        if cfg is not None and cfg != stored:
+            # the checkpoint's config is the run's; silently preferring either would mislead
+            raise ConfigError(f"the config given differs from the one in {ck_path}: resume "
+                              "with the same config (or none), or start a new run folder")
+        cfg = stored
     _seed_everything(cfg.seed)
     train_set, val_set, test_set = data if data is not None else load_data(cfg)
     if not train_set or not val_set:

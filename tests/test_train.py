@@ -185,3 +185,18 @@ def test_config_rejects_unknown_scaling_and_unmatched_condition_statistics():
         C.from_dict({"model": {"scaling": "fitt"}})
     with pytest.raises(ConfigError, match="condition_mean"):
         C.from_dict({"model": {"condition": ["cadence"], "condition_mean": [110.0]}})
+
+
+def test_resume_refuses_a_different_config_and_accepts_the_same(data, tmp_path):
+    from gaitdrake.errors import ConfigError
+
+    cfg = tiny_cfg()
+    run = tmp_path / "run"
+    T.train(cfg, run, data=data, progress=False, finalize=False, stop_after_epochs=1)
+    other = C.from_dict({**C.to_dict(cfg), "seed": 4})
+    with pytest.raises(ConfigError, match="differs"):
+        T.train(other, run, data=data, progress=False, finalize=False, resume=True)
+    # the checkpoint's own config round-trips equal, and None means "the run's config"
+    T.train(C.from_dict(C.to_dict(cfg)), run, data=data, progress=False, finalize=False,
+            resume=True, stop_after_epochs=1)
+    T.train(None, run, data=data, progress=False, finalize=False, resume=True)

@@ -44,10 +44,6 @@ def _train(args) -> int:
     if args.config is None and not args.resume:
         raise ValueError("--config is required (or --resume an existing run)")
     cfg = config.load(args.config) if args.config is not None else None
-    if args.resume and cfg is not None:
-        stored = config.load(args.out / "config.toml") if (args.out / "config.toml").exists() else None
-        if stored is not None and stored != cfg:
-            raise ValueError(f"--config differs from {args.out / 'config.toml'} of the run being resumed")
     result = train(cfg, args.out, resume=args.resume)
     keys = ("test_rmse_cm_mean", "test_rmse_cm_sd", "best_val_rmse_cm")
     print(json.dumps({k: result[k] for k in keys if k in result}))
