@@ -18,6 +18,7 @@ import numpy as np
 
 from .errors import DataError
 from .records import GaitEvent, Trial
+from .skeleton import PELVIS_MARKERS
 
 SIDES = ("l", "r")
 # Strides shorter than this are not walking (cadence > 200 steps/min); used as the minimum
@@ -67,7 +68,7 @@ def _marker(trial: Trial, name: str) -> np.ndarray:
 
 def _sacrum(trial: Trial) -> np.ndarray:
     """[T, 3] mean of the available pelvis markers (m), NaN where none is visible."""
-    names = [n for n in ("LASI", "RASI", "LPSI", "RPSI") if n in trial.marker_names]
+    names = [n for n in PELVIS_MARKERS if n in trial.marker_names]
     if not names:
         raise DataError(f"{_name(trial)}: no pelvis marker (LASI/RASI/LPSI/RPSI) to detect events")
     stack = np.stack([_marker(trial, n) for n in names])

@@ -22,9 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import DataError
-from .skeleton import MARKERS, MarkerKinematics
+from .skeleton import MARKERS, PELVIS_MARKERS, MarkerKinematics
 
-PELVIS_MARKERS = ("LASI", "RASI", "LPSI", "RPSI")
 _DAMPING = 1e-6  # Levenberg term (m²/rad²): keeps marker-unobservable directions still
 _TRUST = 0.25  # largest Gauss-Newton step per coordinate (rad or m)
 

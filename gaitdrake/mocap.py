@@ -24,14 +24,14 @@ import numpy as np
 
 from .errors import DataError
 from .records import ForcePlates, Trial
+from .skeleton import PELVIS_MARKERS
 
 TREADMILL_MAX_PROGRESSION_M_S = 0.25  # slower pelvis progression than this: no overground walking
 STATIC_MAX_BELT_M_S = 0.15  # ... and feet slower than this: a static trial, not a treadmill
 AXIS_SNAP_DEG = 10.0  # directions this close to a lab axis are taken as that axis
 
-_UPPER = ("C7", "T10", "CLAV", "STRN", "LASI", "RASI", "LPSI", "RPSI")
+_UPPER = ("C7", "T10", "CLAV", "STRN") + PELVIS_MARKERS
 _LOWER = ("LANK", "RANK", "LHEE", "RHEE", "LTOE", "RTOE")
-_PELVIS = ("LASI", "RASI", "LPSI", "RPSI")
 _FEET = {"l": ("LHEE", "LTOE", "LANK"), "r": ("RHEE", "RTOE", "RANK")}
 SUPPORTED = (".c3d", ".trc", ".mat")
 
@@ -243,7 +243,7 @@ def _velocity(x: np.ndarray, rate: float, half_window_s: float = 0.03) -> np.nda
 
 def pelvis_progression(p: np.ndarray, names, up: np.ndarray, rate: float):
     """-> (horizontal travel [3] (m) first->last valid pelvis frame, average speed (m/s))."""
-    pel = _mean_of(p, names, _PELVIS)
+    pel = _mean_of(p, names, PELVIS_MARKERS)
     if not np.isfinite(pel).all(axis=1).any():
         with _quiet():
             pel = np.nanmean(p, axis=1)  # no pelvis marker: the centroid of what there is

@@ -29,8 +29,8 @@ import torch
 from torch import nn
 
 from . import scaling
+from .skeleton import PELVIS_MARKERS
 
-PELVIS_MARKERS = ("LASI", "RASI", "LPSI", "RPSI")
 
 
 @dataclass(frozen=True)

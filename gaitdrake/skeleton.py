@@ -40,6 +40,7 @@ MARKERS = (
     "LASI", "RASI", "LPSI", "RPSI", "LTHI", "RTHI", "LKNE", "RKNE", "LTIB", "RTIB",
     "LANK", "RANK", "LHEE", "RHEE", "LTOE", "RTOE", "C7", "T10", "CLAV", "STRN",
 )
+PELVIS_MARKERS = ("LASI", "RASI", "LPSI", "RPSI")  # the markers on the floating base
 FEET = {"l": "calcn_l", "r": "calcn_r"}
 FOOT_SPHERES = ("heel", "met1", "met5", "toe")
 
