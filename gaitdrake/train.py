@@ -317,14 +317,15 @@ def train(cfg, out_dir: str | Path, *, resume: bool = False, data=None, physics=
     physics = physics if physics is not None else make_physics(cfg, dist)
     stages = cfg.train.stages
     val_ds = windows(val_set, cfg.train.eval_length, cfg, cfg.train.val_windows, cfg.seed)
-    total = sum(_n_batches(len(windows(train_set, s.length, cfg)), cfg) * s.epochs for s in stages)
+    train_windows = {s.length: windows(train_set, s.length, cfg) for s in stages}  # built once
+    total = sum(_n_batches(len(train_windows[s.length]), cfg) * s.epochs for s in stages)
     bar = tqdm(total=total, initial=min(pos.iteration, total), unit="it", disable=not (progress and dist.main),
                desc="train")
     result, epochs_run, t0 = {}, 0, time.perf_counter() - pos.seconds
     try:
         while not pos.done:
             stage = stages[pos.stage]
-            ds = windows(train_set, stage.length, cfg)
+            ds = train_windows[stage.length]
             if len(ds) == 0:
                 raise ValueError(f"no training window of {stage.length} frames in the data")
             model.train()
