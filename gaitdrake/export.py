@@ -25,10 +25,6 @@ def to_opensim(v: np.ndarray) -> np.ndarray:
     return np.asarray(v, dtype=float) @ R_OW.T
 
 
-def _fmt(x: float) -> str:
-    return "" if not np.isfinite(x) else f"{x:.6f}"
-
-
 def write_trc(path, marker_names: Sequence[str], p_WM: np.ndarray, rate_hz: float) -> Path:
     """Markers p_WM [T, M, 3] (m, gaitdrake world; NaN = missing) -> OpenSim TRC in mm.
 
@@ -40,21 +36,13 @@ def write_trc(path, marker_names: Sequence[str], p_WM: np.ndarray, rate_hz: floa
         raise DataError(f"{path}: markers must be [T, {len(marker_names)}, 3], got {p.shape}")
     if not rate_hz > 0:
         raise DataError(f"{path}: rate {rate_hz} Hz is not positive")
-    T, M = p.shape[:2]
-    mm = to_opensim(p) * 1e3
-    lines = [
-        f"PathFileType\t4\t(X/Y/Z)\t{path.name}",
-        "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\tOrigDataStartFrame\tOrigNumFrames",
-        f"{rate_hz:.6g}\t{rate_hz:.6g}\t{T}\t{M}\tmm\t{rate_hz:.6g}\t1\t{T}",
-        "Frame#\tTime\t" + "\t".join(f"{n}\t\t" for n in marker_names).rstrip("\t"),
-        "\t\t" + "\t".join(f"X{i + 1}\tY{i + 1}\tZ{i + 1}" for i in range(M)),
-        "",
-    ]
-    for k in range(T):
-        vals = "\t".join(_fmt(x) for x in mm[k].ravel())
-        lines.append(f"{k + 1}\t{k / rate_hz:.6f}\t{vals}")
-    path.write_text("\n".join(lines) + "\n")
-    return path
+    from .records import Trial
+    from .trc import write_trc as write_model_trc
+
+    p_O = to_opensim(p)  # OpenSim's Y-up axes; the TRC layout itself is gaitdrake.trc's
+    trial = Trial(marker_names=tuple(marker_names), p_WM=p_O, mask=np.isfinite(p_O).all(axis=2),
+                  rate_hz=float(rate_hz), source=str(path))
+    return write_model_trc(path, trial, units="mm")
 
 
 def _write_mot(path: Path, columns: Sequence[str], data: np.ndarray, in_degrees: bool) -> Path:
