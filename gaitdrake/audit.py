@@ -130,6 +130,7 @@ class _Dynamics:
         self.plant = skeleton.plant
         self.ctx = self.plant.CreateDefaultContext()
         self.forces = MultibodyForces(self.plant)
+        self._qps: dict = {}  # (spheres, μ) -> _ContactQP, built on first use
         nv = self.plant.num_velocities()
         self.damping = np.zeros(nv)
         for i in range(self.plant.num_joints()):
@@ -157,6 +158,12 @@ class _Dynamics:
             p[i] = X.multiply(s.p_BS) - np.array([0.0, 0.0, s.radius])
         return p, R, o
 
+    def contact_qp(self, n: int, mu: float) -> "_ContactQP":
+        """The contact-force QP for n spheres and friction μ, built on first use."""
+        if (n, mu) not in self._qps:
+            self._qps[n, mu] = _ContactQP(n, mu)
+        return self._qps[n, mu]
+
     def contact_jacobian(self, q, i: int, p_WC) -> np.ndarray:
         """[3, 21] translational Jacobian (w.r.t. v) of the point of sphere i's body at p_WC (m)."""
         from pydrake.multibody.tree import JacobianWrtVariable
@@ -178,32 +185,53 @@ def estimate_contact_forces(dyn: _Dynamics, q, h, p_WC, heights, mu: float,
     `CONTACT_WINDOW_M` of the ground). Forces lie in Lorentz friction cones. The regulariser grows
     with a sphere's height, so that among equally good splits the lowest spheres carry the load.
     """
-    from pydrake.solvers import ClarabelSolver, MathematicalProgram
-
     L = dyn.sk.layout
     base = np.concatenate([L.base_w_v, L.base_v_v])
     allowed = heights <= CONTACT_WINDOW_M if candidates is None else np.asarray(candidates, bool)
-    near = np.flatnonzero(allowed)
-    f = np.zeros((8, 3))
-    if near.size == 0:
+    n = len(heights)
+    f = np.zeros((n, 3))
+    if not allowed.any():
         return f
-    A = np.concatenate([dyn.contact_jacobian(q, i, p_WC[i]).T[base] for i in near], axis=1)
+    A = np.zeros((len(base), 3 * n))  # spheres that may not carry force keep zero columns
+    for i in np.flatnonzero(allowed):
+        A[:, 3 * i:3 * i + 3] = dyn.contact_jacobian(q, i, p_WC[i]).T[base]
     b = h[base]
-    prog = MathematicalProgram()
-    x = prog.NewContinuousVariables(3 * near.size, "f")
     # ‖A x − b‖² + Σ w_i ‖f_i‖² as ½ xᵀQx + cᵀx; at the window's edge a 500 N force costs
     # as much as a 5 N residual
-    w = regularizer + 1e-4 * (np.clip(heights[near], 0, None) / CONTACT_WINDOW_M) ** 2
+    w = regularizer + 1e-4 * (np.clip(heights, 0, None) / CONTACT_WINDOW_M) ** 2
     Q = A.T @ A + np.diag(np.repeat(w, 3))
-    prog.AddQuadraticCost(2.0 * Q, -2.0 * A.T @ b, x, is_convex=True)
-    cone = np.array([[0.0, 0.0, mu], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-    for j in range(near.size):
-        prog.AddLorentzConeConstraint(cone, np.zeros(3), x[3 * j:3 * j + 3])
-    result = ClarabelSolver().Solve(prog)
-    if not result.is_success():
-        raise DataError(f"contact-force QP failed ({result.get_solution_result()})")
-    f[near] = result.GetSolution(x).reshape(-1, 3)
+    qp = dyn.contact_qp(n, mu)
+    f[:] = qp.solve(2.0 * Q, -2.0 * A.T @ b, allowed).reshape(n, 3)
     return f
+
+
+class _ContactQP:
+    """The contact-force QP of `estimate_contact_forces`, built once (n spheres, friction μ) and
+    updated per frame: the cost's coefficients, and bounds that pin to zero the force of every
+    sphere not allowed to carry any (zero lies in its cone)."""
+
+    def __init__(self, n: int, mu: float):
+        from pydrake.solvers import ClarabelSolver, MathematicalProgram
+
+        self.prog = MathematicalProgram()
+        self.x = self.prog.NewContinuousVariables(3 * n, "f")
+        self.cost = self.prog.AddQuadraticCost(np.eye(3 * n), np.zeros(3 * n), self.x,
+                                               is_convex=True)
+        cone = np.array([[0.0, 0.0, mu], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+        for j in range(n):
+            self.prog.AddLorentzConeConstraint(cone, np.zeros(3), self.x[3 * j:3 * j + 3])
+        self.box = self.prog.AddBoundingBoxConstraint(np.zeros(3 * n), np.zeros(3 * n), self.x)
+        self.solver = ClarabelSolver()
+
+    def solve(self, Q: np.ndarray, c: np.ndarray, allowed: np.ndarray) -> np.ndarray:
+        """Q [3n, 3n], c [3n], allowed [n] bool -> forces [3n] (N)."""
+        self.cost.evaluator().UpdateCoefficients(Q, c)
+        lim = np.repeat(np.where(allowed, np.inf, 0.0), 3)
+        self.box.evaluator().set_bounds(-lim, lim)
+        result = self.solver.Solve(self.prog)
+        if not result.is_success():
+            raise DataError(f"contact-force QP failed ({result.get_solution_result()})")
+        return result.GetSolution(self.x)
 
 
 def _foot_loads(f, p, sides) -> dict[str, np.ndarray]:
