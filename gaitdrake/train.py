@@ -25,7 +25,7 @@ import torch
 
 from . import config as config_mod
 from .errors import ConfigError, DivergenceError
-from .loss import LearnedNoise, elbo_loss, rmse_cm
+from .loss import LearnedNoise, elbo_loss
 
 CHECKPOINT = "checkpoint.pt"
 
@@ -178,16 +178,13 @@ def compute_gradients(model, noise, batch, cfg, physics, iteration: int, dist: D
 def validate(model, dataset, cfg, physics, dist: Dist) -> dict:
     """Posterior-mean reconstruction RMSE (cm) on `dataset`, gradient-free physics, sharded over
     ranks. Returns val_rmse_cm (mean over windows), val_rmse_cm_sd, val_windows, val_failed."""
-    idx = list(range(dist.rank, len(dataset), dist.world))
-    vals, failed = [], 0
-    for k in range(0, len(idx), cfg.train.batch_size):
-        batch = collate([dataset[i] for i in idx[k:k + cfg.train.batch_size]])
-        try:
-            dec, _, _ = model(batch, physics, sample=False)
-        except DivergenceError:
-            failed += len(batch["index"])
-            continue
-        vals += rmse_cm(batch["x"], dec.x_hat, batch["mask"]).tolist()
+    from torch.utils.data import Subset
+
+    from .evaluate import evaluate_windows
+
+    ev = evaluate_windows(model, cfg, Subset(dataset, range(dist.rank, len(dataset), dist.world)),
+                          physics)
+    vals, failed = ev["rmse_cm"], ev["failed"]
     s = torch.tensor([sum(vals), sum(v * v for v in vals), len(vals), failed], dtype=torch.float64)
     if dist.world > 1:
         import torch.distributed as tdist
