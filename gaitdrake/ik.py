@@ -76,10 +76,7 @@ class FrameIK:
         self.tolerance = tolerance
         L = skeleton.layout
         nq = L.nq
-        self.lower = np.full(nq, -np.inf)
-        self.upper = np.full(nq, np.inf)
-        self.lower[L.joint_q] = skeleton.joint_lower
-        self.upper[L.joint_q] = skeleton.joint_upper
+        self.lower, self.upper = skeleton.q_limits()
         self.prog = MathematicalProgram()
         self.dq = self.prog.NewContinuousVariables(nq, "dq")
         self.cost = self.prog.AddQuadraticCost(np.eye(nq), np.zeros(nq), self.dq)

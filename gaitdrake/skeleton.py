@@ -256,6 +256,13 @@ class Skeleton:
         q[L.base_xyz_q] -= np.array([mid[0], mid[1], lowest + penetration])
         return q
 
+    def q_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lower, upper) [21] position bounds of all of q (rad, m): the joint limits, and
+        ±inf for the free floating base."""
+        lo, hi = np.full(self.layout.nq, -np.inf), np.full(self.layout.nq, np.inf)
+        lo[self.layout.joint_q], hi[self.layout.joint_q] = self.joint_lower, self.joint_upper
+        return lo, hi
+
     def standing_x(self) -> np.ndarray:
         """x [42]: the standing pose at rest."""
         return np.concatenate([self.standing_q(), np.zeros(self.layout.nv)])

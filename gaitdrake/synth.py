@@ -190,8 +190,7 @@ def _nominal(sk, subject: SynthSubject, speed: float, cadence: float, t: np.ndar
     q[:, L.q_index("lumbar_extension")] = pitch - lean
     q[:, L.q_index("lumbar_bending")] = -roll
     q[:, L.q_index("lumbar_rotation")] = -1.3 * yaw
-    lo = np.full(L.nq, -np.inf); hi = np.full(L.nq, np.inf)
-    lo[L.joint_q] = sk.joint_lower; hi[L.joint_q] = sk.joint_upper
+    lo, hi = sk.q_limits()
     return np.clip(q, lo, hi), np.stack([ph_l, ph_r], axis=1), stance
 
 

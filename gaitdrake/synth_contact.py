@@ -230,8 +230,7 @@ def walk(sk, q_nom, phases, stance_frac, dt, land_window=0.12):
     N = len(q_nom)
     track = np.full(L.nq, W_ANGLE); track[L.base_xyz_q] = 0.0
     leg_q = [np.array([L.q_index(f"{j}_{side}") for j in LEG_JOINTS]) for side in ("l", "r")]
-    lo = np.full(L.nq, -np.inf); hi = np.full(L.nq, np.inf)
-    lo[L.joint_q] = sk.joint_lower; hi[L.joint_q] = sk.joint_upper
+    lo, hi = sk.q_limits()
     cyc = np.mod(phases, 1.0)
     in_stance = cyc < stance_frac
     if in_stance[0].all() or not in_stance[0].any():
