@@ -30,7 +30,7 @@ from typing import Sequence
 import numpy as np
 
 from .errors import DataError
-from .skeleton import GRAVITY, JOINTS, MARKERS, Subject, center_of_mass, load
+from .skeleton import GRAVITY, JOINTS, MARKERS, Subject, center_of_mass, load, subject_of
 
 CONTACT_WINDOW_M = 0.025  # spheres this close to the ground may carry force in the QP
 # ... and only if slower than this horizontally: a swing foot passes within 1-2 cm of the ground
@@ -462,7 +462,7 @@ def audit_trial(trial, *, mu: float = 0.8, name: str | None = None, skeleton=Non
     name = name or (Path(trial.source).name if trial.source else "trial")
     if trial.num_frames < 3:
         raise DataError(f"{name}: need at least 3 frames, got {trial.num_frames}")
-    sk = skeleton or load(Subject(height_m=trial.height_m or 1.75, mass_kg=trial.mass_kg or 75.0))
+    sk = skeleton or load(subject_of(trial))
     try:
         ik = trial_ik(trial, sk, smooth_hz=smooth_hz)
     except DataError as e:

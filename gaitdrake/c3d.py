@@ -224,7 +224,7 @@ def read_c3d(path: str | Path) -> LabRecording:
     mass = _first_number(c, "PROCESSING", ("Bodymass", "BODYMASS", "Mass", "MASS", "Weight"))
     # C3D stores these as float32: round off the float32 tails (86.69999694 kg -> 86.7 kg).
     if height is not None:
-        height = round(_height_to_m(height), 5)
+        height = round(height_to_m(height), 5)
     if mass is not None:
         mass = round(mass, 4)
     plates = _read_plates(path, c, rate, xyz.shape[0], k, units, notes)
@@ -244,7 +244,7 @@ def _first_number(c, group: str, names) -> float | None:
     return None
 
 
-def _height_to_m(h: float) -> float:
+def height_to_m(h: float) -> float:
     """Subject height stored in mm (Vicon), cm or m -> m."""
     return h / 1000.0 if h > 300 else h / 100.0 if h > 3 else h
 

@@ -262,9 +262,9 @@ def solve_ik(p_WM: np.ndarray, mask: np.ndarray, rate_hz: float, skeleton, *,
 def trial_ik(trial, skeleton=None, **kwargs) -> IKResult:
     """IK of a `gaitdrake.records.Trial` on `skeleton` (default: scaled to the trial's subject,
     the reference 1.75 m / 75 kg when unknown). kwargs go to `solve_ik`."""
-    from .skeleton import Subject, load
+    from .skeleton import load, subject_of
 
     if skeleton is None:
-        skeleton = load(Subject(height_m=trial.height_m or 1.75, mass_kg=trial.mass_kg or 75.0))
+        skeleton = load(subject_of(trial))
     return solve_ik(trial.p_WM, trial.mask, trial.rate_hz, skeleton,
                     marker_names=trial.marker_names, **kwargs)

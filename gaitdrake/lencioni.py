@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .c3d import LENGTH_UNITS
+from .c3d import LENGTH_UNITS, height_to_m
 from .errors import DataError
 from .mocap import LabRecording
 from .records import GaitEvent
@@ -140,7 +140,7 @@ def _anthropometrics(s) -> tuple[float | None, float | None]:
             if mass is None and ("mass" in fl or "weight" in fl):
                 mass = _number(getattr(obj, f))
     if height is not None:
-        height = height / 1000.0 if height > 300 else height / 100.0 if height > 3 else height
+        height = height_to_m(height)
     return height, mass
 
 

@@ -80,6 +80,12 @@ class Subject:
         return self.mass_kg / REFERENCE_MASS_KG
 
 
+def subject_of(trial) -> Subject:
+    """The subject of a Trial: its height and mass where known, the reference's otherwise."""
+    return Subject(height_m=trial.height_m or REFERENCE_HEIGHT_M,
+                   mass_kg=trial.mass_kg or REFERENCE_MASS_KG)
+
+
 def scaled_sdf(subject: Subject) -> str:
     """The SDF text of models/skeleton.sdf scaled to `subject` (see module docstring)."""
     kl, km = subject.length_scale, subject.mass_scale

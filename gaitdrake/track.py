@@ -482,16 +482,14 @@ def track_trial(trial: Trial, *, physics=None, config: TrackConfig = TrackConfig
     trial.mass_kg, or the reference subject, when None). The result's rollout.meta records the
     frame range used.
     """
-    from .skeleton import Subject
+    from .skeleton import subject_of
 
     if trial.num_frames == 0:
         raise DataError(f"{trial.source or 'trial'}: no frames")
     own = physics is None
     if own:
         from .physics import Physics
-        subject = Subject(height_m=trial.height_m or Subject().height_m,
-                          mass_kg=trial.mass_kg or Subject().mass_kg)
-        physics = Physics(subject, workers=0)
+        physics = Physics(subject_of(trial), workers=0)
     try:
         dt = physics.skeleton.dt
         if abs(trial.rate_hz * dt - 1.0) > 1e-9:
