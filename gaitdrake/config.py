@@ -15,6 +15,7 @@ from pathlib import Path
 
 from .errors import ConfigError
 from .model import ModelConfig
+from .warmstart import WarmStartConfig
 
 
 @dataclass(frozen=True)
@@ -98,6 +99,7 @@ class RunConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    warm_start: WarmStartConfig = field(default_factory=WarmStartConfig)
 
 
 def _build(cls, d: dict, where: str):
@@ -209,5 +211,8 @@ def validate(cfg: RunConfig) -> None:
             raise ConfigError(f"train.stages: length must be >= 3 and epochs >= 1, got {s}")
     if cfg.train.batch_size < 1 or cfg.train.lr <= 0:
         raise ConfigError("train.batch_size must be >= 1 and train.lr > 0")
+    if cfg.warm_start.windows and cfg.model.kind != "physics":
+        raise ConfigError("warm_start.windows > 0 needs model.kind = 'physics' (it imitates "
+                          "tracked torques)")
     if cfg.loss.sigma_x <= 0 or cfg.loss.sigma_xdot <= 0:
         raise ConfigError("loss.sigma_x and loss.sigma_xdot must be positive")

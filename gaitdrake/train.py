@@ -319,6 +319,15 @@ def train(cfg, out_dir: str | Path, *, resume: bool = False, data=None, physics=
     bar = tqdm(total=total, initial=min(pos.iteration, total), unit="it", disable=not (progress and dist.main),
                desc="train")
     result, epochs_run, t0 = {}, 0, time.perf_counter() - pos.seconds
+    if not resume and cfg.warm_start.windows:
+        # counted in the run's seconds: its cost is part of the training time it may save
+        rec = _warm_start(model, cfg, train_set, out, dist, progress)
+        if dist.main:
+            _append(metrics_path, rec)
+            bar.write(f"warm start: {rec['windows']} windows tracked to "
+                      f"{rec['track_rmse_cm_mean']:.2f} cm in {rec['track_seconds']:.0f} s, "
+                      f"imitation loss {rec['imitation_loss_first']:.3g} -> "
+                      f"{rec['imitation_loss_last']:.3g} in {rec['imitation_seconds']:.0f} s")
     try:
         while not pos.done:
             stage = stages[pos.stage]
@@ -382,6 +391,21 @@ def train(cfg, out_dir: str | Path, *, resume: bool = False, data=None, physics=
         bar.close()
         if own_physics and physics is not None:
             physics.close()
+
+
+def _warm_start(model, cfg, train_set, out: Path, dist: Dist, progress: bool) -> dict:
+    """gaitdrake.warmstart on rank 0, its parameters broadcast to the other ranks."""
+    from .warmstart import warm_start
+
+    rec = {}
+    if dist.main:
+        rec = warm_start(model, cfg, train_set, out, progress)
+    if dist.world > 1:
+        import torch.distributed as tdist
+
+        for p in model.state_dict().values():
+            tdist.broadcast(p, 0)
+    return rec
 
 
 def _n_batches(n: int, cfg) -> int:

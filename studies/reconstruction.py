@@ -9,7 +9,11 @@ and table overrides (e.g. model = {kind = "kinematic"}). Writes OUT/<variant>/ (
 folder each), OUT/results.md (the table, with the training budget) and OUT/reconstruction.png.
 With --track-windows K, the first K test windows are also fitted by trajectory optimisation
 (gaitdrake.track), the lower bound of the physics VAE's error: the amortisation gap goes into
-results.md and OUT/amortisation_gap.json.
+results.md and OUT/amortisation_gap.json. With --warm-start K, each physics variant is also
+trained warm-started (gaitdrake.warmstart: K training windows tracked, their torques imitated),
+and results.md compares the two: seconds (tracking and imitation included) and iterations to
+reach the cold run's best validation RMSE, and OUT/warm_start.png plots validation RMSE against
+wall time.
 """
 from __future__ import annotations
 
@@ -50,6 +54,71 @@ def variants(path: Path) -> list[tuple[str, object]]:
             raise ConfigError(f"{path}: every [[study.variants]] needs a name")
         out.append((name, config.from_dict(merge(d, v))))
     return out
+
+
+def with_warm_start(items, k: int):
+    """A warm-started copy of each physics variant (k tracked windows), placed after it."""
+    import dataclasses
+
+    out = []
+    for name, cfg in items:
+        out.append((name, cfg))
+        if k > 0 and cfg.model.kind == "physics" and not cfg.warm_start.windows:
+            ws = dataclasses.replace(cfg.warm_start, windows=k)
+            out.append((f"{name}, warm start ({k} tracked windows)",
+                        dataclasses.replace(cfg, warm_start=ws)))
+    return out
+
+
+def val_curve(run_dir: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(seconds, iterations, val RMSE cm) of each validation in run_dir/metrics.jsonl."""
+    recs = [json.loads(ln) for ln in (run_dir / "metrics.jsonl").read_text().splitlines() if ln.strip()]
+    val = [r for r in recs if r.get("kind") == "val"]
+    return (np.array([r["seconds"] for r in val]), np.array([r["iteration"] for r in val]),
+            np.array([r["val_rmse_cm"] for r in val]))
+
+
+def first_reaching(curve, target: float):
+    """(seconds, iteration) of the first validation at or below target, or (None, None)."""
+    sec, it, rmse = curve
+    hit = np.nonzero(rmse <= target + 1e-12)[0]
+    return (float(sec[hit[0]]), int(it[hit[0]])) if len(hit) else (None, None)
+
+
+def warm_start_lines(out: Path, rows) -> list[str]:
+    """results.md lines comparing each warm-started run with its cold twin, and the plot."""
+    import matplotlib.pyplot as plt
+
+    pairs = [(c, w) for c in rows for w in rows if w[0].startswith(c[0] + ", warm start")]
+    if not pairs:
+        return []
+    lines = ["", "## Warm start by imitating tracked torques (gaitdrake.warmstart)", "",
+             "| run | warm start s (tracking + imitation) | tracked RMSE (cm) | first val RMSE (cm) | "
+             "best val RMSE (cm) | test RMSE (cm) | s to reach the cold best | iterations to reach it |",
+             "|---|---|---|---|---|---|---|---|"]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for cold, warm in pairs:
+        target = cold[2]["best_val_rmse_cm"]
+        for name, _, m in (cold, warm):
+            run_dir = out / slug(name)
+            curve = val_curve(run_dir)
+            sec, it = first_reaching(curve, target)
+            recs = [json.loads(ln) for ln in (run_dir / "metrics.jsonl").read_text().splitlines()]
+            ws = next((r for r in recs if r.get("kind") == "warm_start"), None)
+            ws_cells = ("— | —" if ws is None else
+                        f"{ws['seconds']:.0f} ({ws['track_seconds']:.0f} + "
+                        f"{ws['imitation_seconds']:.0f}) | {ws['track_rmse_cm_mean']:.2f}")
+            lines.append(f"| {name} | {ws_cells} | {curve[2][0]:.2f} | {m['best_val_rmse_cm']:.2f} | "
+                         f"{m['test_rmse_cm_mean']:.2f} ± {m['test_rmse_cm_sd']:.2f} | "
+                         f"{'—' if sec is None else f'{sec:.0f}'} | {'—' if it is None else it} |")
+            ax.plot(curve[0], curve[2], "o-", label=name)
+    ax.set(xlabel="wall time incl. warm start (s)", ylabel="validation RMSE (cm)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "warm_start.png", dpi=110)
+    return lines + ["", "The cold run's best validation RMSE is the target; seconds count from "
+                    "the start of the run, the warm start's tracking and imitation included. "
+                    "Plot: warm_start.png."]
 
 
 def slug(name: str) -> str:
@@ -93,6 +162,9 @@ def main(argv=None) -> int:
     p.add_argument("--track-windows", type=int, default=0, metavar="K",
                    help="also track the first K test windows by trajectory optimisation "
                         "(gaitdrake.track; minutes per window) and report the amortisation gap")
+    p.add_argument("--warm-start", type=int, default=0, metavar="K",
+                   help="also train each physics variant warm-started from K tracked training "
+                        "windows (gaitdrake.warmstart) and compare training time")
     args = p.parse_args(argv)
     import matplotlib
 
@@ -103,9 +175,8 @@ def main(argv=None) -> int:
 
     args.out.mkdir(parents=True, exist_ok=True)
     rows = []
-    for name, cfg in variants(args.config):
-        if args.only and name not in args.only:
-            continue
+    chosen = [(n, c) for n, c in variants(args.config) if not args.only or n in args.only]
+    for name, cfg in with_warm_start(chosen, args.warm_start):
         run_dir = args.out / slug(name)
         if (run_dir / "metrics.json").exists():
             m = json.loads((run_dir / "metrics.json").read_text())
@@ -139,6 +210,7 @@ def main(argv=None) -> int:
                   f"VAE {np.mean(gap['vae_rmse_cm']):.2f} cm vs per-window trajectory "
                   f"optimisation {np.mean(gap['track_rmse_cm']):.2f} cm "
                   f"({np.mean(gap['track_seconds']):.0f} s per window; gaitdrake.track defaults)."]
+    lines += warm_start_lines(args.out, rows)
     (args.out / "results.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     if rows:
