@@ -42,6 +42,9 @@ class WarmStartConfig:
         sub-window starting at any frame of a tracked window; 0 = the first curriculum stage's).
     track_iterations: Levenberg-Marquardt iterations per tracking window (gaitdrake.track).
     steps, batch_size, lr: imitation optimisation (Adam); w_kl: weight of the KL term.
+    noise_q (rad), noise_v (rad/s), feedback_kp (N m/rad, strongest joint): the controller also
+        learns from states perturbed off the tracked ones, with the torque of a joint-space
+        corrective expert u* + k_p (q* − q̃) as target (0 noise = plain teacher forcing).
     workers: tracking processes (None = one per core).
     cache_dir: where tracked windows are cached ("" = RUN_DIR/warm_start).
     """
@@ -50,10 +53,13 @@ class WarmStartConfig:
     length: int = 100
     sub_length: int = 0
     track_iterations: int = 15
-    steps: int = 400
+    steps: int = 1500
     batch_size: int = 32
     lr: float = 3e-3
     w_kl: float = 1e-3
+    noise_q: float = 0.05
+    noise_v: float = 0.5
+    feedback_kp: float = 2000.0
     workers: int | None = None
     cache_dir: str = ""
 
@@ -106,7 +112,7 @@ def tracked_windows(train_set: list, cfg, cache_dir: Path, progress: bool = True
     """Track cfg.warm_start.windows training windows (seeded choice) of cfg.warm_start.length.
 
     Returns dict(items: the dataset items [K], states [K, T, 42], torques [K, T−1, 15],
-    rmse_cm [K], seconds (tracking wall time, 0 when cached), cached: bool).
+    rmse_cm [K], seconds (wall time the tracking took, also when read from the cache), cached).
     """
     from concurrent.futures import ProcessPoolExecutor
     import multiprocessing as mp
@@ -126,7 +132,7 @@ def tracked_windows(train_set: list, cfg, cache_dir: Path, progress: bool = True
     if path.exists():
         z = np.load(path)
         return dict(items=items, states=z["states"], torques=z["torques"],
-                    rmse_cm=z["rmse_cm"], seconds=0.0, cached=True)
+                    rmse_cm=z["rmse_cm"], seconds=float(z["seconds"]), cached=True)
     workers = ws.workers if ws.workers is not None else (os.cpu_count() or 1)
     workers = max(1, min(workers, len(data)))
     t0 = time.perf_counter()
@@ -157,20 +163,48 @@ def tracked_windows(train_set: list, cfg, cache_dir: Path, progress: bool = True
     rmse_cm = 100 * np.array([r[2] for r in results])
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, states=states, torques=torques, rmse_cm=rmse_cm)
+    seconds = time.perf_counter() - t0
+    np.savez(tmp, states=states, torques=torques, rmse_cm=rmse_cm, seconds=seconds)
     os.replace(tmp, path)
-    return dict(items=items, states=states, torques=torques, rmse_cm=rmse_cm,
-                seconds=time.perf_counter() - t0, cached=False)
+    return dict(items=items, states=states, torques=torques, rmse_cm=rmse_cm, seconds=seconds,
+                cached=False)
 
 
 # -------------------------------------------------------------------------------- imitation
 
-def imitation_loss(model, batch: dict, states: torch.Tensor, torques: torch.Tensor,
-                   w_kl: float, eps: torch.Tensor) -> tuple[torch.Tensor, dict]:
-    """batch: x, xdot [B, T, M, 3], mask [B, T, M] (+ condition fields) of sub-windows;
-    states [B, T, 42], torques [B, T−1, 15] the tracked trajectory on them; eps [B, z_dim].
-    Returns (loss, terms) as in the module docstring."""
+def _perturbed(model, states, torques, generator, noise_q: float, noise_v: float, kp: float):
+    """States off the tracked trajectory and the torques a corrective expert would apply there.
+
+    Joint angles and joint rates of states[:, 1:] are perturbed by Gaussian noise of sd up to
+    noise_q (rad) and noise_v (rad/s) (a per-window scale drawn in [0, 1]), and the target
+    torque becomes u* + k_p (q* − q̃), clipped to the limits, with k_p = kp · τ_max,j / max τ_max:
+    the same joint-space feedback the tracker's warm start uses. The first state stays exact
+    (it is the initializer's target). Returns (states, torques) of the same shapes.
+    """
     L = model.skeleton.layout
+    B, T = states.shape[:2]
+    tau = model.controller.tau
+    scale = torch.rand(B, 1, 1, generator=generator, dtype=states.dtype)
+    dq = noise_q * scale * torch.randn(B, T, 15, generator=generator, dtype=states.dtype)
+    dv = noise_v * scale * torch.randn(B, T, 15, generator=generator, dtype=states.dtype)
+    dq[:, 0], dv[:, 0] = 0.0, 0.0
+    out = states.clone()
+    out[..., L.joint_q] += dq
+    out[..., L.nq + L.joint_v] += dv
+    k = kp * tau / tau.max()
+    target = torch.maximum(torch.minimum(torques - k * dq[:, :-1], tau), -tau)
+    return out, target
+
+
+def imitation_loss(model, batch: dict, states: torch.Tensor, torques: torch.Tensor,
+                   w_kl: float, eps: torch.Tensor, noise=None) -> tuple[torch.Tensor, dict]:
+    """batch: x, xdot [B, T, M, 3], mask [B, T, M] (+ condition fields) of sub-windows;
+    states [B, T, 42], torques [B, T−1, 15] the tracked trajectory on them; eps [B, z_dim];
+    noise: None, or (torch.Generator, noise_q, noise_v, kp) to imitate a corrective expert off
+    the trajectory (see _perturbed). Returns (loss, terms) as in the module docstring."""
+    L = model.skeleton.layout
+    if noise is not None:
+        states, torques = _perturbed(model, states, torques, *noise)
     c = model.condition(batch)
     mu, logvar = model.encode(batch["x"], batch["xdot"], batch["mask"], c)
     z = model.reparameterize(mu, logvar, eps)
@@ -223,7 +257,8 @@ def imitate(model, tracked: dict, cfg, progress: bool = True) -> list[dict]:
         pairs = list(zip(rng.integers(0, K, ws.batch_size), rng.integers(0, T - sub + 1, ws.batch_size)))
         batch, S, U = _sub_batch(tracked, pairs, sub)
         eps = torch.randn(len(pairs), model.cfg.z_dim, generator=gen)
-        loss, terms = imitation_loss(model, batch, S, U, ws.w_kl, eps)
+        noise = (gen, ws.noise_q, ws.noise_v, ws.feedback_kp) if ws.noise_q or ws.noise_v else None
+        loss, terms = imitation_loss(model, batch, S, U, ws.w_kl, eps, noise)
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, cfg.train.grad_clip)
@@ -233,7 +268,9 @@ def imitate(model, tracked: dict, cfg, progress: bool = True) -> list[dict]:
 
 
 def warm_start(model, cfg, train_set: list, out_dir: Path, progress: bool = True) -> dict:
-    """Track, then imitate. Returns a record for metrics.jsonl (kind "warm_start")."""
+    """Track, then imitate. Returns a record for metrics.jsonl (kind "warm_start"): its
+    `seconds` is this call's wall time; `track_seconds` what tracking cost when it was done
+    (also when `track_cached`, so that a comparison of training time can count it)."""
     if cfg.model.kind != "physics":
         raise ConfigError("warm_start needs model.kind = 'physics' (it imitates simulated torques)")
     t0 = time.perf_counter()

@@ -56,15 +56,16 @@ def variants(path: Path) -> list[tuple[str, object]]:
     return out
 
 
-def with_warm_start(items, k: int):
-    """A warm-started copy of each physics variant (k tracked windows), placed after it."""
+def with_warm_start(items, k: int, cache_dir: str):
+    """A warm-started copy of each physics variant (k tracked windows, cached in cache_dir),
+    placed after it."""
     import dataclasses
 
     out = []
     for name, cfg in items:
         out.append((name, cfg))
         if k > 0 and cfg.model.kind == "physics" and not cfg.warm_start.windows:
-            ws = dataclasses.replace(cfg.warm_start, windows=k)
+            ws = dataclasses.replace(cfg.warm_start, windows=k, cache_dir=cache_dir)
             out.append((f"{name}, warm start ({k} tracked windows)",
                         dataclasses.replace(cfg, warm_start=ws)))
     return out
@@ -93,21 +94,25 @@ def warm_start_lines(out: Path, rows) -> list[str]:
     if not pairs:
         return []
     lines = ["", "## Warm start by imitating tracked torques (gaitdrake.warmstart)", "",
-             "| run | warm start s (tracking + imitation) | tracked RMSE (cm) | first val RMSE (cm) | "
-             "best val RMSE (cm) | test RMSE (cm) | s to reach the cold best | iterations to reach it |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| run | warm start s (tracking + imitation) | tracked RMSE (cm) | val RMSE after "
+             "imitation (cm) | val RMSE after epoch 1 (cm) | best val RMSE (cm) | test RMSE (cm) | "
+             "s to reach the cold best | iterations to reach it |",
+             "|---|---|---|---|---|---|---|---|---|"]
     fig, ax = plt.subplots(figsize=(7, 4))
     for cold, warm in pairs:
         target = cold[2]["best_val_rmse_cm"]
         for name, _, m in (cold, warm):
             run_dir = out / slug(name)
             curve = val_curve(run_dir)
-            sec, it = first_reaching(curve, target)
             recs = [json.loads(ln) for ln in (run_dir / "metrics.jsonl").read_text().splitlines()]
             ws = next((r for r in recs if r.get("kind") == "warm_start"), None)
-            ws_cells = ("— | —" if ws is None else
-                        f"{ws['seconds']:.0f} ({ws['track_seconds']:.0f} + "
-                        f"{ws['imitation_seconds']:.0f}) | {ws['track_rmse_cm_mean']:.2f}")
+            if ws and ws["track_cached"]:  # the run read its tracking from the cache: count it
+                curve = (curve[0] + ws["track_seconds"],) + curve[1:]
+            sec, it = first_reaching(curve, target)
+            ws_cells = ("— | — | —" if ws is None else
+                        f"{ws['track_seconds'] + ws['imitation_seconds']:.0f} ({ws['track_seconds']:.0f} + "
+                        f"{ws['imitation_seconds']:.0f}) | {ws['track_rmse_cm_mean']:.2f} | "
+                        f"{ws.get('val_rmse_cm_after_imitation', float('nan')):.2f}")
             lines.append(f"| {name} | {ws_cells} | {curve[2][0]:.2f} | {m['best_val_rmse_cm']:.2f} | "
                          f"{m['test_rmse_cm_mean']:.2f} ± {m['test_rmse_cm_sd']:.2f} | "
                          f"{'—' if sec is None else f'{sec:.0f}'} | {'—' if it is None else it} |")
@@ -176,7 +181,8 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     rows = []
     chosen = [(n, c) for n, c in variants(args.config) if not args.only or n in args.only]
-    for name, cfg in with_warm_start(chosen, args.warm_start):
+    for name, cfg in with_warm_start(chosen, args.warm_start,
+                                     str(args.out / "warm_start_cache")):
         run_dir = args.out / slug(name)
         if (run_dir / "metrics.json").exists():
             m = json.loads((run_dir / "metrics.json").read_text())

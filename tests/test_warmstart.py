@@ -68,6 +68,7 @@ def test_imitation_recovers_a_teacher_policy(data):
     cfg = C.from_dict({"seed": 2, "model": {"kind": "physics", **TINY},
                        "train": {"stages": [{"length": 6, "epochs": 1}]},
                        "warm_start": {"steps": 150, "batch_size": 8, "lr": 1e-2, "w_kl": 0.0,
+                                      "noise_q": 0.0, "noise_v": 0.0,
                                       "length": 12, "sub_length": 12}})
     torch.manual_seed(1)
     teacher = _lively(GaitVAE(cfg.model))
@@ -85,6 +86,26 @@ def test_imitation_recovers_a_teacher_policy(data):
     assert len(log) == 150
     assert after["ctrl_torque_rel2"] < 0.1 * before["ctrl_torque_rel2"]
     assert after["init_q_rad2"] < 0.1 * before["init_q_rad2"]
+
+
+def test_perturbed_states_get_the_corrective_experts_torques(data):
+    cfg = C.from_dict({"model": {"kind": "physics", **TINY}})
+    model = GaitVAE(cfg.model)
+    L = model.skeleton.layout
+    g = torch.Generator().manual_seed(0)
+    states = torch.randn(3, 7, L.nx, generator=g, dtype=torch.float64)
+    tau = model.controller.tau
+    torques = 0.5 * tau * torch.rand(3, 6, L.nu, generator=g, dtype=torch.float64)
+    S, U = W._perturbed(model, states, torques, torch.Generator().manual_seed(1), 0.05, 0.5, 2000.0)
+    assert torch.equal(S[:, 0], states[:, 0])  # the initializer's target stays exact
+    untouched = np.setdiff1d(np.arange(L.nx), np.concatenate([L.joint_q, L.nq + L.joint_v]))
+    assert torch.equal(S[..., untouched], states[..., untouched])
+    dq = S[:, :-1, L.joint_q] - states[:, :-1, L.joint_q]
+    assert dq.abs().max() > 1e-3
+    k = 2000.0 * tau / tau.max()
+    expected = torch.clamp(torques - k * dq, -tau, tau)
+    torch.testing.assert_close(U, expected, rtol=0, atol=1e-9)
+    assert (U.abs() <= tau + 1e-12).all()
 
 
 def test_a_warm_started_run_tracks_caches_imitates_and_trains(data, tmp_path):
