@@ -49,11 +49,18 @@ class TrackConfig:
     iterations: per window: Gauss-Newton Jacobian evaluations, L-BFGS iterations (5 per chunk),
         Adam steps, or a tenth of SNOPT's major iterations for multiple shooting.
     window: steps per shooting window; overlap: extra look-ahead steps optimised but not committed.
-        Measured on one synthetic gait cycle (benchmarks/track.py): window/overlap 20/10 ->
-        2.92 cm, 20/20 -> 1.96 cm (375 s), 15/25 -> 1.79 cm (674 s).
+        Measured on one synthetic gait cycle (benchmarks/track.py), with the present weights:
+        20/20 -> 1.60 cm (48 s; 1.55 cm in 74 s with 30 iterations), 20/40 -> 2.27 cm,
+        10/30 -> 1.68 cm; with the old weak torque weights 20/10 -> 2.92 cm, 20/20 -> 1.96 cm
+        (375 s), 15/25 -> 1.79 cm (674 s). Computing the IK over the whole trial instead of
+        the cut made it 1.91 cm (one run), so the cut's own IK stays.
     lead_in: steps tracked before the selected gait cycles (track_trial), neither returned nor
         scored. 0 by default: 20 made the same cycle worse (3.60 cm) in the one run measured.
-    w_*: loss weights (see the module docstring for the normalisation of each term); w_s0 pulls
+    w_*: loss weights (see the module docstring for the normalisation of each term). w_torque
+        0.1 and w_smooth 10 (were 1e-3 and 1e-2): on two 100-frame windows of the built-in
+        corpus the weak weights fitted the markers no better (1.70 / 3.52 cm against 1.66 /
+        3.11 cm) with torques jumping by 0.45-0.73 τ_max RMS from step to step (now 0.10-0.17),
+        torques no controller could imitate (gaitdrake.warmstart). w_s0 pulls
         s₀ toward its guess, mean ((s₀ − s_ik)/bound)²: contact makes some initial velocities
         (e.g. the ankles of a planted foot) nearly invisible in the markers, and unpulled they
         drift to their bounds.
@@ -75,9 +82,9 @@ class TrackConfig:
     overlap: int = 20
     lead_in: int = 0
     w_marker: float = 1.0
-    w_torque: float = 1e-3
+    w_torque: float = 0.1
     w_power: float = 1e-4
-    w_smooth: float = 1e-2
+    w_smooth: float = 10.0
     w_limits: float = 1e3
     w_s0: float = 1e-2
     s0_q_bound: float = 0.05
