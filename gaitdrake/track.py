@@ -53,7 +53,9 @@ class TrackConfig:
         20/20 -> 1.60 cm (48 s; 1.55 cm in 74 s with 30 iterations), 20/40 -> 2.27 cm,
         10/30 -> 1.68 cm; with the old weak torque weights 20/10 -> 2.92 cm, 20/20 -> 1.96 cm
         (375 s), 15/25 -> 1.79 cm (674 s). Computing the IK over the whole trial instead of
-        the cut made it 1.91 cm (one run), so the cut's own IK stays.
+        the cut made it 1.91 cm (one run), so the cut's own IK stays; a second pass over all
+        windows from the first pass's torques reached 1.53 cm in 107 s (not kept: 0.07 cm
+        for twice the time).
     lead_in: steps tracked before the selected gait cycles (track_trial), neither returned nor
         scored. 0 by default: 20 made the same cycle worse (3.60 cm) in the one run measured.
     w_*: loss weights (see the module docstring for the normalisation of each term). w_torque
