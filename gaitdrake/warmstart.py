@@ -78,29 +78,26 @@ _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def _track_job(args):
-    """Worker: track windows with its own in-process physics. args = (subject (height, mass),
-    dt, iterations, [(x [T, 20, 3] NaN-masked, mask [T, 20])]) -> [(states, torques, rmse_m, s)]."""
+    """Worker: track one window with its own in-process physics. args = ((height, mass), dt,
+    iterations, x [T, 20, 3] (m, NaN where masked), mask [T, 20]) -> (states [T, 42],
+    torques [T−1, 15], marker RMSE (m))."""
     from .physics import Physics
     from .skeleton import MARKERS, Subject
     from .track import TrackConfig, track_markers
 
-    (height, mass), dt, iterations, items = args
+    (height, mass), dt, iterations, x, mask = args
     torch.set_num_threads(1)
-    out = []
     with Physics(Subject(height, mass), dt, workers=0) as ph:
-        for x, mask in items:
-            res = track_markers(x, mask, MARKERS, physics=ph,
-                                config=TrackConfig(iterations=iterations))
-            out.append((res.rollout.x, res.rollout.u, res.marker_rmse_m, res.seconds))
-    return out
+        res = track_markers(x, mask, MARKERS, physics=ph, config=TrackConfig(iterations=iterations))
+    return res.rollout.x, res.rollout.u, res.marker_rmse_m
 
 
 def _digest(items, cfg) -> str:
-    h = hashlib.sha256()
-    h.update(json.dumps([cfg.model.height_m, cfg.model.mass_kg, cfg.model.dt,
-                         cfg.warm_start.track_iterations]).encode())
+    """Cache key of tracked windows: subject, time step, tracking config and the window data."""
     from .track import TrackConfig
 
+    h = hashlib.sha256()
+    h.update(json.dumps([cfg.model.height_m, cfg.model.mass_kg, cfg.model.dt]).encode())
     h.update(repr(TrackConfig(iterations=cfg.warm_start.track_iterations)).encode())
     for x, mask in items:
         h.update(np.nan_to_num(x, nan=1e9).tobytes())
@@ -136,8 +133,8 @@ def tracked_windows(train_set: list, cfg, cache_dir: Path, progress: bool = True
     workers = ws.workers if ws.workers is not None else (os.cpu_count() or 1)
     workers = max(1, min(workers, len(data)))
     t0 = time.perf_counter()
-    args = [((cfg.model.height_m, cfg.model.mass_kg), cfg.model.dt, ws.track_iterations, [d])
-            for d in data]
+    args = [((cfg.model.height_m, cfg.model.mass_kg), cfg.model.dt, ws.track_iterations, x, m)
+            for x, m in data]
     results = []
     bar = tqdm(total=len(data), desc="warm start: tracking", unit="window", disable=not progress)
     # one thread per process: BLAS and OpenMP pools in each of `workers` processes would
@@ -148,9 +145,9 @@ def tracked_windows(train_set: list, cfg, cache_dir: Path, progress: bool = True
     try:
         with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
             for res in pool.map(_track_job, args):  # in order; one window per job
-                results.append(res[0])
+                results.append(res)
                 bar.update(1)
-                bar.set_postfix(rmse=f"{100 * res[0][2]:.2f}cm")
+                bar.set_postfix(rmse=f"{100 * res[2]:.2f}cm")
     finally:
         for k, v in saved.items():
             if v is None:
