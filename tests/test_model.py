@@ -184,3 +184,39 @@ def test_physics_decode_shapes(skeleton):
     assert dec.state.shape == (2, 4, 42) and dec.u.shape == (2, 3, 15)
     assert dec.x_hat.shape == (2, 4, 20, 3) and dec.alpha.shape == (2, 3)
     assert dec.state.dtype == torch.float64 and dec.x_hat.requires_grad
+
+
+def test_learned_noise_converges_to_the_residual_scale(skeleton):
+    """learn_sigma: minimising the loss over log σ alone gives σ² = mean squared residual of the
+    valid entries (the Gaussian maximum-likelihood estimate), for x and ẋ separately."""
+    from gaitdrake.config import LossConfig
+    from gaitdrake.loss import LearnedNoise, elbo_loss
+    from gaitdrake.model import Decoded
+
+    b = random_batch(B=3, T=8, seed=4, drop=0.3)
+    g = torch.Generator().manual_seed(9)
+    m = b["mask"][..., None]
+    x_hat = b["x"] + 0.02 * torch.randn(b["x"].shape, generator=g, dtype=torch.float64)
+    xd_hat = b["xdot"] + 0.3 * torch.randn(b["x"].shape, generator=g, dtype=torch.float64)
+    dec = Decoded(x_hat=x_hat, xdot_hat=xd_hat, p_WM=x_hat, p_WFb=x_hat[:, :, 0])
+    mu = logvar = torch.zeros(3, 4)
+    noise = LearnedNoise(0.01, 0.1)
+    opt = torch.optim.LBFGS(noise.parameters(), lr=1.0, max_iter=100, tolerance_grad=1e-14,
+                            tolerance_change=1e-16, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        loss, _ = elbo_loss(b, dec, mu, logvar, LossConfig(learn_sigma=True), skeleton, 0, noise)
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    # each sequence's NLL is divided by its valid count, so the stationary point is
+    # σ² = mean over sequences of (sum of squared residuals / valid count)
+    n = 3 * b["mask"].sum(dim=(1, 2)).to(torch.float64)
+    for est, hat, want in ((noise.log_sigma_x, x_hat, b["x"]), (noise.log_sigma_xdot, xd_hat, b["xdot"])):
+        r2 = (((hat - want) ** 2) * m).sum(dim=(1, 2, 3))
+        sigma2 = float((r2 / n).mean())
+        assert math.isclose(math.exp(2 * est.item()), sigma2, rel_tol=1e-6)
+    assert 0.017 < math.exp(noise.log_sigma_x.item()) < 0.023
+    assert 0.26 < math.exp(noise.log_sigma_xdot.item()) < 0.34
