@@ -200,3 +200,13 @@ def test_resume_refuses_a_different_config_and_accepts_the_same(data, tmp_path):
     T.train(C.from_dict(C.to_dict(cfg)), run, data=data, progress=False, finalize=False,
             resume=True, stop_after_epochs=1)
     T.train(None, run, data=data, progress=False, finalize=False, resume=True)
+
+
+def test_learn_sigma_trains_the_noise_and_fixed_sigma_does_not(data, tmp_path):
+    for learn in (True, False):
+        cfg = C.from_dict({**C.to_dict(tiny_cfg()), "loss": {"learn_sigma": learn}})
+        T.train(cfg, tmp_path / str(learn), data=data, progress=False, finalize=False)
+        ck = torch.load(tmp_path / str(learn) / T.CHECKPOINT, weights_only=False)
+        log_sx = float(ck["noise"]["log_sigma_x"])
+        moved = abs(log_sx - np.log(cfg.loss.sigma_x)) > 1e-3
+        assert moved == learn, (learn, log_sx)
