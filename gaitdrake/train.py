@@ -319,22 +319,22 @@ def train(cfg, out_dir: str | Path, *, resume: bool = False, data=None, physics=
     bar = tqdm(total=total, initial=min(pos.iteration, total), unit="it", disable=not (progress and dist.main),
                desc="train")
     result, epochs_run, t0 = {}, 0, time.perf_counter() - pos.seconds
-    if not resume and cfg.warm_start.windows:
-        # counted in the run's seconds: its cost is part of the training time it may save
-        rec = _warm_start(model, cfg, train_set, out, dist, progress)
-        model.eval()  # what imitation alone achieves, before any step through the simulator
-        after = validate(model, val_ds, cfg, physics, dist)
-        rec.update(val_rmse_cm_after_imitation=after["val_rmse_cm"],
-                   val_rmse_cm_sd_after_imitation=after["val_rmse_cm_sd"],
-                   seconds=round(time.perf_counter() - t0, 1))
-        if dist.main:
-            _append(metrics_path, rec)
-            bar.write(f"warm start: {rec['windows']} windows tracked to "
-                      f"{rec['track_rmse_cm_mean']:.2f} cm in {rec['track_seconds']:.0f} s, "
-                      f"imitation loss {rec['imitation_loss_first']:.3g} -> "
-                      f"{rec['imitation_loss_last']:.3g} in {rec['imitation_seconds']:.0f} s; "
-                      f"val RMSE {after['val_rmse_cm']:.2f} cm")
     try:
+        if not resume and cfg.warm_start.windows:
+            # counted in the run's seconds: its cost is part of the training time it may save
+            rec = _warm_start(model, cfg, train_set, out, dist, progress)
+            model.eval()  # what imitation alone achieves, before any step through the simulator
+            after = validate(model, val_ds, cfg, physics, dist)
+            rec.update(val_rmse_cm_after_imitation=after["val_rmse_cm"],
+                       val_rmse_cm_sd_after_imitation=after["val_rmse_cm_sd"],
+                       seconds=round(time.perf_counter() - t0, 1))
+            if dist.main:
+                _append(metrics_path, rec)
+                bar.write(f"warm start: {rec['windows']} windows tracked to "
+                          f"{rec['track_rmse_cm_mean']:.2f} cm in {rec['track_seconds']:.0f} s, "
+                          f"imitation loss {rec['imitation_loss_first']:.3g} -> "
+                          f"{rec['imitation_loss_last']:.3g} in {rec['imitation_seconds']:.0f} s; "
+                          f"val RMSE {after['val_rmse_cm']:.2f} cm")
         while not pos.done:
             stage = stages[pos.stage]
             ds = train_windows[stage.length]
