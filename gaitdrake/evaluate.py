@@ -20,6 +20,7 @@ import torch
 
 from .errors import DivergenceError
 from .loss import rmse_cm, rmse_cm_per_marker
+from .records import read_metrics
 from .skeleton import MARKERS
 
 
@@ -159,7 +160,7 @@ def plot_run(run_dir: Path, recon: list, dt: float) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    recs = [json.loads(ln) for ln in (run_dir / "metrics.jsonl").read_text().splitlines() if ln]
+    recs = read_metrics(run_dir / "metrics.jsonl")[0]
     tr = [r for r in recs if r["kind"] == "train" and "loss" in r]
     va = [r for r in recs if r["kind"] == "val"]
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))

@@ -21,7 +21,6 @@ Losses are on the sequence timeline "iteration" (select it in the viewer's time 
 from __future__ import annotations
 
 import contextlib
-import json
 import sys
 import warnings
 from dataclasses import dataclass, field
@@ -31,6 +30,7 @@ from typing import Sequence
 import numpy as np
 
 from .errors import DataError
+from .records import read_metrics
 from .records import Rollout, Trial
 from .skeleton import GRAVITY
 
@@ -600,21 +600,9 @@ def run_losses(run_dir) -> dict[str, np.ndarray]:
     """Training curves of RUN_DIR/metrics.jsonl: {"<kind>/<field>": [N, 2] (iteration, value)}
     for every numeric field of its rows (kind = "train" per iteration, "val" per epoch)."""
     path = Path(run_dir) / "metrics.jsonl"
-    if not path.is_file():
-        return {}
+    rows, bad = read_metrics(path)
     curves: dict[str, list] = {}
-    bad = 0
-    for line in path.read_text().splitlines():
-        if not line.strip():
-            continue
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError:
-            bad += 1  # a run killed mid-write leaves a torn last line
-            continue
-        if not isinstance(row, dict) or not isinstance(row.get("iteration"), int):
-            bad += 1
-            continue
+    for row in rows:
         kind = str(row.get("kind", "train"))
         for key, value in row.items():
             if key in BOOKKEEPING or isinstance(value, bool) or not isinstance(value, (int, float)):

@@ -1,4 +1,5 @@
-"""The two records that cross module boundaries: a measured `Trial` and a simulated `Rollout`.
+"""The records that cross module boundaries: a measured `Trial`, a simulated `Rollout`, and a
+training run's metrics.jsonl (`read_metrics`).
 
 Both are frozen dataclasses of numpy arrays in SI units and the model's world frame (Z up, X the
 walking direction, Y left). Readers (gaitdrake.mocap) make Trials; the physics makes Rollouts;
@@ -6,6 +7,7 @@ recording, audit, evaluation and tracking consume both.
 """
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -154,3 +156,27 @@ class Rollout:
                    mass_kg=float(z["mass_kg"]) if "mass_kg" in z.files else 75.0,
                    marker_names=tuple(str(s) for s in z["marker_names"]) if "marker_names" in z.files else (),
                    measured=z["measured"] if "measured" in z.files else None)
+
+
+def read_metrics(path: str | Path) -> tuple[list[dict], int]:
+    """Rows of a training run's metrics.jsonl (one JSON object per line: kind "train" per
+    iteration, "val" per epoch, "warm_start" once; each with an integer "iteration") ->
+    (rows in file order, number of lines skipped as unreadable, e.g. the torn last line of a
+    run killed mid-write). A missing file gives ([], 0)."""
+    path = Path(path)
+    if not path.is_file():
+        return [], 0
+    rows, bad = [], 0
+    for line in path.read_text().splitlines():
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            bad += 1
+            continue
+        if isinstance(row, dict) and isinstance(row.get("iteration"), int):
+            rows.append(row)
+        else:
+            bad += 1
+    return rows, bad

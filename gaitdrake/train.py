@@ -26,6 +26,7 @@ import torch
 from . import config as config_mod
 from .errors import ConfigError, DivergenceError
 from .loss import LearnedNoise, elbo_loss
+from .records import read_metrics
 
 CHECKPOINT = "checkpoint.pt"
 
@@ -325,7 +326,7 @@ def train(cfg, out_dir: str | Path, *, resume: bool = False, data=None, physics=
             rec = _warm_start(model, cfg, train_set, out, dist, progress)
             model.eval()  # what imitation alone achieves, before any step through the simulator
             after = validate(model, val_ds, cfg, physics, dist)
-            rec.update(val_rmse_cm_after_imitation=after["val_rmse_cm"],
+            rec.update(iteration=0, val_rmse_cm_after_imitation=after["val_rmse_cm"],
                        val_rmse_cm_sd_after_imitation=after["val_rmse_cm_sd"],
                        seconds=round(time.perf_counter() - t0, 1))
             if dist.main:
@@ -428,8 +429,5 @@ def _truncate_metrics(path: Path, iteration: int) -> None:
     """Keep the records up to `iteration` (those the checkpoint covers); drop the rest."""
     if not path.exists():
         return
-    keep = [ln for ln in path.read_text().splitlines()
-            if ln.strip() and json.loads(ln).get("iteration", 0) <= iteration]
-    if iteration == 0:
-        keep = []
-    path.write_text("".join(ln + "\n" for ln in keep))
+    rows = read_metrics(path)[0] if iteration else []  # a torn line is dropped here too
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows if r["iteration"] <= iteration))

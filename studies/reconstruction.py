@@ -71,9 +71,8 @@ def with_warm_start(items, k: int, cache_dir: str):
     return out
 
 
-def val_curve(run_dir: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(seconds, iterations, val RMSE cm) of each validation in run_dir/metrics.jsonl."""
-    recs = [json.loads(ln) for ln in (run_dir / "metrics.jsonl").read_text().splitlines() if ln.strip()]
+def val_curve(recs: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(seconds, iterations, val RMSE cm) of each validation among metrics.jsonl rows."""
     val = [r for r in recs if r.get("kind") == "val"]
     return (np.array([r["seconds"] for r in val]), np.array([r["iteration"] for r in val]),
             np.array([r["val_rmse_cm"] for r in val]))
@@ -90,6 +89,8 @@ def warm_start_lines(out: Path, rows) -> list[str]:
     """results.md lines comparing each warm-started run with its cold twin, and the plot."""
     import matplotlib.pyplot as plt
 
+    from gaitdrake.records import read_metrics
+
     pairs = [(c, w) for c in rows for w in rows if w[0].startswith(c[0] + ", warm start")]
     if not pairs:
         return []
@@ -103,8 +104,8 @@ def warm_start_lines(out: Path, rows) -> list[str]:
         target = cold[2]["best_val_rmse_cm"]
         for name, _, m in (cold, warm):
             run_dir = out / slug(name)
-            curve = val_curve(run_dir)
-            recs = [json.loads(ln) for ln in (run_dir / "metrics.jsonl").read_text().splitlines()]
+            recs = read_metrics(run_dir / "metrics.jsonl")[0]
+            curve = val_curve(recs)
             ws = next((r for r in recs if r.get("kind") == "warm_start"), None)
             if ws and ws["track_cached"]:  # the run read its tracking from the cache: count it
                 curve = (curve[0] + ws["track_seconds"],) + curve[1:]

@@ -210,3 +210,14 @@ def test_learn_sigma_trains_the_noise_and_fixed_sigma_does_not(data, tmp_path):
         log_sx = float(ck["noise"]["log_sigma_x"])
         moved = abs(log_sx - np.log(cfg.loss.sigma_x)) > 1e-3
         assert moved == learn, (learn, log_sx)
+
+
+def test_truncating_metrics_on_resume_drops_a_torn_line_and_later_rows(tmp_path):
+    path = tmp_path / "metrics.jsonl"
+    path.write_text('{"kind": "warm_start", "iteration": 0}\n{"kind": "train", "iteration": 1}\n'
+                    '{"kind": "val", "iteration": 2}\n{"kind": "train", "iteration": 3, "lo')
+    T._truncate_metrics(path, 2)
+    rows = [json.loads(ln) for ln in path.read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == [0, 1, 2]
+    T._truncate_metrics(path, 0)
+    assert path.read_text() == ""
