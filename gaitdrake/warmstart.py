@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from .errors import ConfigError
+from .loss import kl_normal
 
 
 @dataclass(frozen=True)
@@ -174,8 +175,8 @@ def _perturbed(model, states, torques, generator, noise_q: float, noise_v: float
 
     Joint angles and joint rates of states[:, 1:] are perturbed by Gaussian noise of sd up to
     noise_q (rad) and noise_v (rad/s) (a per-window scale drawn in [0, 1]), and the target
-    torque becomes u* + k_p (q* − q̃), clipped to the limits, with k_p = kp · τ_max,j / max τ_max:
-    the same joint-space feedback the tracker's warm start uses. The first state stays exact
+    torque becomes u* + k_p (q* − q̃), clipped to the limits, with k_p = kp · τ_max,j / max τ_max
+    (the gain scaling of the model's "pd" controller). The first state stays exact
     (it is the initializer's target). Returns (states, torques) of the same shapes.
     """
     L = model.skeleton.layout
@@ -214,7 +215,7 @@ def imitation_loss(model, batch: dict, states: torch.Tensor, torques: torch.Tens
     rep = lambda a: a.repeat_interleave(T - 1, dim=0) if a is not None else None
     u = model.controller(states[:, :-1].reshape(-1, L.nx), rep(z), t, rep(c))
     ctrl = (((u - torques.reshape(-1, L.nu)) / model.controller.tau) ** 2).mean()
-    kl = (-0.5 * (1 + logvar - mu ** 2 - logvar.exp()).sum(-1)).mean() / mu.shape[1]
+    kl = kl_normal(mu, logvar).mean() / mu.shape[1]
     loss = init_q + init_v + ctrl + w_kl * kl
     terms = {"imitation_loss": loss, "init_q_rad2": init_q, "init_v": init_v,
              "ctrl_torque_rel2": ctrl, "kl": kl}
@@ -248,13 +249,13 @@ def imitate(model, tracked: dict, cfg, progress: bool = True) -> list[dict]:
     params = list(model.encoder.parameters()) + list(model.initializer.parameters()) + \
         list(model.controller.parameters())
     opt = torch.optim.Adam(params, lr=ws.lr)
+    noise = (gen, ws.noise_q, ws.noise_v, ws.feedback_kp) if ws.noise_q or ws.noise_v else None
     log = []
     model.train()
     for step in tqdm(range(ws.steps), desc="warm start: imitation", disable=not progress):
         pairs = list(zip(rng.integers(0, K, ws.batch_size), rng.integers(0, T - sub + 1, ws.batch_size)))
         batch, S, U = _sub_batch(tracked, pairs, sub)
         eps = torch.randn(len(pairs), model.cfg.z_dim, generator=gen)
-        noise = (gen, ws.noise_q, ws.noise_v, ws.feedback_kp) if ws.noise_q or ws.noise_v else None
         loss, terms = imitation_loss(model, batch, S, U, ws.w_kl, eps, noise)
         opt.zero_grad()
         loss.backward()
@@ -265,12 +266,10 @@ def imitate(model, tracked: dict, cfg, progress: bool = True) -> list[dict]:
 
 
 def warm_start(model, cfg, train_set: list, out_dir: Path, progress: bool = True) -> dict:
-    """Track, then imitate. Returns a record for metrics.jsonl (kind "warm_start"): its
-    `seconds` is this call's wall time; `track_seconds` what tracking cost when it was done
-    (also when `track_cached`, so that a comparison of training time can count it)."""
-    if cfg.model.kind != "physics":
-        raise ConfigError("warm_start needs model.kind = 'physics' (it imitates simulated torques)")
-    t0 = time.perf_counter()
+    """Track, then imitate (cfg is a validated RunConfig of a physics model). Returns the
+    metrics.jsonl record (kind "warm_start"; the trainer adds iteration and seconds):
+    `track_seconds` is what tracking cost when it was done, also when `track_cached`, so that a
+    comparison of training time can count it."""
     cache = Path(cfg.warm_start.cache_dir) if cfg.warm_start.cache_dir else Path(out_dir) / "warm_start"
     tracked = tracked_windows(train_set, cfg, cache, progress)
     t1 = time.perf_counter()
@@ -280,7 +279,6 @@ def warm_start(model, cfg, train_set: list, out_dir: Path, progress: bool = True
             "track_rmse_cm_mean": float(np.mean(tracked["rmse_cm"])),
             "track_seconds": round(tracked["seconds"], 1), "track_cached": tracked["cached"],
             "imitation_seconds": round(time.perf_counter() - t1, 1),
-            "seconds": round(time.perf_counter() - t0, 1),
             "imitation_loss_first": first.get("imitation_loss"),
             "imitation_loss_last": last.get("imitation_loss"),
             "ctrl_torque_rel2_last": last.get("ctrl_torque_rel2"),
