@@ -124,20 +124,14 @@ class _Dynamics:
     """Equation-of-motion terms and foot-sphere kinematics on one plant context."""
 
     def __init__(self, skeleton):
-        from pydrake.multibody.tree import JointIndex, MultibodyForces
+        from pydrake.multibody.tree import MultibodyForces
 
         self.sk = skeleton
         self.plant = skeleton.plant
         self.ctx = self.plant.CreateDefaultContext()
         self.forces = MultibodyForces(self.plant)
         self._qps: dict = {}  # (spheres, μ) -> _ContactQP, built on first use
-        nv = self.plant.num_velocities()
-        self.damping = np.zeros(nv)
-        for i in range(self.plant.num_joints()):
-            j = self.plant.get_joint(JointIndex(i))
-            if j.num_velocities() > 0:
-                self.damping[j.velocity_start():j.velocity_start() + j.num_velocities()] = \
-                    j.default_damping_vector()
+        self.damping = skeleton.damping_v()
         self.bodies = [self.plant.get_body(s.body_index) for s in skeleton.foot_spheres]
 
     def generalized(self, q, v, vdot, v_damping=None) -> np.ndarray:

@@ -269,6 +269,18 @@ class Skeleton:
         lo[self.layout.joint_q], hi[self.layout.joint_q] = self.joint_lower, self.joint_upper
         return lo, hi
 
+    def damping_v(self) -> np.ndarray:
+        """[21] viscous damping of each generalized velocity (N m s/rad or N s/m) from the SDF's
+        joint dynamics (the plant applies it implicitly); 0 for the floating base."""
+        from pydrake.multibody.tree import JointIndex
+
+        d = np.zeros(self.layout.nv)
+        for i in range(self.plant.num_joints()):
+            j = self.plant.get_joint(JointIndex(i))
+            if j.num_velocities() > 0:
+                d[j.velocity_start():j.velocity_start() + j.num_velocities()] = j.default_damping_vector()
+        return d
+
     def standing_x(self) -> np.ndarray:
         """x [42]: the standing pose at rest."""
         return np.concatenate([self.standing_q(), np.zeros(self.layout.nv)])

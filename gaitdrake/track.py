@@ -180,13 +180,6 @@ def ik_states(skeleton: Skeleton, p_WM: np.ndarray, mask: np.ndarray, marker_nam
     return np.concatenate([res.q, res.v], axis=1)
 
 
-def joint_damping(skeleton: Skeleton) -> np.ndarray:
-    """[15] viscous damping of each actuated joint (N m s/rad), JOINTS order."""
-    from .skeleton import JOINTS
-
-    return np.array([skeleton.plant.GetJointByName(n).default_damping() for n in JOINTS])
-
-
 # ------------------------------------------------------------------------------ the shooting
 
 def pd_warm_start(physics, x0: np.ndarray, x_ref: np.ndarray, kp: float) -> np.ndarray:
@@ -200,7 +193,7 @@ def pd_warm_start(physics, x0: np.ndarray, x_ref: np.ndarray, kp: float) -> np.n
 
     sk = physics.skeleton
     L = sk.layout
-    d = joint_damping(sk)
+    d = sk.damping_v()[L.joint_v]  # [15] N m s/rad
     x = x0.copy()
     us = []
     with torch.no_grad():
