@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import DataError
-from .mocap import LabPlates, LabRecording
+from .mocap import LabPlates, LabRecording, blank_gaps
 from .records import GaitEvent, Trial
 
 LENGTH_UNITS = {"mm": 1e-3, "cm": 1e-2, "dm": 1e-1, "m": 1.0, "in": 0.0254, "inch": 0.0254}
@@ -199,10 +199,9 @@ def read_c3d(path: str | Path) -> LabRecording:
         raise DataError(f"{path}: POINT:LABELS lists {len(labels)} labels for {pts.shape[1]} points")
     xyz = np.transpose(pts[:3], (2, 1, 0)) * k  # [T, N, 3] m
     residual = np.asarray(c["data"]["meta_points"]["residuals"], dtype=float)
-    gap = ~np.isfinite(xyz).all(axis=2) | np.all(xyz == 0.0, axis=2)
+    blank_gaps(xyz)
     if residual.size:
-        gap |= residual[0].T < 0
-    xyz[gap] = np.nan
+        xyz[residual[0].T < 0] = np.nan  # a negative residual marks an invalid sample
 
     output_labels = {}
     for group, category in _OUTPUT_GROUPS.items():

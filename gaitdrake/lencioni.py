@@ -25,7 +25,7 @@ import numpy as np
 
 from .c3d import LENGTH_UNITS, height_to_m
 from .errors import DataError
-from .mocap import LabRecording
+from .mocap import LabRecording, blank_gaps
 from .records import GaitEvent
 
 _SIDED = {
@@ -208,8 +208,7 @@ def read_lencioni(path: str | Path) -> list[LabRecording]:
             units = "mm" if spread > 50 else "cm" if spread > 5 else "m"
             notes.append(f"units not stated in the file: {units} inferred from the marker spread")
         xyz = xyz * LENGTH_UNITS[units]
-        gap = ~np.isfinite(xyz).all(axis=2) | np.all(xyz == 0.0, axis=2)
-        xyz[gap] = np.nan
+        blank_gaps(xyz)
         events = ()
         foot = _get(trial, ("Foot",), where, path, required=False)
         word = str(foot).strip().upper() if foot is not None else ""

@@ -47,6 +47,14 @@ class LabPlates:
     rate_hz: float
 
 
+def blank_gaps(xyz: np.ndarray) -> None:
+    """Set the marker gaps of xyz [T, N, 3] (m) to NaN, in place. A gap is a
+    non-finite sample or one exactly at (0, 0, 0), the C3D/TRC convention for an unlabelled frame
+    (a real marker sits there with probability zero)."""
+    gap = ~np.isfinite(xyz).all(axis=2) | np.all(xyz == 0.0, axis=2)
+    xyz[gap] = np.nan
+
+
 @dataclass(frozen=True)
 class LabRecording:
     """What a file reader hands over: labels as in the file, p_LM [T, N, 3] (m, lab axes, NaN at

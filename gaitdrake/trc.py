@@ -13,7 +13,7 @@ import numpy as np
 
 from .c3d import LENGTH_UNITS, output_units
 from .errors import DataError
-from .mocap import LabRecording
+from .mocap import LabRecording, blank_gaps
 from .records import Trial
 
 
@@ -94,8 +94,7 @@ def read_trc(path: str | Path) -> LabRecording:
                             f"Time column (median step {step:.6g} s = "
                             f"{(1.0 / step if step > 0 else float('nan')):.6g} Hz)")
     xyz = data[:, 2:].reshape(len(rows), n_markers, 3) * LENGTH_UNITS[units]
-    gap = ~np.isfinite(xyz).all(axis=2) | np.all(xyz == 0.0, axis=2)
-    xyz[gap] = np.nan
+    blank_gaps(xyz)
     return LabRecording(labels=tuple(names), channel_kind=(None,) * n_markers, p_LM=xyz,
                         rate_hz=rate, units_in_file=units, source=str(path), notes=tuple(notes),
                         format="trc")
