@@ -17,7 +17,7 @@ import json
 import os
 import random
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -43,7 +43,6 @@ class Position:
     skipped: int = 0
     done: bool = False
     best_val_rmse_cm: float = float("inf")
-    history: list = field(default_factory=list)
 
 
 @dataclass
@@ -303,7 +302,9 @@ def train(cfg, out_dir: str | Path, *, resume: bool = False, data=None, physics=
         model.load_state_dict(ck["model"])
         noise.load_state_dict(ck["noise"])
         optimizer.load_state_dict(ck["optimizer"])
-        pos = Position(**ck["position"])
+        # fields only: checkpoints before this version also stored a validation history
+        known = {f.name for f in fields(Position)}
+        pos = Position(**{k: v for k, v in ck["position"].items() if k in known})
         torch.set_rng_state(ck["rng"]["torch"])
         np.random.set_state(ck["rng"]["numpy"])
         random.setstate(ck["rng"]["python"])
@@ -366,7 +367,6 @@ def train(cfg, out_dir: str | Path, *, resume: bool = False, data=None, physics=
             val.update(kind="val", iteration=pos.iteration, epoch=pos.global_epoch,
                        stage=pos.stage, length=stage.length, seconds=round(pos.seconds, 3))
             pos.best_val_rmse_cm = min(pos.best_val_rmse_cm, val["val_rmse_cm"])
-            pos.history.append({k: val[k] for k in ("iteration", "epoch", "val_rmse_cm")})
             if dist.main:
                 bar.write(f"epoch {pos.global_epoch} (T={stage.length}): val RMSE "
                           f"{val['val_rmse_cm']:.2f} ± {val['val_rmse_cm_sd']:.2f} cm")
