@@ -7,7 +7,10 @@
 
 Run: .venv/bin/python benchmarks/track.py [--json OUT] [--skip-cycle] [--methods a,b]
 Methods: gauss-newton (shooting, Levenberg-Marquardt), lbfgs (shooting, torch), and
-multiple-shooting when gaitdrake.track_ms provides it.
+multiple-shooting (per window, SNOPT); each followed by the whole-trial iLQR refinement
+(TrackConfig.refine_iterations) unless suffixed "-windows" (e.g. gauss-newton-windows).
+The cycle runs gauss-newton-windows and gauss-newton by default: the refinement's effect, side
+by side.
 """
 from __future__ import annotations
 
@@ -28,6 +31,8 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 
 def method_config(name: str, base):
+    if name.endswith("-windows"):  # the windows alone, without the whole-trial refinement
+        return method_config(name[:-len("-windows")], dataclasses.replace(base, refine_iterations=0))
     if name == "multiple-shooting":
         return dataclasses.replace(base, method="multiple-shooting")
     return dataclasses.replace(base, method="shooting", optimizer=name)
@@ -57,23 +62,30 @@ def short_problem(physics, methods, iterations: int) -> dict:
     return out
 
 
-def cycle_problem(physics, methods, config_changes: dict, save_dir=None) -> dict:
+# Synthetic trials of the cycle problem: (name, height m, mass kg, speed m/s, seed). The first is
+# the benchmark's reference; --trials K adds the next ones (other bodies and speeds).
+TRIALS = (("bench", 1.75, 75.0, 1.2, 0), ("small", 1.60, 58.0, 1.0, 1), ("tall", 1.88, 88.0, 1.45, 2))
+
+
+def cycle_problem(physics, methods, config_changes: dict, save_dir=None, spec=TRIALS[0]) -> dict:
     from gaitdrake import synth
     from gaitdrake import track as TR
 
-    subject = synth.SynthSubject("bench", 1.75, 75.0)
-    cadence = synth.natural_cadence(1.2, 1.75)
-    trial = synth.generate_trial(subject, 1.2, cadence, seconds=2.5, seed=0)
-    out = {"trial": trial.source, "speed_m_s": 1.2, "cadence_steps_per_min": cadence}
+    name, height, mass, speed, seed = spec
+    subject = synth.SynthSubject(name, height, mass)
+    cadence = synth.natural_cadence(speed, height)
+    trial = synth.generate_trial(subject, speed, cadence, seconds=2.5, seed=seed)
+    out = {"trial": trial.source, "height_m": height, "mass_kg": mass, "speed_m_s": speed,
+           "cadence_steps_per_min": cadence}
     for m in methods:
         config = method_config(m, dataclasses.replace(TR.TrackConfig(), **config_changes))
         t = time.perf_counter()
-        res = TR.track_trial(trial, physics=physics, config=config, cycles=1)
+        res = TR.track_trial(trial, physics=physics(subject), config=config, cycles=1)
         sec = time.perf_counter() - t
         ro = res.rollout
         if save_dir is not None:
             save_dir.mkdir(parents=True, exist_ok=True)
-            ro.save(save_dir / f"cycle_{m}.npz")
+            ro.save(save_dir / f"cycle_{name}_{m}.npz")
         d = np.linalg.norm(ro.markers - np.nan_to_num(ro.measured), axis=2)
         ok = np.isfinite(ro.measured).all(axis=2)
         per_frame = np.sqrt(np.array([np.mean(d[k][ok[k]] ** 2) for k in range(len(d))]))
@@ -84,6 +96,7 @@ def cycle_problem(physics, methods, config_changes: dict, save_dir=None) -> dict
                   "converged": res.converged, "config": dataclasses.asdict(config),
                   "frame_rmse_cm_every_10": np.round(100 * per_frame[::10], 2).tolist(),
                   "window_final_cost": [round(h[-1], 4) for h in res.history],
+                  "refine_cost": [round(c, 4) for c in res.refine_history],
                   "meets_1cm": bool(res.marker_rmse_m <= 0.01)}
         print(f"gait cycle ({ro.u.shape[0]} steps) {m:18s} RMSE {100 * res.marker_rmse_m:.2f} cm "
               f"(warm start {100 * res.initial_rmse_m:.2f} cm, worst frame "
@@ -96,7 +109,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path, help="write the results here")
     ap.add_argument("--methods", default="gauss-newton,lbfgs,multiple-shooting")
     ap.add_argument("--short-methods", default=None, help="methods of the short problem")
-    ap.add_argument("--cycle-methods", default="gauss-newton", help="methods of the gait cycle")
+    ap.add_argument("--cycle-methods", default="gauss-newton-windows,gauss-newton", help="methods of the gait cycle")
     ap.add_argument("--skip-short", action="store_true")
     ap.add_argument("--skip-cycle", action="store_true")
     ap.add_argument("--short-iterations", type=int, default=15)
@@ -104,6 +117,8 @@ def main(argv=None) -> int:
     ap.add_argument("--overlap", type=int, default=None)
     ap.add_argument("--iterations", type=int, default=None)
     ap.add_argument("--save", type=Path, default=None, help="write the tracked cycles here (.npz)")
+    ap.add_argument("--trials", type=int, default=1, choices=range(1, len(TRIALS) + 1),
+                    help="synthetic trials of the cycle problem (1 = the reference only)")
     args = ap.parse_args(argv)
     from gaitdrake.physics import Physics
 
@@ -116,7 +131,25 @@ def main(argv=None) -> int:
     if not args.skip_cycle:
         changes = {k: v for k, v in (("window", args.window), ("overlap", args.overlap),
                                      ("iterations", args.iterations)) if v is not None}
-        result["cycle"] = cycle_problem(physics, args.cycle_methods.split(","), changes, args.save)
+        methods = args.cycle_methods.split(",")
+        bodies = {}
+
+        def physics_for(subject):  # one Physics per body; the reference reuses the short one's
+            from gaitdrake.skeleton import Subject
+
+            key = (subject.height_m, subject.mass_kg)
+            if key == (physics.subject.height_m, physics.subject.mass_kg):
+                return physics
+            if key not in bodies:
+                bodies[key] = Physics(Subject(*key), workers=0)
+            return bodies[key]
+
+        result["cycle"] = cycle_problem(physics_for, methods, changes, args.save, TRIALS[0])
+        if args.trials > 1:
+            result["more_cycles"] = [cycle_problem(physics_for, methods, changes, args.save, t)
+                                     for t in TRIALS[1:args.trials]]
+        for p in bodies.values():
+            p.close()
     result["machine"]["load_avg_end"] = os.getloadavg()
     physics.close()
     if args.json:

@@ -205,6 +205,12 @@ class Physics:
             return _MarkerFunction.apply(q, self._local)
         return torch.from_numpy(self._local.markers(q.numpy(), False))
 
+    def step_array(self, x: np.ndarray, u: np.ndarray, *, t: int = 0) -> np.ndarray:
+        """Gradient-free step on arrays: x [B, 42], u [B, 15] (N m) -> x_next [B, 42].
+        The double path of `step` without torch; raises DivergenceError naming step t."""
+        L = self._local.layout
+        return self._run_engine("step", _as_batch(x, L.nx, "x"), _as_batch(u, L.nu, "u"), t, False)
+
     def step_jacobians(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """x [B, 42], u [B, 15] -> (x_next [B, 42], A = ∂x_next/∂x [B, 42, 42],
         Bu = ∂x_next/∂u [B, 42, 15])."""

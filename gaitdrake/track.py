@@ -75,7 +75,14 @@ class TrackConfig:
         gaitdrake.track_ms; the default: on 60 steps of a synthetic walk, windows of 20 + 10,
         it reached 0.84 cm in 53 s where L-BFGS reached 1.20 cm in 122 s), "lbfgs" (torch, strong Wolfe line search, through the
         VJP) or "adam"; lr: Adam's learning rate.
-    ftol: a window has converged when an iteration lowers its loss by less than ftol (relative).
+    ftol: a window (or the refinement) has converged when an iteration lowers its loss by less
+        than ftol (relative).
+    refine_iterations: after the windows, iterations of the whole-trial iLQR refinement
+        (gaitdrake.track_ilqr: the same objective over the whole trial, the initial state free
+        as in the first window); 0 turns it off. The windows are greedy, so drift builds up
+        across them; on the benchmark's synthetic gait cycle (benchmarks/track.py) the
+        refinement took the windows' 1.60 cm to 0.77 cm in 28 s more (converged on ftol after
+        21 iterations), where a second pass of windows had reached only 1.53 cm.
     """
 
     method: str = "shooting"
@@ -96,14 +103,17 @@ class TrackConfig:
     optimizer: str = "gauss-newton"
     lr: float = 0.05
     ftol: float = 1e-4
+    refine_iterations: int = 30
 
     def __post_init__(self):
         if self.method not in METHODS:
             raise ConfigError(f"track method {self.method!r}: expected one of {METHODS}")
         if self.optimizer not in OPTIMIZERS:
             raise ConfigError(f"track optimizer {self.optimizer!r}: expected one of {OPTIMIZERS}")
-        if self.iterations < 0 or self.window < 1 or self.overlap < 0 or self.lead_in < 0:
-            raise ConfigError("track iterations, overlap and lead_in must be >= 0, window >= 1")
+        if (self.iterations < 0 or self.window < 1 or self.overlap < 0 or self.lead_in < 0
+                or self.refine_iterations < 0):
+            raise ConfigError("track iterations, refine_iterations, overlap and lead_in must be "
+                              ">= 0, window >= 1")
         for name in ("w_marker", "w_torque", "w_power", "w_smooth", "w_limits", "w_s0", "s0_q_bound",
                      "s0_v_bound", "kp", "lr", "ftol"):
             if not getattr(self, name) >= 0:
@@ -116,11 +126,13 @@ class TrackResult:
 
     rollout: the simulated trajectory (Rollout; markers scaled, `measured` = the data, NaN where
         masked); marker_rmse_m: RMS over measured (frame, marker) pairs of the 3-D distance between
-        simulated and measured markers (m); converged: every window's optimizer stopped on `ftol`
-        before its iteration cap; seconds: wall time; scaling: (α, β, γ) [3] each;
+        simulated and measured markers (m); converged: the refinement stopped on `ftol` (or found
+        no descent) before its iteration cap, or, without refinement, every window's optimizer
+        did; seconds: wall time; scaling: (α, β, γ) [3] each;
     initial_rmse_m: the same RMSE for the warm-start (PD) torques replayed open loop from the IK
         initial state (for a single window, exactly the warm start before optimisation);
-    history: per window, the loss after each iteration; method: which method made it.
+    history: per window, the loss after each iteration; method: which method made it;
+    refine_history: the whole-trial refinement's cost after each iteration ([] without it).
     """
 
     rollout: Rollout
@@ -131,6 +143,7 @@ class TrackResult:
     initial_rmse_m: float
     method: str
     history: list = field(default_factory=list)
+    refine_history: list = field(default_factory=list)
 
 
 # ---------------------------------------------------------------------------------- input checks
@@ -336,18 +349,21 @@ def _shoot_window(physics, config: TrackConfig, x_start, u_init, meas, mask, idx
 
 def track_shooting(physics, p_WM: np.ndarray, mask: np.ndarray, marker_names,
                    config: TrackConfig = TrackConfig(), x_ik: np.ndarray | None = None,
-                   keep: int | None = None, skip: int = 0) -> TrackResult:
+                   keep: int | None = None, skip: int = 0, progress: bool = False) -> TrackResult:
     """Track markers window by window (direct shooting, or multiple shooting per window when
-    config.method is "multiple-shooting").
+    config.method is "multiple-shooting"), then refine the whole trajectory
+    (config.refine_iterations, gaitdrake.track_ilqr).
 
     p_WM: [T+1, M, 3] marker positions (m), one frame per physics step (rate 1/physics dt);
     mask: [T+1, M] True = measured; marker_names: [M] names from gaitdrake.skeleton.MARKERS;
     x_ik: optional [T+1, 42] IK states (computed here from the markers when None); skip, keep:
     return and score only steps skip .. skip+keep (default: all); the frames before serve as a
     lead-in (the IK's velocities are least reliable at the data's edge, and a poor initial
-    velocity takes many steps to correct), the frames after as look-ahead.
+    velocity takes many steps to correct), the frames after as look-ahead; progress: show a
+    progress bar (tqdm, on stderr) over the windows and refinement iterations.
     """
     import torch
+    from tqdm import tqdm
 
     t_start = time.perf_counter()
     meas, mask = check_markers(p_WM, mask, marker_names)
@@ -376,6 +392,8 @@ def track_shooting(physics, p_WM: np.ndarray, mask: np.ndarray, marker_names,
                      torch.from_numpy(meas), torch.from_numpy(mask))
     committed = None  # (p_sim, p_fb, meas, mask) tensors of committed frames
     k0 = 0
+    bar = tqdm(total=math.ceil(T / config.window) + config.refine_iterations, desc="track",
+               unit="it", disable=not progress, leave=False)
     while k0 < T:
         commit = min(config.window, T - k0)
         W = min(commit + config.overlap, T - k0)
@@ -401,6 +419,17 @@ def track_shooting(physics, p_WM: np.ndarray, mask: np.ndarray, marker_names,
             committed = (p_new, fb_new, torch.from_numpy(meas[:len(x_all)]),
                          torch.from_numpy(mask[:len(x_all)]))
         k0 += commit
+        bar.update()
+    refine_history = []
+    if config.refine_iterations:
+        from .track_ilqr import refine
+
+        X, U, refine_history, converged = refine(
+            physics, config, x_all[0], np.array(u_all), meas, mask, idx.numpy(), scaler,
+            iterations=config.refine_iterations, x_guess=x_ik[0],
+            progress=lambda i, c: bar.update())
+        x_all, u_all = list(X), list(U)
+    bar.close()
     u = np.array(u_all)[skip:skip + n]
     meas, mask = meas[skip:skip + n + 1], mask[skip:skip + n + 1]
     rollout, rmse, scale = finish(physics, x_all[skip], u, meas, mask, marker_names, scaler,
@@ -410,7 +439,8 @@ def track_shooting(physics, p_WM: np.ndarray, mask: np.ndarray, marker_names,
     init_rmse = marker_rmse(_scaled(physics, pd_x, idx, meas, mask, scaler)[0], meas, mask)
     return TrackResult(rollout=rollout, marker_rmse_m=rmse, converged=bool(converged),
                        seconds=time.perf_counter() - t_start, scaling=scale,
-                       initial_rmse_m=init_rmse, method=config.method, history=history)
+                       initial_rmse_m=init_rmse, method=config.method, history=history,
+                       refine_history=refine_history)
 
 
 def marker_rmse(x_hat: np.ndarray, meas: np.ndarray, mask: np.ndarray) -> float:
@@ -455,7 +485,7 @@ def finish(physics, x0: np.ndarray, u: np.ndarray, meas, mask, marker_names, sca
 
 def track_markers(p_WM: np.ndarray, mask: np.ndarray, marker_names, *, physics=None,
                   config: TrackConfig = TrackConfig(), x_ik: np.ndarray | None = None,
-                  keep: int | None = None, skip: int = 0) -> TrackResult:
+                  keep: int | None = None, skip: int = 0, progress: bool = False) -> TrackResult:
     """Track markers sampled at the physics rate with `config.method`.
 
     p_WM [T+1, M, 3] (m), mask [T+1, M], marker_names [M]; physics: a gaitdrake.physics.Physics
@@ -468,21 +498,21 @@ def track_markers(p_WM: np.ndarray, mask: np.ndarray, marker_names, *, physics=N
         physics = Physics(workers=0)
     try:
         return track_shooting(physics, p_WM, mask, marker_names, config, x_ik=x_ik, keep=keep,
-                              skip=skip)
+                              skip=skip, progress=progress)
     finally:
         if own:
             physics.close()
 
 
 def track_trial(trial: Trial, *, physics=None, config: TrackConfig = TrackConfig(),
-                cycles: int | None = None) -> TrackResult:
+                cycles: int | None = None, progress: bool = False) -> TrackResult:
     """Track a measured Trial: resample to the physics time step, keep the first `cycles` gait
     cycles (all frames when None; up to `config.lead_in` frames before and `config.overlap`
     after them are tracked as lead-in and look-ahead but neither returned nor scored), and fit.
 
     physics: a gaitdrake.physics.Physics for the trial's subject (built from trial.height_m /
-    trial.mass_kg, or the reference subject, when None). The result's rollout.meta records the
-    frame range used.
+    trial.mass_kg, or the reference subject, when None); progress: show a progress bar. The
+    result's rollout.meta records the frame range used.
     """
     from .skeleton import subject_of
 
@@ -507,7 +537,7 @@ def track_trial(trial: Trial, *, physics=None, config: TrackConfig = TrackConfig
         sl = slice(start, end + 1)
         result = track_markers(trial.p_WM[sl], trial.mask[sl], trial.marker_names,
                                physics=physics, config=config, keep=last - first,
-                               skip=first - start)
+                               skip=first - start, progress=progress)
         result.rollout.meta.update({"first_frame": first, "last_frame": last,
                                     "source": trial.source})
         return result

@@ -171,7 +171,7 @@ def test_marker_subset_in_file_order(physics, truth):
     idx = [MARKERS.index(n) for n in names]
     p = truth.markers[:11, idx]
     mask = np.ones(p.shape[:2], bool)
-    config = TR.TrackConfig(fit_scaling=False, iterations=0)
+    config = TR.TrackConfig(fit_scaling=False, iterations=0, refine_iterations=0)
     res = TR.track_markers(p, mask, names, physics=physics, config=config, x_ik=truth.x[:11])
     # from the true state, the PD warm start stays close but is not the truth
     assert res.rollout.marker_names == names

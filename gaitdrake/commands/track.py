@@ -1,4 +1,5 @@
-"""`gaitdrake track FILE [--cycles N] --out DIR [--json] [--method M] [--iterations K]`.
+"""`gaitdrake track FILE [--cycles N] --out DIR [--json] [--method M] [--iterations K]
+[--refine-iterations K] [--no-scaling]`.
 
 FILE: a motion-capture trial (C3D/TRC, read by gaitdrake.mocap) or a gaitdrake rollout `.npz`
 (its simulated markers are tracked, e.g. to check the tracker on our own physics).
@@ -22,6 +23,9 @@ def register(sub) -> None:
                    help="optimisation method (default: the TrackConfig default)")
     p.add_argument("--iterations", type=int, default=None,
                    help="optimizer iterations per window (default: the TrackConfig default)")
+    p.add_argument("--refine-iterations", type=int, default=None,
+                   help="whole-trial iLQR refinement iterations after the windows "
+                        "(default: the TrackConfig default; 0 = off)")
     p.add_argument("--no-scaling", action="store_true",
                    help="compare raw simulated markers (no linear scaling fit)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -101,12 +105,14 @@ def _track(args) -> int:
         changes["method"] = args.method
     if args.iterations is not None:
         changes["iterations"] = args.iterations
+    if args.refine_iterations is not None:
+        changes["refine_iterations"] = args.refine_iterations
     if args.no_scaling:
         changes["fit_scaling"] = False
     config = dataclasses.replace(TrackConfig(), **changes)
     if args.out.exists() and not args.out.is_dir():
         raise DataError(f"{args.out}: exists and is not a directory")
-    result = track_trial(trial, config=config, cycles=args.cycles)
+    result = track_trial(trial, config=config, cycles=args.cycles, progress=True)
     args.out.mkdir(parents=True, exist_ok=True)
     result.rollout.save(args.out / "tracked.npz")
     cycles = args.cycles if args.cycles is not None else _count_cycles(trial)
@@ -114,6 +120,8 @@ def _track(args) -> int:
     from ..recording import record_rollouts
 
     losses = {f"track_loss_window_{i}": np.asarray(h) for i, h in enumerate(result.history)}
+    if result.refine_history:
+        losses["track_loss_refine"] = np.asarray(result.refine_history)
     record_rollouts(args.out / "tracked.rrd", [result.rollout], names=["tracked"], losses=losses)
     info["recording"] = str(args.out / "tracked.rrd")
     (args.out / "track.json").write_text(json.dumps(info, indent=2))
