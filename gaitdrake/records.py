@@ -162,7 +162,9 @@ def read_metrics(path: str | Path) -> tuple[list[dict], int]:
     """Rows of a training run's metrics.jsonl (one JSON object per line: kind "train" per
     iteration, "val" per epoch, "warm_start" once; each with an integer "iteration") ->
     (rows in file order, number of lines skipped as unreadable, e.g. the torn last line of a
-    run killed mid-write). A missing file gives ([], 0)."""
+    run killed mid-write). A missing file gives ([], 0). A "warm_start" row without an
+    iteration (written by gaitdrake before it had one) is read as iteration 0, where the trainer
+    now puts it."""
     path = Path(path)
     if not path.is_file():
         return [], 0
@@ -175,6 +177,8 @@ def read_metrics(path: str | Path) -> tuple[list[dict], int]:
         except json.JSONDecodeError:
             bad += 1
             continue
+        if isinstance(row, dict) and row.get("kind") == "warm_start" and "iteration" not in row:
+            row["iteration"] = 0
         if isinstance(row, dict) and isinstance(row.get("iteration"), int):
             rows.append(row)
         else:

@@ -80,9 +80,9 @@ class TrackConfig:
     refine_iterations: after the windows, iterations of the whole-trial iLQR refinement
         (gaitdrake.track_ilqr: the same objective over the whole trial, the initial state free
         as in the first window); 0 turns it off. The windows are greedy, so drift builds up
-        across them; on the benchmark's synthetic gait cycle (benchmarks/track.py) the
-        refinement took the windows' 1.60 cm to 0.77 cm in 28 s more (converged on ftol after
-        21 iterations), where a second pass of windows had reached only 1.53 cm.
+        across them; on the benchmark's synthetic gait cycle (benchmarks/track.py, one core)
+        30 iterations took the windows' 1.60 cm (51 s) to 0.62 cm (72 s more; worst frame
+        3.38 -> 1.25 cm), where a second pass of windows had reached only 1.53 cm.
     """
 
     method: str = "shooting"

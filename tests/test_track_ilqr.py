@@ -154,3 +154,24 @@ def test_track_markers_refines_after_the_windows(physics, truth):
     assert refined.marker_rmse_m <= windows.marker_rmse_m + 1e-9
     with pytest.raises(ConfigError, match="refine_iterations"):
         TR.TrackConfig(refine_iterations=-1)
+
+
+def test_refine_starts_from_exactly_the_trajectory_handed_in(physics, truth):
+    """Torques at or next to their limits and an initial state on its bound survive the
+    tanh-space round trip: with no iteration, refine returns the very same trajectory (the
+    walker is open-loop unstable, so a 0.1 % change of a saturated torque is not harmless)."""
+    sk = physics.skeleton
+    T = 8
+    U = truth.u[:T].copy()
+    U[2, 3] = sk.torque_limit[3] * (1 - 1e-9)
+    U[4, 7] = -sk.torque_limit[7]
+    config = TR.TrackConfig(fit_scaling=False)
+    guess = truth.x[0].copy()
+    x0 = guess.copy()
+    x0[0] += config.s0_q_bound  # on the bound of the initial-state parameterisation
+    mask = np.ones((T + 1, len(MARKERS)), bool)
+    X, U_out, hist, converged = IL.refine(physics, config, x0, U, truth.markers[:T + 1], mask,
+                                          IDX, TR._Scaler(False), iterations=0, x_guess=guess)
+    np.testing.assert_allclose(U_out, U, rtol=1e-14, atol=1e-12)
+    np.testing.assert_allclose(X, physics.simulate(x0[None], U[None])[0].x, atol=1e-12)
+    assert converged and len(hist) == 1

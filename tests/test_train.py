@@ -221,3 +221,20 @@ def test_truncating_metrics_on_resume_drops_a_torn_line_and_later_rows(tmp_path)
     assert [r["iteration"] for r in rows] == [0, 1, 2]
     T._truncate_metrics(path, 0)
     assert path.read_text() == ""
+
+
+def test_read_metrics_rows_torn_lines_and_old_warm_start_rows(tmp_path):
+    """read_metrics keeps rows with an iteration, counts unreadable lines, and reads a
+    warm-start row of the earlier format (no iteration) as iteration 0."""
+    from gaitdrake.records import read_metrics
+
+    path = tmp_path / "metrics.jsonl"
+    path.write_text('{"kind": "warm_start", "windows": 2}\n'
+                    '{"kind": "train", "iteration": 1, "loss": 3.0}\n'
+                    '[1, 2]\n'
+                    '{"kind": "val"}\n'
+                    '{"kind": "train", "iteration": 2, "lo\n')
+    rows, bad = read_metrics(path)
+    assert [(r["kind"], r["iteration"]) for r in rows] == [("warm_start", 0), ("train", 1)]
+    assert bad == 3
+    assert read_metrics(tmp_path / "missing.jsonl") == ([], 0)
