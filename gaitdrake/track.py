@@ -80,9 +80,10 @@ class TrackConfig:
     refine_iterations: after the windows, iterations of the whole-trial iLQR refinement
         (gaitdrake.track_ilqr: the same objective over the whole trial, the initial state free
         as in the first window); 0 turns it off. The windows are greedy, so drift builds up
-        across them; on the benchmark's synthetic gait cycle (benchmarks/track.py, one core)
-        30 iterations took the windows' 1.60 cm (51 s) to 0.62 cm (72 s more; worst frame
-        3.38 -> 1.25 cm), where a second pass of windows had reached only 1.53 cm.
+        across them. On one gait cycle of three synthetic trials (benchmarks/track.py
+        --trials 3, one core) it took the windows' 1.60 / 1.50 / 2.06 cm to 0.69 / 0.50 /
+        1.00 cm in 16-27 iterations (~40-60 s more per cycle), where a second pass of windows
+        had reached only 1.53 cm on the first.
     """
 
     method: str = "shooting"
