@@ -211,8 +211,14 @@ def main(argv=None) -> int:
     physics_rows = [(name, cfg) for name, cfg, _ in rows if cfg.model.kind == "physics"]
     if args.track_windows > 0 and physics_rows:
         name, _ = physics_rows[0]
-        gap = amortisation_gap(args.out / slug(name), args.track_windows)
-        (args.out / "amortisation_gap.json").write_text(json.dumps(gap, indent=2))
+        gap_path = args.out / "amortisation_gap.json"
+        gap = json.loads(gap_path.read_text()) if gap_path.exists() else None
+        if gap is not None and gap.get("run") == slug(name) and gap.get("k") == args.track_windows:
+            print(f"amortisation gap: done before, reusing {gap_path} (delete it to re-track)")
+        else:
+            gap = {"run": slug(name), "k": args.track_windows,
+                   **amortisation_gap(args.out / slug(name), args.track_windows)}
+            gap_path.write_text(json.dumps(gap, indent=2))
         lines += ["", f"Amortisation gap ({name}, first {len(gap['vae_rmse_cm'])} test windows): "
                   f"VAE {np.mean(gap['vae_rmse_cm']):.2f} cm vs per-window trajectory "
                   f"optimisation {np.mean(gap['track_rmse_cm']):.2f} cm "
