@@ -4,6 +4,8 @@
    truth) tracked from a perturbed start; an exact fit exists, so the RMSE measures the optimizer.
 2. cycle: one full gait cycle of a synthetic walk (gaitdrake.synth; 1.75 m, 75 kg, 1.2 m/s at
    the natural cadence), tracked from its IK; acceptance target ≤ 1.0 cm marker RMSE.
+   --trials K adds other synthetic bodies and speeds, --corpus-trials K the first trials of
+   the first K subjects of the built-in corpus (with their style offsets and asymmetry).
 
 Run: .venv/bin/python benchmarks/track.py [--json OUT] [--skip-cycle] [--methods a,b]
 Methods: gauss-newton (shooting, Levenberg-Marquardt), lbfgs (shooting, torch), and
@@ -67,14 +69,29 @@ def short_problem(physics, methods, iterations: int) -> dict:
 TRIALS = (("bench", 1.75, 75.0, 1.2, 0), ("small", 1.60, 58.0, 1.0, 1), ("tall", 1.88, 88.0, 1.45, 2))
 
 
+def corpus_specs(k: int) -> list:
+    """The first trial of each of the first k subjects of the built-in corpus (gaitdrake.synth
+    corpus_plan: per-subject style offsets, asymmetry and trunk lean, which TRIALS lack)."""
+    from gaitdrake import synth
+
+    plan = synth.corpus_plan(8, 2, 0)  # the built-in corpus (gaitdrake.synth.default_corpus)
+    return [("corpus", it) for it in plan[::2][:k]]
+
+
 def cycle_problem(physics, methods, config_changes: dict, save_dir=None, spec=TRIALS[0]) -> dict:
     from gaitdrake import synth
     from gaitdrake import track as TR
 
-    name, height, mass, speed, seed = spec
-    subject = synth.SynthSubject(name, height, mass)
-    cadence = synth.natural_cadence(speed, height)
-    trial = synth.generate_trial(subject, speed, cadence, seconds=2.5, seed=seed)
+    if spec[0] == "corpus":  # a corpus_plan item, generated as the corpus does (3 s, 100 Hz)
+        it = spec[1]
+        subject, speed = it["subject"], it["speed_m_s"]
+        trial = synth.generate_item(it, 3.0, 100.0, False)[0].trial
+        name, height, mass, cadence = subject.name, subject.height_m, subject.mass_kg, None
+    else:
+        name, height, mass, speed, seed = spec
+        subject = synth.SynthSubject(name, height, mass)
+        cadence = synth.natural_cadence(speed, height)
+        trial = synth.generate_trial(subject, speed, cadence, seconds=2.5, seed=seed)
     out = {"trial": trial.source, "height_m": height, "mass_kg": mass, "speed_m_s": speed,
            "cadence_steps_per_min": cadence}
     for m in methods:
@@ -119,6 +136,8 @@ def main(argv=None) -> int:
     ap.add_argument("--save", type=Path, default=None, help="write the tracked cycles here (.npz)")
     ap.add_argument("--trials", type=int, default=1, choices=range(1, len(TRIALS) + 1),
                     help="synthetic trials of the cycle problem (1 = the reference only)")
+    ap.add_argument("--corpus-trials", type=int, default=0, metavar="K",
+                    help="also track the first trial of the first K built-in corpus subjects")
     args = ap.parse_args(argv)
     from gaitdrake.physics import Physics
 
@@ -145,9 +164,10 @@ def main(argv=None) -> int:
             return bodies[key]
 
         result["cycle"] = cycle_problem(physics_for, methods, changes, args.save, TRIALS[0])
-        if args.trials > 1:
+        more = list(TRIALS[1:args.trials]) + corpus_specs(args.corpus_trials)
+        if more:
             result["more_cycles"] = [cycle_problem(physics_for, methods, changes, args.save, t)
-                                     for t in TRIALS[1:args.trials]]
+                                     for t in more]
         for p in bodies.values():
             p.close()
     result["machine"]["load_avg_end"] = os.getloadavg()

@@ -514,7 +514,7 @@ def corpus_plan(subjects: int = 8, trials: int = 3, seed: int = 0) -> list[dict]
     return plan
 
 
-def _generate_item(item: dict, seconds: float, rate_hz: float, force_plates: bool):
+def generate_item(item: dict, seconds: float, rate_hz: float, force_plates: bool):
     """(SynthResult, redraws) of a corpus_plan item; a walk that does not hold together is
     redrawn with the next seed (at most twice), and the redraw is recorded by the caller."""
     for retry in range(3):
@@ -541,7 +541,7 @@ def generate_corpus(out_dir, subjects: int = 8, trials: int = 3, seed: int = 0, 
     wall = time.perf_counter()
     for k, item in enumerate(corpus_plan(subjects, trials, seed)):
         subj = item["subject"]
-        res, retry = _generate_item(item, seconds, rate_hz, force_plates)
+        res, retry = generate_item(item, seconds, rate_hz, force_plates)
         n = sum(1 for e in index if e["subject"] == subj.name) + 1
         path = write_c3d(out / f"{subj.name}_walk{n:02d}.c3d", res.trial,
                          subject_prefix=subj.name, units="mm")
@@ -598,4 +598,4 @@ def default_corpus(cache_dir=None) -> list[Trial]:
                     f.is_file() for f in files):
                 return [read_trial(cache / e["file"]) for e in meta["files"]]
         return [read_trial(p) for p in generate_corpus(cache, 8, 2, 0)]
-    return [_generate_item(item, 3.0, 100.0, True)[0].trial for item in corpus_plan(8, 2, 0)]
+    return [generate_item(item, 3.0, 100.0, True)[0].trial for item in corpus_plan(8, 2, 0)]

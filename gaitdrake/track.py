@@ -83,7 +83,8 @@ class TrackConfig:
         across them. On one gait cycle of three synthetic trials (benchmarks/track.py
         --trials 3, one core) it took the windows' 1.60 / 1.50 / 2.06 cm to 0.69 / 0.50 /
         1.00 cm in 16-27 iterations (~40-60 s more per cycle), where a second pass of windows
-        had reached only 1.53 cm on the first.
+        had reached only 1.53 cm on the first; on the first trials of three corpus subjects
+        (--corpus-trials 3) 3.41 / 1.97 / 3.05 cm to 2.29 / 0.80 / 1.70 cm.
     """
 
     method: str = "shooting"
