@@ -99,13 +99,8 @@ def test_ilqr_step_equals_dense_gauss_newton_step(physics, truth):
     _, A, Bu = physics.step_jacobians(X[:-1], sk.torque_limit * np.tanh(W))
     Bw = Bu * (sk.torque_limit * (1 - np.tanh(W) ** 2))[:, None, :]
     kff, Kfb, _, _ = IL._backward(A, Bw, *obj.quadratic_model(X, W), mu=1e-13)
-    dz = np.zeros(57)
-    steps = []
-    for k in range(T):  # the step through the linearised dynamics
-        dw = kff[k] + Kfb[k] @ dz
-        steps.append(dw)
-        dz = np.concatenate([A[k] @ dz[:42] + Bw[k] @ dw, dw])
-    np.testing.assert_allclose(np.concatenate(steps), dense, rtol=1e-4, atol=1e-6 * np.abs(dense).max())
+    step = IL._linear_step(A, Bw, kff, Kfb, np.zeros(57))  # through the linearised dynamics
+    np.testing.assert_allclose(step.ravel(), dense, rtol=1e-4, atol=1e-6 * np.abs(dense).max())
 
 
 def test_refine_recovers_own_rollout(physics):
@@ -150,7 +145,7 @@ def test_track_markers_refines_after_the_windows(physics, truth):
     refined = TR.track_markers(truth.markers, mask, MARKERS, physics=physics,
                                config=dataclasses.replace(base, refine_iterations=5), x_ik=guess)
     assert windows.refine_history == []
-    assert 1 <= len(refined.refine_history) <= 6
+    assert len(refined.refine_history) in range(1, 7)  # the start, then at most 5 iterations
     assert refined.marker_rmse_m <= windows.marker_rmse_m + 1e-9
     with pytest.raises(ConfigError, match="refine_iterations"):
         TR.TrackConfig(refine_iterations=-1)
