@@ -10,7 +10,9 @@
 Run: .venv/bin/python benchmarks/track.py [--json OUT] [--skip-cycle] [--methods a,b]
 Methods: gauss-newton (shooting, Levenberg-Marquardt), lbfgs (shooting, torch), and
 multiple-shooting (per window, SNOPT); each followed by the whole-trial iLQR refinement
-(TrackConfig.refine_iterations) unless suffixed "-windows" (e.g. gauss-newton-windows).
+(TrackConfig.refine_iterations) unless suffixed "-windows" (e.g. gauss-newton-windows);
+suffix "-rawloss" optimises the raw markers and fits the scaling afterwards
+(TrackConfig.scaling_in_loss = False).
 The cycle runs gauss-newton-windows and gauss-newton by default: the refinement's effect, side
 by side.
 """
@@ -33,6 +35,8 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 
 def method_config(name: str, base):
+    if name.endswith("-rawloss"):  # optimise the raw markers; the scaling is fitted afterwards
+        return method_config(name[:-len("-rawloss")], dataclasses.replace(base, scaling_in_loss=False))
     if name.endswith("-windows"):  # the windows alone, without the whole-trial refinement
         return method_config(name[:-len("-windows")], dataclasses.replace(base, refine_iterations=0))
     if name == "multiple-shooting":

@@ -69,8 +69,11 @@ class TrackConfig:
     s0_q_bound: max |q₀ − q_ik| (rad for angles, m for the pelvis position);
     s0_v_bound: max |v₀ − v_ik| (rad/s, m/s).
     kp: gain of the PD warm start (N m/rad); the model's implicit joint damping supplies the D term.
-    fit_scaling: fit the per-axis scaling (α, β, γ) of gaitdrake.scaling inside the loss; False
+    fit_scaling: fit the per-axis scaling (α, β, γ) of gaitdrake.scaling to the result; False
         compares raw simulated markers (right for data made by our own simulator).
+    scaling_in_loss: with fit_scaling, also fit the scaling inside the optimisation (the
+        seed model's decoder does); False optimises the raw markers and fits the scaling only
+        to the result.
     optimizer: "gauss-newton" (Levenberg-Marquardt on the exact step Jacobians,
         gaitdrake.track_ms; the default: on 60 steps of a synthetic walk, windows of 20 + 10,
         it reached 0.84 cm in 53 s where L-BFGS reached 1.20 cm in 122 s), "lbfgs" (torch, strong Wolfe line search, through the
@@ -106,6 +109,7 @@ class TrackConfig:
     lr: float = 0.05
     ftol: float = 1e-4
     refine_iterations: int = 30
+    scaling_in_loss: bool = True
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -378,7 +382,8 @@ def track_shooting(physics, p_WM: np.ndarray, mask: np.ndarray, marker_names,
     n = T - skip if keep is None else min(keep, T - skip)
     if n < 1 or skip < 0:  # before any optimisation, not after it
         raise DataError(f"track: nothing to return from step {skip} of {T} (keep = {keep})")
-    scaler = _Scaler(config.fit_scaling)
+    scaler = _Scaler(config.fit_scaling)  # for the returned markers and RMSE
+    opt_scaler = _Scaler(config.fit_scaling and config.scaling_in_loss)  # inside the optimisation
     if config.method == "multiple-shooting":
         from .track_ms import multiple_shooting_window as window_fn
     elif config.optimizer == "gauss-newton":
@@ -404,7 +409,7 @@ def track_shooting(physics, p_WM: np.ndarray, mask: np.ndarray, marker_names,
         u_pd_all.append(u_init[:commit])
         future = tuple(f[k0 + W + 1:] for f in ik_frames) if k0 + W < T else None
         X, U, hist, conv = window_fn(physics, config, x_all[-1], u_init, meas[sl], mask[sl],
-                                     idx, scaler, (committed, future), free_s0=(k0 == 0),
+                                     idx, opt_scaler, (committed, future), free_s0=(k0 == 0),
                                      u_before=u_all[-1] if u_all else None)
         history.append(hist)
         converged &= conv
@@ -427,7 +432,7 @@ def track_shooting(physics, p_WM: np.ndarray, mask: np.ndarray, marker_names,
         from .track_ilqr import refine
 
         X, U, refine_history, converged = refine(
-            physics, config, x_all[0], np.array(u_all), meas, mask, idx.numpy(), scaler,
+            physics, config, x_all[0], np.array(u_all), meas, mask, idx.numpy(), opt_scaler,
             iterations=config.refine_iterations, x_guess=x_ik[0],
             progress=lambda i, c: bar.update())
         x_all, u_all = list(X), list(U)

@@ -300,3 +300,28 @@ def test_multiple_shooting_improves_a_short_window(physics, truth):
     assert res.marker_rmse_m < 0.5 * res.initial_rmse_m
     again = physics.simulate(res.rollout.x[:1], res.rollout.u[None])[0]
     np.testing.assert_allclose(again.x, res.rollout.x, atol=1e-12)
+
+
+def test_scaling_fitted_after_the_optimisation(physics, truth):
+    """scaling_in_loss=False: the optimiser sees raw markers (its torques differ from the joint
+    fit's), and the returned markers, scaling and RMSE are those of a scaling fitted to the
+    returned trajectory."""
+    from gaitdrake import scaling
+
+    p = truth.markers + np.array([0.004, -0.003, 0.002])  # an offset the scaling can absorb
+    mask = np.ones(p.shape[:2], bool)
+    base = TR.TrackConfig(iterations=3, window=10, overlap=0, refine_iterations=2)
+    joint = TR.track_markers(p, mask, MARKERS, physics=physics, config=base, x_ik=truth.x)
+    after = TR.track_markers(p, mask, MARKERS, physics=physics, x_ik=truth.x,
+                             config=dataclasses.replace(base, scaling_in_loss=False))
+    assert np.abs(after.rollout.u - joint.rollout.u).max() > 1e-6
+    ro = after.rollout
+    raw = physics.markers(torch.from_numpy(ro.x[:, :21]))
+    fb = torch.from_numpy(ro.x[:, physics.skeleton.layout.base_xyz_q])
+    abg = scaling.fit(raw[None], fb[None], torch.from_numpy(p)[None], torch.from_numpy(mask)[None])
+    for got, want in zip(after.scaling, abg):
+        np.testing.assert_allclose(got, want[0].numpy(), atol=1e-9)
+    np.testing.assert_allclose(ro.markers, scaling.apply(raw[None], fb[None], *abg)[0].numpy(),
+                               atol=1e-12)
+    d = np.linalg.norm(ro.markers - p, axis=2)
+    assert after.marker_rmse_m == pytest.approx(np.sqrt((d ** 2).mean()), rel=1e-12)
