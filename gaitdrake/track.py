@@ -73,7 +73,15 @@ class TrackConfig:
         compares raw simulated markers (right for data made by our own simulator).
     scaling_in_loss: with fit_scaling, also fit the scaling inside the optimisation (the
         seed model's decoder does); False optimises the raw markers and fits the scaling only
-        to the result.
+        to the result. Measured on one cycle of six synthetic trials (benchmarks/track.py,
+        suffix -rawloss), each tracked on its own body: False gave 0.84 / 1.13 / 0.92 and, on
+        three corpus trials, 1.20 / 0.86 / 1.28 cm, against 0.69 / 0.50 / 1.00 and 2.29 / 0.80 /
+        1.70 cm for True (mean 1.04 against 1.16, worst 1.28 against 2.29: inside the loss the
+        scaling can absorb a pelvis drifting sideways, and on corpus Synth01 the optimiser lets
+        it fall). Windows without and refinement with the scaling: 0.66 and 2.72 cm on the two
+        trials tried. True stays the default: it is the seed's decoder, and the amortisation gap
+        and warm start, which track on a skeleton that is not the subject's, need the scaling
+        to absorb the body; False is the more robust choice for a trial on its own body.
     optimizer: "gauss-newton" (Levenberg-Marquardt on the exact step Jacobians,
         gaitdrake.track_ms; the default: on 60 steps of a synthetic walk, windows of 20 + 10,
         it reached 0.84 cm in 53 s where L-BFGS reached 1.20 cm in 122 s), "lbfgs" (torch, strong Wolfe line search, through the
