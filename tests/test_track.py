@@ -255,6 +255,13 @@ def test_cli_tracks_a_rollout_file_and_rejects_bad_input(physics, truth, tmp_pat
     assert info["marker_rmse_cm"] == pytest.approx(100 * np.sqrt((d ** 2).mean()), rel=1e-9)
     assert info["marker_rmse_cm"] < 1.0
     assert (out / "tracked.rrd").stat().st_size > 0
+    # the scaling fitted only to the result, and a short refinement: the options reach the run
+    rc = main(["track", str(src), "--out", str(tmp_path / "out2"), "--json", "--iterations", "2",
+               "--scaling-after", "--refine-iterations", "2"])
+    assert rc == 0
+    info2 = json.loads(capsys.readouterr().out)
+    assert info2["marker_rmse_cm"] < 1.0 and set(info2["scaling"]) == {"alpha", "beta", "gamma"}
+    assert info2["scaling"] != {"alpha": [1.0] * 3, "beta": [1.0] * 3, "gamma": [0.0] * 3}
 
     assert main(["track", str(tmp_path / "missing.c3d"), "--out", str(out)]) == 2
     assert "missing.c3d: no such file" in capsys.readouterr().err

@@ -1,5 +1,5 @@
 """`gaitdrake track FILE [--cycles N] --out DIR [--json] [--method M] [--iterations K]
-[--refine-iterations K] [--no-scaling]`.
+[--refine-iterations K] [--scaling-after] [--no-scaling]`.
 
 FILE: a motion-capture trial (C3D/TRC, read by gaitdrake.mocap) or a gaitdrake rollout `.npz`
 (its simulated markers are tracked, e.g. to check the tracker on our own physics).
@@ -28,6 +28,9 @@ def register(sub) -> None:
                         "(default: the TrackConfig default; 0 = off)")
     p.add_argument("--no-scaling", action="store_true",
                    help="compare raw simulated markers (no linear scaling fit)")
+    p.add_argument("--scaling-after", action="store_true",
+                   help="optimise the raw markers and fit the scaling only to the result "
+                        "(more robust for a trial on its own body; see TrackConfig)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=_track)
 
@@ -107,6 +110,8 @@ def _track(args) -> int:
         changes["iterations"] = args.iterations
     if args.refine_iterations is not None:
         changes["refine_iterations"] = args.refine_iterations
+    if args.scaling_after:
+        changes["scaling_in_loss"] = False
     if args.no_scaling:
         changes["fit_scaling"] = False
     config = dataclasses.replace(TrackConfig(), **changes)
