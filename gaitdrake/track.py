@@ -17,7 +17,8 @@ by Levenberg-Marquardt on the exact Jacobians (default, gaitdrake.track_ms), or 
 each starting from the state the previous one committed; a window optimises `overlap` extra steps
 it does not commit, so that its last committed velocities are chosen with their consequences in
 view. The torques start from an explicit PD controller toward the IK joint trajectory, which on its
-own usually lands within a few centimetres.
+own usually lands within a few centimetres. The windows are greedy, so the whole trajectory is
+then refined by iterative LQR on the same objective (gaitdrake.track_ilqr, refine_iterations).
 
 Entry points: `track_trial(Trial)` (resampling, gait-cycle selection) and `track_markers(p_WM,
 mask, names)` at the physics rate; both return a `TrackResult`.
