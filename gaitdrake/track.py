@@ -80,7 +80,9 @@ class TrackConfig:
         1.70 cm for True (mean 1.04 against 1.16, worst 1.28 against 2.29: inside the loss the
         scaling can absorb a pelvis drifting sideways, and on corpus Synth01 the optimiser lets
         it fall). Windows without and refinement with the scaling: 0.66 and 2.72 cm on the two
-        trials tried. True stays the default: it is the seed's decoder, and the amortisation gap
+        trials tried. With False the refinement converges more slowly: 80 refinement
+        iterations (converged after 50-55) took Synth01 / Synth03 to 1.14 / 0.97 cm. True stays
+        the default: it is the seed's decoder, and the amortisation gap
         and warm start, which track on a skeleton that is not the subject's, need the scaling
         to absorb the body; False is the more robust choice for a trial on its own body.
     optimizer: "gauss-newton" (Levenberg-Marquardt on the exact step Jacobians,
