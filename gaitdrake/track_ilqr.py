@@ -10,8 +10,8 @@ local LQR solution (Li & Todorov 2004; Tassa et al. 2012), w_k = w̄_k + α k_k 
 which keeps each trial rollout near the nominal one however long the horizon.
 
 Decision variables are tanh-space torques w_k (u_k = τ_max ⊙ tanh(w_k), always within limits, as
-in the windows); the initial state stays the windows' (their first window chose it). The
-objective is the windowed Gauss-Newton objective over the whole trial, cost = r·r with
+in the windows) and, optionally, the initial state (bounded around its guess with the windows'
+prior, minimised through the value function at k = 0). The objective is the windowed Gauss-Newton objective over the whole trial, cost = r·r with
 
     marker:  √(w_marker / (N · 1 cm²)) (x̂_k − x_k)         over the N measured (frame, marker)
     torque:  √(w_torque / (T·15)) u_k/τ_max
@@ -34,6 +34,7 @@ import numpy as np
 
 from .errors import DivergenceError
 from .skeleton import MarkerKinematics
+from .track_ms import limit_violation, scaled_markers
 
 CM2 = 1e-4  # (1 cm)² in m², as in gaitdrake.track
 ALPHAS = (1.0, 0.5, 0.25, 0.1)  # line-search step fractions, tried in order
@@ -82,13 +83,11 @@ class _Objective:
         w_prev_dev = np.zeros(self.L.nu)  # w_{k−1} − w̄_{k−1} (w_{−1} is not a variable)
         try:
             for k in range(T):
-                w = W[k].copy()
-                if K is not None:
-                    dz = np.concatenate([X[k] - Xbar[k], w_prev_dev])
-                    w += K[k] @ dz
-                if K is not None:
-                    w = Wbar[k] + np.clip(w - Wbar[k], -MAX_DW, MAX_DW)
-                    w_prev_dev = w - Wbar[k]
+                w = W[k]
+                if K is not None:  # the change from the nominal, feedback included, is boxed
+                    dev = w - Wbar[k] + K[k] @ np.concatenate([X[k] - Xbar[k], w_prev_dev])
+                    w_prev_dev = np.clip(dev, -MAX_DW, MAX_DW)
+                    w = Wbar[k] + w_prev_dev
                 W_used[k] = w
                 X[k + 1] = self.physics.step_array(X[k][None], (self.lim * np.tanh(w))[None], t=k)[0]
         except DivergenceError:
@@ -96,49 +95,27 @@ class _Objective:
         return (X, W_used) if np.isfinite(X).all() else None
 
     # ------------------------------------------------------------------------------ cost
-    def _scaling(self, p, fb):
-        import torch
-
-        with torch.no_grad():
-            _, abg = self.scaler(torch.from_numpy(p), torch.from_numpy(fb),
-                                 torch.from_numpy(self.meas), torch.from_numpy(self.mask))
-        return tuple(np.asarray(v, dtype=np.float64) for v in abg)
-
     def residual_parts(self, X, W, jacobian: bool = False):
         """Residual blocks of (X [T+1, 42], W [T, 15]); cost = Σ of their squares.
 
         Returns a dict of arrays; with jacobian=True also the marker Jacobians dx̂/dq
-        [T+1, M, 3, 21] of the scaled markers and the scaling used.
+        [T+1, M, 3, 21] of the scaled markers (gaitdrake.track_ms.scaled_markers).
         """
-        L, nq = self.L, self.L.nq
-        if jacobian:
-            pj = [self.fk.positions_and_jacobian(X[k, :nq]) for k in range(self.T + 1)]
-            p = np.array([a[0] for a in pj])[:, self.idx]
-            Jm = np.array([a[1] for a in pj])[:, self.idx]
-        else:
-            p = np.array([self.fk.positions(X[k, :nq]) for k in range(self.T + 1)])[:, self.idx]
-        fb = X[:, L.base_xyz_q]
-        al, be, ga = self._scaling(p, fb)
-        x_hat = al * (p - fb[:, None]) + be * fb[:, None] + ga
+        L = self.L
+        x_hat, _, Jx = scaled_markers(self.fk, L, X, self.idx, self.scaler, self.meas, self.mask,
+                                      jacobian=jacobian)
         un = np.tanh(W)
         du = np.diff(un, axis=0)
         if self.u_prev is not None:
             du = np.concatenate([un[:1] - self.u_prev, du])
-        qj = X[:, L.joint_q]
-        viol = np.maximum(qj - self.sk.joint_upper, 0) - np.maximum(self.sk.joint_lower - qj, 0)
         parts = {
             "marker": self.c_marker * (x_hat - self.meas) * self.mask[..., None],
             "torque": self.c_torque * un,
             "smooth": self.c_smooth * du,
             "power": self.c_power * un * X[1:, L.nq + L.joint_v],
-            "limits": self.c_limits * viol,
+            "limits": self.c_limits * limit_violation(self.sk, X[:, L.joint_q]),
         }
-        if not jacobian:
-            return parts
-        J_fb = np.zeros((3, nq))
-        J_fb[np.arange(3), L.base_xyz_q] = 1.0
-        Jx = al[:, None] * (Jm - J_fb) + be[:, None] * J_fb  # [T+1, M, 3, 21]
-        return parts, Jx, (al, be, ga)
+        return (parts, Jx) if jacobian else parts
 
     def cost(self, X, W) -> float:
         return float(sum(np.sum(v ** 2) for v in self.residual_parts(X, W).values()))
@@ -152,7 +129,7 @@ class _Objective:
         """
         L, nq, nu, T = self.L, self.L.nq, self.L.nu, self.T
         nx, nz = L.nx, L.nx + L.nu
-        parts, Jx, _ = self.residual_parts(X, W, jacobian=True)
+        parts, Jx = self.residual_parts(X, W, jacobian=True)
         lz = np.zeros((T + 1, nz))
         lzz = np.zeros((T + 1, nz, nz))
         lw = np.zeros((T, nu))
@@ -317,7 +294,7 @@ def refine(physics, config, x0, U, meas, mask, idx, scaler, *, iterations: int,
                 mu *= 10.0
                 continue
             kff, Kfb, (d1, d2), (Vz, Vzz) = back
-            da = None
+            da, dz0 = None, np.zeros(nx + L.nu)
             if free:  # minimise V_0(D δa) + prior over δa, D = ∂x0/∂a (diagonal)
                 D = bound * (1.0 - np.tanh(a) ** 2)
                 Jp = c0 * (1.0 - np.tanh(a) ** 2)
@@ -326,9 +303,7 @@ def refine(physics, config, x0, U, meas, mask, idx, scaler, *, iterations: int,
                 da = -np.linalg.solve(H + mu * np.diag(np.diag(H) + 1e-12), g)
                 d1 += da @ g
                 d2 += 0.5 * da @ H @ da
-            dz0 = np.zeros(nx + L.nu)
-            if da is not None:
-                dz0[:nx] = bound * (1.0 - np.tanh(a) ** 2) * da
+                dz0[:nx] = D * da
             dW = _linear_step(A, Bw, kff, Kfb, dz0)
             box = min(1.0, MAX_DA / max(np.abs(da).max(), 1e-300)) if da is not None else 1.0
             for alpha in (box * f for f in ALPHAS):

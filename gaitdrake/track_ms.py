@@ -26,6 +26,41 @@ CM2 = 1e-4  # (1 cm)² in m², as in gaitdrake.track
 MAX_STEP = 0.3  # largest change of a tanh-space parameter per Gauss-Newton step
 
 
+def scaled_markers(fk, layout, X, idx, scaler, meas, mask, context=None, jacobian=False):
+    """Simulated markers after the linear scaling, with the scaling's exact Jacobian in q.
+
+    fk: MarkerKinematics; X [R, 42] states; idx [M] model marker indices; scaler: a
+    gaitdrake.track._Scaler, fitted on (these rows, meas [R, M, 3], mask [R, M]) and `context`.
+    Returns x̂ [R, M, 3] (m), (α, β, γ) [3] each, and with jacobian ∂x̂/∂q [R, M, 3, 21] at that
+    scaling held fixed (variable projection), else None: ∂x̂/∂q = α (J_m − J_fb) + β J_fb.
+    """
+    import torch
+
+    nq = layout.nq
+    if jacobian:
+        pj = [fk.positions_and_jacobian(x[:nq]) for x in X]
+        p = np.array([a[0] for a in pj])[:, idx]
+    else:
+        p = np.array([fk.positions(x[:nq]) for x in X])[:, idx]
+    fb = X[:, layout.base_xyz_q]
+    with torch.no_grad():
+        _, abg = scaler(torch.from_numpy(p), torch.from_numpy(fb), torch.from_numpy(meas),
+                        torch.from_numpy(mask), context)
+    al, be, ga = (np.asarray(v, dtype=np.float64) for v in abg)
+    x_hat = al * (p - fb[:, None]) + be * fb[:, None] + ga
+    if not jacobian:
+        return x_hat, (al, be, ga), None
+    J_fb = np.zeros((3, nq))
+    J_fb[np.arange(3), layout.base_xyz_q] = 1.0
+    Jm = np.array([a[1] for a in pj])[:, idx]  # [R, M, 3, 21]
+    return x_hat, (al, be, ga), al[:, None] * (Jm - J_fb) + be[:, None] * J_fb
+
+
+def limit_violation(skeleton, qj: np.ndarray) -> np.ndarray:
+    """qj [..., 15] joint angles (rad) -> signed violation of the joint limits (rad, 0 inside)."""
+    return np.maximum(qj - skeleton.joint_upper, 0) - np.maximum(skeleton.joint_lower - qj, 0)
+
+
 class _Residuals:
     """Residuals of one window and their Jacobian. See gauss_newton_window for the arguments."""
 
@@ -79,27 +114,11 @@ class _Residuals:
 
     def __call__(self, X, U, theta, S=None):
         """Residual vector r (cost = r·r) and, when S is given, J = ∂r/∂θ [len(r), P]."""
-        import torch
-
         L, cfg, nu = self.L, self.config, self.L.nu
         jac = S is not None
-        ps, Js = [], []
-        for k in self.rows:
-            if jac:
-                p, Jp = self.fk.positions_and_jacobian(X[k, :L.nq])
-                Js.append(Jp[self.idx])
-            else:
-                p = self.fk.positions(X[k, :L.nq])
-            ps.append(p[self.idx])
-        p = np.array(ps)
-        fb = X[self.rows][:, L.base_xyz_q]
         meas, mask = self.meas[self.rows], self.mask[self.rows]
-        with torch.no_grad():
-            _, (al, be, ga) = self.scaler(torch.from_numpy(p), torch.from_numpy(fb),
-                                          torch.from_numpy(meas), torch.from_numpy(mask),
-                                          self.context)
-        al, be, ga = (np.asarray(v, dtype=np.float64) for v in (al, be, ga))
-        x_hat = al * (p - fb[:, None]) + be * fb[:, None] + ga
+        x_hat, _, Jx = scaled_markers(self.fk, L, X[self.rows], self.idx, self.scaler, meas, mask,
+                                      self.context, jacobian=jac)
         cm = math.sqrt(cfg.w_marker / CM2 / max(1, int(mask.sum())))
         res = [cm * (x_hat - meas)[mask].ravel()]
         un = U / self.lim
@@ -114,7 +133,7 @@ class _Residuals:
         cp = math.sqrt(cfg.w_power / un.size)
         res.append(cp * (un * vj).ravel())
         qj = X[:, L.joint_q]
-        viol = np.maximum(qj - self.sk.joint_upper, 0) - np.maximum(self.sk.joint_lower - qj, 0)
+        viol = limit_violation(self.sk, qj)
         cl = math.sqrt(cfg.w_limits / viol.size)
         res.append(cl * viol.ravel())
         if self.free_s0:
@@ -124,11 +143,7 @@ class _Residuals:
         r = np.concatenate(res)
         if not jac:
             return r, None
-        # marker rows: ∂x̂/∂q = α (J_m − J_fb) + β J_fb, then through S_q
-        J_fb = np.zeros((3, L.nq))
-        J_fb[np.arange(3), L.base_xyz_q] = 1.0
-        Jm = np.array(Js)  # [R, M, 3, 21]
-        Jx = al[:, None] * (Jm - J_fb) + be[:, None] * J_fb
+        # marker rows: ∂x̂/∂q through S_q
         Jr = np.einsum("rmcq,rqp->rmcp", Jx, S[self.rows, :L.nq])[mask].reshape(-1, self.P) * cm
         w = self.unpack(theta)[3]
         dun = (1 - np.tanh(w) ** 2)  # ∂(u/τ_max)/∂w [W, 15]
