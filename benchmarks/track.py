@@ -12,7 +12,8 @@ Methods: gauss-newton (shooting, Levenberg-Marquardt), lbfgs (shooting, torch), 
 multiple-shooting (per window, SNOPT); each followed by the whole-trial iLQR refinement
 (TrackConfig.refine_iterations) unless suffixed "-windows" (e.g. gauss-newton-windows);
 suffix "-rawloss" optimises the raw markers and fits the scaling afterwards
-(TrackConfig.scaling_in_loss = False).
+(TrackConfig.scaling_in_loss = False); suffix "-staged" does that with 80 refinement
+iterations, then polishes with 30 more with the scaling in the loss (polish_iterations).
 The cycle runs gauss-newton-windows and gauss-newton by default: the refinement's effect, side
 by side.
 """
@@ -35,6 +36,9 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 
 def method_config(name: str, base):
+    if name.endswith("-staged"):  # raw-loss windows and 80 refinement its, then 30 with the scaling
+        return method_config(name[:-len("-staged")], dataclasses.replace(
+            base, scaling_in_loss=False, refine_iterations=80, polish_iterations=30))
     if name.endswith("-rawloss"):  # optimise the raw markers; the scaling is fitted afterwards
         return method_config(name[:-len("-rawloss")], dataclasses.replace(base, scaling_in_loss=False))
     if name.endswith("-windows"):  # the windows alone, without the whole-trial refinement
@@ -42,6 +46,21 @@ def method_config(name: str, base):
     if name == "multiple-shooting":
         return dataclasses.replace(base, method="multiple-shooting")
     return dataclasses.replace(base, method="shooting", optimizer=name)
+
+
+def parse_settings(items) -> dict:
+    """["w_torque=0.01", ...] -> {"w_torque": 0.01}, typed as the TrackConfig field's default."""
+    from gaitdrake.track import TrackConfig
+
+    defaults = dataclasses.asdict(TrackConfig())
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key not in defaults:
+            raise SystemExit(f"--set {item!r}: expected FIELD=VALUE with FIELD a TrackConfig field")
+        kind = type(defaults[key])
+        out[key] = (value.lower() in ("1", "true", "yes")) if kind is bool else kind(value)
+    return out
 
 
 def short_problem(physics, methods, iterations: int) -> dict:
@@ -99,7 +118,7 @@ def cycle_problem(physics, methods, config_changes: dict, save_dir=None, spec=TR
     out = {"trial": trial.source, "height_m": height, "mass_kg": mass, "speed_m_s": speed,
            "cadence_steps_per_min": cadence}
     for m in methods:
-        config = method_config(m, dataclasses.replace(TR.TrackConfig(), **config_changes))
+        config = dataclasses.replace(method_config(m, TR.TrackConfig()), **config_changes)
         t = time.perf_counter()
         res = TR.track_trial(trial, physics=physics(subject), config=config, cycles=1)
         sec = time.perf_counter() - t
@@ -118,6 +137,7 @@ def cycle_problem(physics, methods, config_changes: dict, save_dir=None, spec=TR
                   "frame_rmse_cm_every_10": np.round(100 * per_frame[::10], 2).tolist(),
                   "window_final_cost": [round(h[-1], 4) for h in res.history],
                   "refine_cost": [round(c, 4) for c in res.refine_history],
+                  "polish_cost": [round(c, 4) for c in res.polish_history],
                   "meets_1cm": bool(res.marker_rmse_m <= 0.01)}
         print(f"gait cycle ({ro.u.shape[0]} steps) {m:18s} RMSE {100 * res.marker_rmse_m:.2f} cm "
               f"(warm start {100 * res.initial_rmse_m:.2f} cm, worst frame "
@@ -137,6 +157,8 @@ def main(argv=None) -> int:
     ap.add_argument("--window", type=int, default=None)
     ap.add_argument("--overlap", type=int, default=None)
     ap.add_argument("--iterations", type=int, default=None)
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a TrackConfig field of every method (e.g. w_torque=0.01)")
     ap.add_argument("--save", type=Path, default=None, help="write the tracked cycles here (.npz)")
     ap.add_argument("--trials", type=int, default=1, choices=range(1, len(TRIALS) + 1),
                     help="synthetic trials of the cycle problem (1 = the reference only)")
@@ -154,6 +176,7 @@ def main(argv=None) -> int:
     if not args.skip_cycle:
         changes = {k: v for k, v in (("window", args.window), ("overlap", args.overlap),
                                      ("iterations", args.iterations)) if v is not None}
+        changes.update(parse_settings(args.set))
         methods = args.cycle_methods.split(",")
         bodies = {}
 

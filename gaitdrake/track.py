@@ -99,6 +99,13 @@ class TrackConfig:
         1.00 cm in 16-27 iterations (~40-60 s more per cycle), where a second pass of windows
         had reached only 1.53 cm on the first; on the first trials of three corpus subjects
         (--corpus-trials 3) 3.41 / 1.97 / 3.05 cm to 2.29 / 0.80 / 1.70 cm.
+    polish_iterations: with scaling_in_loss False (and fit_scaling), after the raw-loss
+        refinement, iterations of a second refinement with the scaling in the loss: the
+        physically held trajectory, fitted on the reported metric. On the same six cycles
+        (benchmark suffix -staged: 80 refinement + 30 polish iterations) 0.84 / 1.13 / 0.91 and
+        1.04 / 0.86 / 0.96 cm (raw loss alone 0.84 / 1.13 / 0.92 and 1.20 / 0.86 / 1.28 cm with
+        30 refinement iterations); the polish itself converges in 1-27 iterations at a local
+        minimum near its start. 0 (default) turns it off.
     """
 
     method: str = "shooting"
@@ -121,6 +128,7 @@ class TrackConfig:
     ftol: float = 1e-4
     refine_iterations: int = 30
     scaling_in_loss: bool = True
+    polish_iterations: int = 0
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -128,9 +136,9 @@ class TrackConfig:
         if self.optimizer not in OPTIMIZERS:
             raise ConfigError(f"track optimizer {self.optimizer!r}: expected one of {OPTIMIZERS}")
         if (self.iterations < 0 or self.window < 1 or self.overlap < 0 or self.lead_in < 0
-                or self.refine_iterations < 0):
-            raise ConfigError("track iterations, refine_iterations, overlap and lead_in must be "
-                              ">= 0, window >= 1")
+                or self.refine_iterations < 0 or self.polish_iterations < 0):
+            raise ConfigError("track iterations, refine_iterations, polish_iterations, overlap and "
+                              "lead_in must be >= 0, window >= 1")
         for name in ("w_marker", "w_torque", "w_power", "w_smooth", "w_limits", "w_s0", "s0_q_bound",
                      "s0_v_bound", "kp", "lr", "ftol"):
             if not getattr(self, name) >= 0:
@@ -149,7 +157,9 @@ class TrackResult:
     initial_rmse_m: the same RMSE for the warm-start (PD) torques replayed open loop from the IK
         initial state (for a single window, exactly the warm start before optimisation);
     history: per window, the loss after each iteration; method: which method made it;
-    refine_history: the whole-trial refinement's cost after each iteration ([] without it).
+    refine_history: the whole-trial refinement's cost after each iteration ([] without it);
+    polish_history: the same for the polishing refinement with the scaling in the loss
+        (config.polish_iterations; [] without it).
     """
 
     rollout: Rollout
@@ -161,6 +171,7 @@ class TrackResult:
     method: str
     history: list = field(default_factory=list)
     refine_history: list = field(default_factory=list)
+    polish_history: list = field(default_factory=list)
 
 
 # ---------------------------------------------------------------------------------- input checks
@@ -410,7 +421,8 @@ def track_shooting(physics, p_WM: np.ndarray, mask: np.ndarray, marker_names,
                      torch.from_numpy(meas), torch.from_numpy(mask))
     committed = None  # (p_sim, p_fb, meas, mask) tensors of committed frames
     k0 = 0
-    bar = tqdm(total=math.ceil(T / config.window) + config.refine_iterations, desc="track",
+    polish = config.polish_iterations if scaler.enabled and not opt_scaler.enabled else 0
+    bar = tqdm(total=math.ceil(T / config.window) + config.refine_iterations + polish, desc="track",
                unit="it", disable=not progress, leave=False)
     while k0 < T:
         commit = min(config.window, T - k0)
@@ -447,6 +459,14 @@ def track_shooting(physics, p_WM: np.ndarray, mask: np.ndarray, marker_names,
             iterations=config.refine_iterations, x_guess=x_ik[0],
             progress=lambda i, c: bar.update())
         x_all, u_all = list(X), list(U)
+    polish_history = []
+    if polish:  # the raw-loss result, polished on the reported metric (scaling in the loss)
+        from .track_ilqr import refine
+
+        X, U, polish_history, converged = refine(
+            physics, config, x_all[0], np.array(u_all), meas, mask, idx.numpy(), scaler,
+            iterations=polish, x_guess=x_ik[0], progress=lambda i, c: bar.update())
+        x_all, u_all = list(X), list(U)
     bar.close()
     u = np.array(u_all)[skip:skip + n]
     meas, mask = meas[skip:skip + n + 1], mask[skip:skip + n + 1]
@@ -458,7 +478,7 @@ def track_shooting(physics, p_WM: np.ndarray, mask: np.ndarray, marker_names,
     return TrackResult(rollout=rollout, marker_rmse_m=rmse, converged=bool(converged),
                        seconds=time.perf_counter() - t_start, scaling=scale,
                        initial_rmse_m=init_rmse, method=config.method, history=history,
-                       refine_history=refine_history)
+                       refine_history=refine_history, polish_history=polish_history)
 
 
 def marker_rmse(x_hat: np.ndarray, meas: np.ndarray, mask: np.ndarray) -> float:

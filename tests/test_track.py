@@ -332,3 +332,30 @@ def test_scaling_fitted_after_the_optimisation(physics, truth):
                                atol=1e-12)
     d = np.linalg.norm(ro.markers - p, axis=2)
     assert after.marker_rmse_m == pytest.approx(np.sqrt((d ** 2).mean()), rel=1e-12)
+
+
+def test_polish_with_the_scaling_after_a_raw_loss_refinement(physics, truth):
+    """polish_iterations: the raw-loss result is refined further on the reported metric (scaling
+    in the loss). The raw stage is unchanged, the polish's cost never rises, it lowers the
+    scaled RMSE the raw stage left, and it is a no-op when the scaling is already in the loss."""
+    p = truth.markers + np.array([0.004, -0.003, 0.002])
+    mask = np.ones(p.shape[:2], bool)
+    base = TR.TrackConfig(iterations=3, window=10, overlap=0, refine_iterations=2,
+                          scaling_in_loss=False)
+    after = TR.track_markers(p, mask, MARKERS, physics=physics, config=base, x_ik=truth.x)
+    polished = TR.track_markers(p, mask, MARKERS, physics=physics, x_ik=truth.x,
+                                config=dataclasses.replace(base, polish_iterations=3))
+    assert after.polish_history == []
+    assert polished.refine_history == after.refine_history
+    hist = polished.polish_history
+    assert len(hist) in range(2, 5)  # the start, then at most 3 iterations, at least one taken
+    assert all(b <= a for a, b in zip(hist, hist[1:]))
+    assert polished.marker_rmse_m < after.marker_rmse_m
+    again = physics.simulate(polished.rollout.x[:1], polished.rollout.u[None])[0]
+    np.testing.assert_allclose(again.x, polished.rollout.x, atol=1e-12)
+    joint = TR.track_markers(p, mask, MARKERS, physics=physics, x_ik=truth.x,
+                             config=dataclasses.replace(base, scaling_in_loss=True,
+                                                        polish_iterations=3))
+    assert joint.polish_history == []
+    with pytest.raises(ConfigError, match="polish_iterations"):
+        TR.TrackConfig(polish_iterations=-1)
