@@ -13,7 +13,8 @@ multiple-shooting (per window, SNOPT); each followed by the whole-trial iLQR ref
 (TrackConfig.refine_iterations) unless suffixed "-windows" (e.g. gauss-newton-windows);
 suffix "-rawloss" optimises the raw markers and fits the scaling afterwards
 (TrackConfig.scaling_in_loss = False); suffix "-staged" does that with 80 refinement
-iterations, then polishes with 30 more with the scaling in the loss (polish_iterations).
+iterations, then polishes with 30 more with the scaling in the loss (polish_iterations);
+suffix "-ownbody" applies the own-body preset of `gaitdrake track` (track.preset_config).
 The cycle runs gauss-newton-windows and gauss-newton by default: the refinement's effect, side
 by side.
 """
@@ -36,6 +37,11 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 
 def method_config(name: str, base):
+    if name.endswith("-ownbody"):  # the "own-body" preset of gaitdrake track (preset_config)
+        own, default = preset("own-body"), preset("generic")
+        changes = {f.name: getattr(own, f.name) for f in dataclasses.fields(own)
+                   if getattr(own, f.name) != getattr(default, f.name)}
+        return method_config(name[:-len("-ownbody")], dataclasses.replace(base, **changes))
     if name.endswith("-staged"):  # raw-loss windows and 80 refinement its, then 30 with the scaling
         return method_config(name[:-len("-staged")], dataclasses.replace(
             base, scaling_in_loss=False, refine_iterations=80, polish_iterations=30))
@@ -46,6 +52,12 @@ def method_config(name: str, base):
     if name == "multiple-shooting":
         return dataclasses.replace(base, method="multiple-shooting")
     return dataclasses.replace(base, method="shooting", optimizer=name)
+
+
+def preset(name: str):
+    from gaitdrake.track import preset_config
+
+    return preset_config(name)
 
 
 def parse_settings(items) -> dict:

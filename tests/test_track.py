@@ -257,9 +257,10 @@ def test_cli_tracks_a_rollout_file_and_rejects_bad_input(physics, truth, tmp_pat
     assert (out / "tracked.rrd").stat().st_size > 0
     # the scaling fitted only to the result, and a short refinement: the options reach the run
     rc = main(["track", str(src), "--out", str(tmp_path / "out2"), "--json", "--iterations", "2",
-               "--scaling-after", "--refine-iterations", "2"])
+               "--scaling-after", "--refine-iterations", "2", "--polish-iterations", "1"])
     assert rc == 0
     info2 = json.loads(capsys.readouterr().out)
+    assert info["preset"] == info2["preset"] == "own-body"  # the rollout records its body
     assert info2["marker_rmse_cm"] < 1.0 and set(info2["scaling"]) == {"alpha", "beta", "gamma"}
     assert info2["scaling"] != {"alpha": [1.0] * 3, "beta": [1.0] * 3, "gamma": [0.0] * 3}
 
@@ -359,3 +360,12 @@ def test_polish_with_the_scaling_after_a_raw_loss_refinement(physics, truth):
     assert joint.polish_history == []
     with pytest.raises(ConfigError, match="polish_iterations"):
         TR.TrackConfig(polish_iterations=-1)
+
+
+def test_presets():
+    """"generic" is the defaults; "own-body" fits raw markers, then polishes with the scaling."""
+    assert TR.preset_config("generic") == TR.TrackConfig()
+    own = TR.preset_config("own-body")
+    assert not own.scaling_in_loss and own.fit_scaling and own.polish_iterations > 0
+    with pytest.raises(ConfigError, match="preset 'tight'"):
+        TR.preset_config("tight")

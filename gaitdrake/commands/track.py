@@ -1,8 +1,10 @@
-"""`gaitdrake track FILE [--cycles N] --out DIR [--json] [--method M] [--iterations K]
-[--refine-iterations K] [--scaling-after] [--no-scaling]`.
+"""`gaitdrake track FILE [--cycles N] --out DIR [--json] [--preset P] [--method M]
+[--iterations K] [--refine-iterations K] [--polish-iterations K] [--scaling-after] [--no-scaling]`.
 
 FILE: a motion-capture trial (C3D/TRC, read by gaitdrake.mocap) or a gaitdrake rollout `.npz`
 (its simulated markers are tracked, e.g. to check the tracker on our own physics).
+The preset (gaitdrake.track.preset_config) is "own-body" when the trial records the subject's
+height and mass (the skeleton is scaled to them), "generic" otherwise; options override it.
 Writes DIR/tracked.npz (Rollout with `measured`), DIR/track.json and DIR/tracked.rrd.
 """
 from __future__ import annotations
@@ -19,6 +21,9 @@ def register(sub) -> None:
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.add_argument("--cycles", type=int, default=None,
                    help="track only the first N gait cycles (default: the whole trial)")
+    p.add_argument("--preset", choices=("own-body", "generic"), default=None,
+                   help="tracking preset (default: own-body when the trial records height and "
+                        "mass, else generic; see gaitdrake.track.preset_config)")
     p.add_argument("--method", choices=("shooting", "multiple-shooting"), default=None,
                    help="optimisation method (default: the TrackConfig default)")
     p.add_argument("--iterations", type=int, default=None,
@@ -26,6 +31,9 @@ def register(sub) -> None:
     p.add_argument("--refine-iterations", type=int, default=None,
                    help="whole-trial iLQR refinement iterations after the windows "
                         "(default: the TrackConfig default; 0 = off)")
+    p.add_argument("--polish-iterations", type=int, default=None,
+                   help="with the scaling fitted after: refinement iterations with the scaling "
+                        "in the loss at the end (default: the preset's)")
     p.add_argument("--no-scaling", action="store_true",
                    help="compare raw simulated markers (no linear scaling fit)")
     p.add_argument("--scaling-after", action="store_true",
@@ -100,9 +108,10 @@ def _track(args) -> int:
     import dataclasses
 
     from ..errors import DataError
-    from ..track import TrackConfig, track_trial
+    from ..track import preset_config, track_trial
 
     trial = read_input(args.file)
+    preset = args.preset or ("own-body" if trial.height_m and trial.mass_kg else "generic")
     changes = {}
     if args.method:
         changes["method"] = args.method
@@ -110,11 +119,13 @@ def _track(args) -> int:
         changes["iterations"] = args.iterations
     if args.refine_iterations is not None:
         changes["refine_iterations"] = args.refine_iterations
+    if args.polish_iterations is not None:
+        changes["polish_iterations"] = args.polish_iterations
     if args.scaling_after:
         changes["scaling_in_loss"] = False
     if args.no_scaling:
         changes["fit_scaling"] = False
-    config = dataclasses.replace(TrackConfig(), **changes)
+    config = dataclasses.replace(preset_config(preset), **changes)
     if args.out.exists() and not args.out.is_dir():
         raise DataError(f"{args.out}: exists and is not a directory")
     result = track_trial(trial, config=config, cycles=args.cycles, progress=True)
@@ -122,11 +133,14 @@ def _track(args) -> int:
     result.rollout.save(args.out / "tracked.npz")
     cycles = args.cycles if args.cycles is not None else _count_cycles(trial)
     info = summary(result, trial, cycles)
+    info["preset"] = preset
     from ..recording import record_rollouts
 
     losses = {f"track_loss_window_{i}": np.asarray(h) for i, h in enumerate(result.history)}
     if result.refine_history:
         losses["track_loss_refine"] = np.asarray(result.refine_history)
+    if result.polish_history:
+        losses["track_loss_polish"] = np.asarray(result.polish_history)
     record_rollouts(args.out / "tracked.rrd", [result.rollout], names=["tracked"], losses=losses)
     info["recording"] = str(args.out / "tracked.rrd")
     (args.out / "track.json").write_text(json.dumps(info, indent=2))
