@@ -50,41 +50,26 @@ class TrackConfig:
     iterations: per window: Gauss-Newton Jacobian evaluations, L-BFGS iterations (5 per chunk),
         Adam steps, or a tenth of SNOPT's major iterations for multiple shooting.
     window: steps per shooting window; overlap: extra look-ahead steps optimised but not committed.
-        Measured on one synthetic gait cycle (benchmarks/track.py), with the present weights:
-        20/20 -> 1.60 cm (48 s; 1.55 cm in 74 s with 30 iterations), 20/40 -> 2.27 cm,
-        10/30 -> 1.68 cm; with the old weak torque weights 20/10 -> 2.92 cm, 20/20 -> 1.96 cm
-        (375 s), 15/25 -> 1.79 cm (674 s). Computing the IK over the whole trial instead of
-        the cut made it 1.91 cm (one run), so the cut's own IK stays; a second pass over all
-        windows from the first pass's torques reached 1.53 cm in 107 s (not kept: 0.07 cm
-        for twice the time).
+        Measured on one synthetic gait cycle (benchmarks/track.py, windows alone): 20/20 ->
+        1.60 cm, 20/40 -> 2.27 cm, 10/30 -> 1.68 cm; 30 iterations 1.55 cm (74 s against 48 s);
+        IK over the whole trial rather than the cut 1.91 cm; a second pass of windows 1.53 cm.
     lead_in: steps tracked before the selected gait cycles (track_trial), neither returned nor
         scored. 0 by default: 20 made the same cycle worse (3.60 cm) in the one run measured.
-    w_*: loss weights (see the module docstring for the normalisation of each term). w_torque
-        0.1 and w_smooth 10 (were 1e-3 and 1e-2): on two 100-frame windows of the built-in
-        corpus the weak weights fitted the markers no better (1.70 / 3.52 cm against 1.66 /
-        3.11 cm) with torques jumping by 0.45-0.73 τ_max RMS from step to step (now 0.10-0.17),
-        torques no controller could imitate (gaitdrake.warmstart). w_s0 pulls
-        s₀ toward its guess, mean ((s₀ − s_ik)/bound)²: contact makes some initial velocities
-        (e.g. the ankles of a planted foot) nearly invisible in the markers, and unpulled they
-        drift to their bounds.
+    w_*: loss weights (the module docstring has each term's normalisation). w_torque 0.1 and
+        w_smooth 10 (were 1e-3 and 1e-2, which fitted two corpus windows no better and made
+        torques jump by 0.45-0.73 τ_max RMS per step, beyond imitation by gaitdrake.warmstart).
+        w_s0 pulls s₀ toward its guess, mean ((s₀ − s_ik)/bound)²: contact makes some initial
+        velocities (a planted foot's ankles) nearly invisible in the markers.
     s0_q_bound: max |q₀ − q_ik| (rad for angles, m for the pelvis position);
     s0_v_bound: max |v₀ − v_ik| (rad/s, m/s).
     kp: gain of the PD warm start (N m/rad); the model's implicit joint damping supplies the D term.
     fit_scaling: fit the per-axis scaling (α, β, γ) of gaitdrake.scaling to the result; False
         compares raw simulated markers (right for data made by our own simulator).
     scaling_in_loss: with fit_scaling, also fit the scaling inside the optimisation (the
-        seed model's decoder does); False optimises the raw markers and fits the scaling only
-        to the result. Measured on one cycle of six synthetic trials (benchmarks/track.py,
-        suffix -rawloss), each tracked on its own body: False gave 0.84 / 1.13 / 0.92 and, on
-        three corpus trials, 1.20 / 0.86 / 1.28 cm, against 0.69 / 0.50 / 1.00 and 2.29 / 0.80 /
-        1.70 cm for True (mean 1.04 against 1.16, worst 1.28 against 2.29: inside the loss the
-        scaling can absorb a pelvis drifting sideways, and on corpus Synth01 the optimiser lets
-        it fall). Windows without and refinement with the scaling: 0.66 and 2.72 cm on the two
-        trials tried. With False the refinement converges more slowly: 80 refinement
-        iterations (converged after 50-55) took Synth01 / Synth03 to 1.14 / 0.97 cm. True stays
-        the default: it is the seed's decoder, and the amortisation gap
-        and warm start, which track on a skeleton that is not the subject's, need the scaling
-        to absorb the body; False is the more robust choice for a trial on its own body.
+        seed model's decoder does; the default, which the amortisation gap and warm start need,
+        as they track on a skeleton that is not the subject's); False optimises the raw markers
+        and fits the scaling only to the result (on its own body, it keeps the optimiser from
+        letting the pelvis fall sideways behind the scaling: see preset_config and README).
     optimizer: "gauss-newton" (Levenberg-Marquardt on the exact step Jacobians,
         gaitdrake.track_ms; the default: on 60 steps of a synthetic walk, windows of 20 + 10,
         it reached 0.84 cm in 53 s where L-BFGS reached 1.20 cm in 122 s), "lbfgs" (torch, strong Wolfe line search, through the
@@ -94,18 +79,12 @@ class TrackConfig:
     refine_iterations: after the windows, iterations of the whole-trial iLQR refinement
         (gaitdrake.track_ilqr: the same objective over the whole trial, the initial state free
         as in the first window); 0 turns it off. The windows are greedy, so drift builds up
-        across them. On one gait cycle of three synthetic trials (benchmarks/track.py
-        --trials 3, one core) it took the windows' 1.60 / 1.50 / 2.06 cm to 0.69 / 0.50 /
-        1.00 cm in 16-27 iterations (~40-60 s more per cycle), where a second pass of windows
-        had reached only 1.53 cm on the first; on the first trials of three corpus subjects
-        (--corpus-trials 3) 3.41 / 1.97 / 3.05 cm to 2.29 / 0.80 / 1.70 cm.
+        across them: on one gait cycle of six synthetic trials it took the windows' mean 2.27
+        cm to 1.16 cm (16-28 iterations, ~40-60 s more per cycle; README).
     polish_iterations: with scaling_in_loss False (and fit_scaling), after the raw-loss
         refinement, iterations of a second refinement with the scaling in the loss: the
-        physically held trajectory, fitted on the reported metric. On the same six cycles
-        (benchmark suffix -staged: 80 refinement + 30 polish iterations) 0.84 / 1.13 / 0.91 and
-        1.04 / 0.86 / 0.96 cm (raw loss alone 0.84 / 1.13 / 0.92 and 1.20 / 0.86 / 1.28 cm with
-        30 refinement iterations); the polish itself converges in 1-27 iterations at a local
-        minimum near its start. 0 (default) turns it off.
+        physically held trajectory, fitted on the reported metric (1.20 -> 1.04 cm on corpus
+        Synth01; it converges in 1-27 iterations near its start). 0 (default) turns it off.
     """
 
     method: str = "shooting"
