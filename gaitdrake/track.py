@@ -83,8 +83,9 @@ class TrackConfig:
         cm to 1.16 cm (16-28 iterations, ~40-60 s more per cycle; README).
     polish_iterations: with scaling_in_loss False (and fit_scaling), after the raw-loss
         refinement, iterations of a second refinement with the scaling in the loss: the
-        physically held trajectory, fitted on the reported metric (1.20 -> 1.04 cm on corpus
-        Synth01; it converges in 1-27 iterations near its start). 0 (default) turns it off.
+        physically held trajectory, fitted on the reported metric (on corpus Synth01, 80
+        raw-loss refinement iterations left 1.14 cm and the polish 1.04 cm; it converges in 1-27
+        iterations near its start). 0 (default) turns it off.
     """
 
     method: str = "shooting"
