@@ -169,6 +169,8 @@ def main(argv=None) -> int:
     ap.add_argument("--window", type=int, default=None)
     ap.add_argument("--overlap", type=int, default=None)
     ap.add_argument("--iterations", type=int, default=None)
+    ap.add_argument("--workers", type=int, default=0,
+                    help="physics worker processes (0: in-process, one core; 2: both cores)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a TrackConfig field of every method (e.g. w_torque=0.01)")
     ap.add_argument("--save", type=Path, default=None, help="write the tracked cycles here (.npz)")
@@ -179,9 +181,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     from gaitdrake.physics import Physics
 
-    physics = Physics(workers=0)
+    physics = Physics(workers=args.workers)
     result = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
-                          "load_avg_start": os.getloadavg()}}
+                          "load_avg_start": os.getloadavg(), "workers": args.workers}}
     short_methods = (args.short_methods or args.methods).split(",")
     if not args.skip_short:
         result["short"] = short_problem(physics, short_methods, args.short_iterations)
@@ -199,7 +201,7 @@ def main(argv=None) -> int:
             if key == (physics.subject.height_m, physics.subject.mass_kg):
                 return physics
             if key not in bodies:
-                bodies[key] = Physics(Subject(*key), workers=0)
+                bodies[key] = Physics(Subject(*key), workers=args.workers)
             return bodies[key]
 
         result["cycle"] = cycle_problem(physics_for, methods, changes, args.save, TRIALS[0])
