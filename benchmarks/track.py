@@ -165,6 +165,8 @@ def main(argv=None) -> int:
     ap.add_argument("--cycle-methods", default="gauss-newton-windows,gauss-newton", help="methods of the gait cycle")
     ap.add_argument("--skip-short", action="store_true")
     ap.add_argument("--skip-cycle", action="store_true")
+    ap.add_argument("--skip-reference", action="store_true",
+                    help="of the cycles, skip the reference trial (e.g. with --corpus-trials)")
     ap.add_argument("--short-iterations", type=int, default=15)
     ap.add_argument("--window", type=int, default=None)
     ap.add_argument("--overlap", type=int, default=None)
@@ -204,7 +206,8 @@ def main(argv=None) -> int:
                 bodies[key] = Physics(Subject(*key), workers=args.workers)
             return bodies[key]
 
-        result["cycle"] = cycle_problem(physics_for, methods, changes, args.save, TRIALS[0])
+        if not args.skip_reference:
+            result["cycle"] = cycle_problem(physics_for, methods, changes, args.save, TRIALS[0])
         more = list(TRIALS[1:args.trials]) + corpus_specs(args.corpus_trials)
         if more:
             result["more_cycles"] = [cycle_problem(physics_for, methods, changes, args.save, t)

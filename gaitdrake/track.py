@@ -59,7 +59,11 @@ class TrackConfig:
         w_smooth 10 (were 1e-3 and 1e-2, which fitted two corpus windows no better and made
         torques jump by 0.45-0.73 τ_max RMS per step, beyond imitation by gaitdrake.warmstart).
         w_s0 pulls s₀ toward its guess, mean ((s₀ − s_ik)/bound)²: contact makes some initial
-        velocities (a planted foot's ankles) nearly invisible in the markers.
+        velocities (a planted foot's ankles) nearly invisible in the markers. w_saturation
+        (refinement only, gaitdrake.track_ilqr): pulls tanh-space torques back from beyond
+        |w| = 3, where a torque is frozen at its limit with no gradient left (7 % of the
+        entries sat at |w| > 5 in a raw-loss fit of corpus Synth01, which it took from 1.10 to
+        0.96 cm).
     s0_q_bound: max |q₀ − q_ik| (rad for angles, m for the pelvis position);
     s0_v_bound: max |v₀ − v_ik| (rad/s, m/s).
     kp: gain of the PD warm start (N m/rad); the model's implicit joint damping supplies the D term.
@@ -109,6 +113,7 @@ class TrackConfig:
     refine_iterations: int = 30
     scaling_in_loss: bool = True
     polish_iterations: int = 0
+    w_saturation: float = 0.0
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -119,7 +124,8 @@ class TrackConfig:
                 or self.refine_iterations < 0 or self.polish_iterations < 0):
             raise ConfigError("track iterations, refine_iterations, polish_iterations, overlap and "
                               "lead_in must be >= 0, window >= 1")
-        for name in ("w_marker", "w_torque", "w_power", "w_smooth", "w_limits", "w_s0", "s0_q_bound",
+        for name in ("w_marker", "w_torque", "w_power", "w_smooth", "w_limits", "w_s0",
+                     "w_saturation", "s0_q_bound",
                      "s0_v_bound", "kp", "lr", "ftol"):
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"track {name} = {getattr(self, name)} must be >= 0")

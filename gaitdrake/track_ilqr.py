@@ -18,6 +18,10 @@ prior, minimised through the value function at k = 0). The objective is the wind
     smooth:  √(w_smooth / ((T−1)·15)) (u_k − u_{k−1})/τ_max
     power:   √(w_power / (T·15)) (u_{k−1}/τ_max) ⊙ q̇_joint,k
     limits:  √(w_limits / ((T+1)·15)) (joint-limit violation of q_k, rad)
+    saturation: √(w_saturation / (T·15)) sign(w_k) (|w_k| − 3)₊   (refinement only)
+
+(the last keeps torques out of the deep tanh saturation, where their gradient vanishes and
+they stay frozen at a limit; 0 by default)
 
 where x̂ is the scaled simulated marker (gaitdrake.scaling, refitted at every evaluation and held
 fixed inside each linearisation: variable projection, as in gaitdrake.track_ms). The smoothness
@@ -43,6 +47,9 @@ MU_START, MU_MIN, MU_MAX = 1e-4, 1e-9, 1e6  # Levenberg damping of Q_ww, relativ
 # tanh-space parameter, as the trust box of gaitdrake.track_ms: beyond |w| ~ 2 tanh saturates,
 # and a long step would strand a torque on its limit with a vanishing gradient.
 MAX_DW, MAX_DA = 0.9, 0.3
+# |w| beyond which the saturation term (config.w_saturation) acts: tanh(3) = 0.995, so deeper
+# torques are at their limit in effect but have lost their gradient (tanh'(5) = 2e-4).
+W_SAT = 3.0
 
 
 class _Objective:
@@ -69,6 +76,7 @@ class _Objective:
         self.c_smooth = math.sqrt(config.w_smooth / max(1, n_smooth))
         self.c_power = math.sqrt(config.w_power / (T * nu))
         self.c_limits = math.sqrt(config.w_limits / ((T + 1) * nu))
+        self.c_sat = math.sqrt(config.w_saturation / (T * nu))
 
     # --------------------------------------------------------------------------- rollouts
     def simulate(self, W: np.ndarray, K=None, Xbar=None, Wbar=None, x0=None):
@@ -114,6 +122,7 @@ class _Objective:
             "smooth": self.c_smooth * du,
             "power": self.c_power * un * X[1:, L.nq + L.joint_v],
             "limits": self.c_limits * limit_violation(self.sk, X[:, L.joint_q]),
+            "saturation": self.c_sat * np.sign(W) * np.maximum(np.abs(W) - W_SAT, 0.0),
         }
         return (parts, Jx) if jacobian else parts
 
@@ -162,6 +171,10 @@ class _Objective:
         dt_ = self.c_torque * sech2
         lw += dt_ * parts["torque"]
         lww[:, np.arange(nu), np.arange(nu)] += dt_ ** 2
+        # saturation: r = c sign(w) (|w| − W_SAT)₊, ∂r/∂w = c where |w| > W_SAT
+        ds = self.c_sat * (np.abs(W) > W_SAT)
+        lw += ds * parts["saturation"]
+        lww[:, np.arange(nu), np.arange(nu)] += ds ** 2
         # smoothness: r = c (tanh(w_k) − tanh(w_{k−1})); row k−k0 of "smooth" belongs to stage k
         rs = parts["smooth"]
         k0 = 0 if self.u_prev is not None else 1

@@ -35,7 +35,7 @@ def truth(physics):
 
 
 def _objective(physics, truth, T, fit_scaling=True, u_before=None, offset=0.002):
-    config = TR.TrackConfig(w_power=1.0, w_limits=10.0)
+    config = TR.TrackConfig(w_power=1.0, w_limits=10.0, w_saturation=1.0)
     meas = truth.markers[:T + 1] + offset
     mask = np.ones(meas.shape[:2], bool)
     mask[2, 3] = False
@@ -54,6 +54,7 @@ def test_model_gradient_matches_central_differences(physics, truth):
     X = truth.x[:T + 1] + 0.01 * rng.standard_normal((T + 1, 42))
     # push one joint past its upper limit so the limit residual is active
     X[2, sk.layout.joint_q[6]] = sk.joint_upper[6] + 0.02
+    W[1, 4], W[3, 14] = 6.0, -4.5  # deep in the tanh saturation: the saturation term is active
     lz, _, lw, _, _ = obj.quadratic_model(X, W)
     # cost ~ 30 (cm-scale marker errors): h = 1e-5 keeps the rounding error of the difference
     # (~1e-16 · 30 / h) well below the tolerance
