@@ -14,7 +14,8 @@ multiple-shooting (per window, SNOPT); each followed by the whole-trial iLQR ref
 suffix "-rawloss" optimises the raw markers and fits the scaling afterwards
 (TrackConfig.scaling_in_loss = False); suffix "-staged" does that with 80 refinement
 iterations, then polishes with 30 more with the scaling in the loss (polish_iterations);
-suffix "-ownbody" applies the own-body preset of `gaitdrake track` (track.preset_config).
+suffix "-ownbody" applies the first start of the own-body preset of `gaitdrake track`
+(gaitdrake.track_presets); method "own-body-best" runs all its starts and keeps the best fit.
 The cycle runs gauss-newton-windows and gauss-newton by default: the refinement's effect, side
 by side.
 """
@@ -37,7 +38,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 
 def method_config(name: str, base):
-    if name.endswith("-ownbody"):  # the "own-body" preset of gaitdrake track (preset_config)
+    if name.endswith("-ownbody"):  # the first start of the "own-body" preset (track_presets)
         own, default = preset("own-body"), preset("generic")
         changes = {f.name: getattr(own, f.name) for f in dataclasses.fields(own)
                    if getattr(own, f.name) != getattr(default, f.name)}
@@ -55,9 +56,10 @@ def method_config(name: str, base):
 
 
 def preset(name: str):
-    from gaitdrake.track import preset_config
+    """The first start of a preset (gaitdrake.track_presets)."""
+    from gaitdrake.track_presets import preset_starts
 
-    return preset_config(name)
+    return preset_starts(name)[0]
 
 
 def parse_settings(items) -> dict:
@@ -130,9 +132,16 @@ def cycle_problem(physics, methods, config_changes: dict, save_dir=None, spec=TR
     out = {"trial": trial.source, "height_m": height, "mass_kg": mass, "speed_m_s": speed,
            "cadence_steps_per_min": cadence}
     for m in methods:
-        config = dataclasses.replace(method_config(m, TR.TrackConfig()), **config_changes)
         t = time.perf_counter()
-        res = TR.track_trial(trial, physics=physics(subject), config=config, cycles=1)
+        if m == "own-body-best":  # every start of the own-body preset, the best fit kept
+            from gaitdrake.track_presets import preset_starts, track_best
+
+            configs = [dataclasses.replace(c, **config_changes) for c in preset_starts("own-body")]
+            res = track_best(trial, configs, physics=physics(subject), cycles=1)
+            config = configs[res.rollout.meta["start"]]
+        else:
+            config = dataclasses.replace(method_config(m, TR.TrackConfig()), **config_changes)
+            res = TR.track_trial(trial, physics=physics(subject), config=config, cycles=1)
         sec = time.perf_counter() - t
         ro = res.rollout
         if save_dir is not None:
@@ -150,7 +159,8 @@ def cycle_problem(physics, methods, config_changes: dict, save_dir=None, spec=TR
                   "window_final_cost": [round(h[-1], 4) for h in res.history],
                   "refine_cost": [round(c, 4) for c in res.refine_history],
                   "polish_cost": [round(c, 4) for c in res.polish_history],
-                  "meets_1cm": bool(res.marker_rmse_m <= 0.01)}
+                  "meets_1cm": bool(res.marker_rmse_m <= 0.01),
+                  "starts_rmse_cm": res.rollout.meta.get("starts_rmse_cm")}
         print(f"gait cycle ({ro.u.shape[0]} steps) {m:18s} RMSE {100 * res.marker_rmse_m:.2f} cm "
               f"(warm start {100 * res.initial_rmse_m:.2f} cm, worst frame "
               f"{100 * per_frame.max():.2f} cm)  {sec:.0f} s/cycle", flush=True)

@@ -73,7 +73,7 @@ class TrackConfig:
         seed model's decoder does; the default, which the amortisation gap and warm start need,
         as they track on a skeleton that is not the subject's); False optimises the raw markers
         and fits the scaling only to the result (on its own body, it keeps the optimiser from
-        letting the pelvis fall sideways behind the scaling: see preset_config and README).
+        letting the pelvis fall sideways behind the scaling: see gaitdrake.track_presets).
     optimizer: "gauss-newton" (Levenberg-Marquardt on the exact step Jacobians,
         gaitdrake.track_ms; the default: on 60 steps of a synthetic walk, windows of 20 + 10,
         it reached 0.84 cm in 53 s where L-BFGS reached 1.20 cm in 122 s), "lbfgs" (torch, strong Wolfe line search, through the
@@ -129,31 +129,6 @@ class TrackConfig:
                      "s0_v_bound", "kp", "lr", "ftol"):
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"track {name} = {getattr(self, name)} must be >= 0")
-
-
-PRESETS = ("own-body", "generic")
-
-
-def preset_config(name: str) -> TrackConfig:
-    """The TrackConfig of a named preset.
-
-    "generic": the TrackConfig defaults, the seed's scaling inside the loss; for a skeleton that
-        is not the subject's (the amortisation gap and the warm start track on the VAE's one),
-        where the scaling must absorb the body.
-    "own-body": for a trial tracked on a skeleton scaled to its own subject (gaitdrake track
-        when the trial records height and mass): raw-loss windows and refinement (80
-        iterations), then a polish with the scaling in the loss (30), and w_torque 0.01. On one
-        cycle of six synthetic trials (benchmarks/track.py -staged --set w_torque=0.01) it gave
-        0.81 / 0.66 / 0.88 and 1.10 / 0.78 / 0.95 cm against the defaults' 0.69 / 0.50 / 1.00 and
-        2.29 / 0.80 / 1.70 cm (mean 0.86 against 1.16, worst 1.10 against 2.29 cm), in 160-280 s
-        per cycle against 60-110 s.
-    """
-    if name == "generic":
-        return TrackConfig()
-    if name == "own-body":
-        return TrackConfig(scaling_in_loss=False, refine_iterations=80, polish_iterations=30,
-                           w_torque=0.01)
-    raise ConfigError(f"track preset {name!r}: expected one of {PRESETS}")
 
 
 @dataclass(frozen=True)

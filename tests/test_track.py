@@ -363,9 +363,40 @@ def test_polish_with_the_scaling_after_a_raw_loss_refinement(physics, truth):
 
 
 def test_presets():
-    """"generic" is the defaults; "own-body" fits raw markers, then polishes with the scaling."""
-    assert TR.preset_config("generic") == TR.TrackConfig()
-    own = TR.preset_config("own-body")
-    assert not own.scaling_in_loss and own.fit_scaling and own.polish_iterations > 0
+    """"generic" is the defaults; "own-body" fits raw markers, then polishes with the scaling,
+    from two starts that differ in the refinement's saturation term."""
+    from gaitdrake.track_presets import preset_starts
+
+    assert preset_starts("generic") == (TR.TrackConfig(),)
+    first, second = preset_starts("own-body")
+    for own in (first, second):
+        assert not own.scaling_in_loss and own.fit_scaling and own.polish_iterations > 0
+    assert first.w_saturation == 0 and dataclasses.replace(second, w_saturation=0) == first
     with pytest.raises(ConfigError, match="preset 'tight'"):
-        TR.preset_config("tight")
+        preset_starts("tight")
+
+
+def test_track_best_keeps_the_start_that_fits_best(physics, truth):
+    """track_best runs every start and keeps the least marker RMSE, whatever the order; the
+    rollout records which start won and every start's RMSE."""
+    from gaitdrake.track_presets import track_best
+
+    T = 10
+    trial = Trial(marker_names=MARKERS, p_WM=truth.markers[:T + 1] + 0.003,
+                  mask=np.ones((T + 1, len(MARKERS)), bool), rate_hz=1.0 / truth.dt,
+                  height_m=truth.height_m, mass_kg=truth.mass_kg, source="truth+3mm")
+    weak = TR.TrackConfig(fit_scaling=False, iterations=1, window=T, overlap=0,
+                          refine_iterations=0)
+    strong = dataclasses.replace(weak, iterations=4, refine_iterations=3)
+    singles = [TR.track_trial(trial, physics=physics, config=c) for c in (weak, strong)]
+    rmse_cm = [100 * r.marker_rmse_m for r in singles]
+    assert rmse_cm[0] != rmse_cm[1]
+    for order in ((0, 1), (1, 0)):
+        res = track_best(trial, [(weak, strong)[i] for i in order], physics=physics)
+        got = [rmse_cm[i] for i in order]
+        assert res.rollout.meta["starts_rmse_cm"] == got
+        assert res.rollout.meta["start"] == int(np.argmin(got))
+        assert 100 * res.marker_rmse_m == min(rmse_cm)
+        np.testing.assert_array_equal(res.rollout.u, singles[int(np.argmin(rmse_cm))].rollout.u)
+    with pytest.raises(ConfigError, match="no configs"):
+        track_best(trial, [], physics=physics)

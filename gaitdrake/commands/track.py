@@ -1,10 +1,12 @@
-"""`gaitdrake track FILE [--cycles N] --out DIR [--json] [--preset P] [--method M]
-[--iterations K] [--refine-iterations K] [--polish-iterations K] [--scaling-after] [--no-scaling]`.
+"""`gaitdrake track FILE [--cycles N] --out DIR [--json] [--preset P] [--single-start]
+[--method M] [--iterations K] [--refine-iterations K] [--polish-iterations K] [--scaling-after]
+[--no-scaling]`.
 
 FILE: a motion-capture trial (C3D/TRC, read by gaitdrake.mocap) or a gaitdrake rollout `.npz`
 (its simulated markers are tracked, e.g. to check the tracker on our own physics).
-The preset (gaitdrake.track.preset_config) is "own-body" when the trial records the subject's
-height and mass (the skeleton is scaled to them), "generic" otherwise; options override it.
+The preset (gaitdrake.track_presets) is "own-body" when the trial records the subject's height
+and mass (the skeleton is scaled to them), "generic" otherwise; options override every one of
+its starts, and the best-fitting start is kept.
 Writes DIR/tracked.npz (Rollout with `measured`), DIR/track.json and DIR/tracked.rrd.
 """
 from __future__ import annotations
@@ -23,7 +25,9 @@ def register(sub) -> None:
                    help="track only the first N gait cycles (default: the whole trial)")
     p.add_argument("--preset", choices=("own-body", "generic"), default=None,
                    help="tracking preset (default: own-body when the trial records height and "
-                        "mass, else generic; see gaitdrake.track.preset_config)")
+                        "mass, else generic; see gaitdrake.track_presets)")
+    p.add_argument("--single-start", action="store_true",
+                   help="run only the preset's first start (own-body: half the time)")
     p.add_argument("--method", choices=("shooting", "multiple-shooting"), default=None,
                    help="optimisation method (default: the TrackConfig default)")
     p.add_argument("--iterations", type=int, default=None,
@@ -108,7 +112,7 @@ def _track(args) -> int:
     import dataclasses
 
     from ..errors import DataError
-    from ..track import preset_config, track_trial
+    from ..track_presets import preset_starts, track_best
 
     trial = read_input(args.file)
     preset = args.preset or ("own-body" if trial.height_m and trial.mass_kg else "generic")
@@ -125,15 +129,17 @@ def _track(args) -> int:
         changes["scaling_in_loss"] = False
     if args.no_scaling:
         changes["fit_scaling"] = False
-    config = dataclasses.replace(preset_config(preset), **changes)
+    starts = preset_starts(preset)[:1 if args.single_start else None]
+    configs = [dataclasses.replace(c, **changes) for c in starts]
     if args.out.exists() and not args.out.is_dir():
         raise DataError(f"{args.out}: exists and is not a directory")
-    result = track_trial(trial, config=config, cycles=args.cycles, progress=True)
+    result = track_best(trial, configs, cycles=args.cycles, progress=True)
     args.out.mkdir(parents=True, exist_ok=True)
     result.rollout.save(args.out / "tracked.npz")
     cycles = args.cycles if args.cycles is not None else _count_cycles(trial)
     info = summary(result, trial, cycles)
-    info["preset"] = preset
+    info.update(preset=preset, start=result.rollout.meta["start"],
+                starts_rmse_cm=result.rollout.meta["starts_rmse_cm"])
     from ..recording import record_rollouts
 
     losses = {f"track_loss_window_{i}": np.asarray(h) for i, h in enumerate(result.history)}
