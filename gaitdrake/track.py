@@ -436,23 +436,18 @@ def track_shooting(physics, p_WM: np.ndarray, mask: np.ndarray, marker_names,
                          torch.from_numpy(mask[:len(x_all)]))
         k0 += commit
         bar.update()
-    refine_history = []
-    if config.refine_iterations:
-        from .track_ilqr import refine
+    # whole-trial refinement, then (raw loss only) the polish on the reported metric
+    histories = {"refine": [], "polish": []}
+    for stage, stage_scaler, iterations in (("refine", opt_scaler, config.refine_iterations),
+                                            ("polish", scaler, polish)):
+        if iterations:
+            from .track_ilqr import refine
 
-        X, U, refine_history, converged = refine(
-            physics, config, x_all[0], np.array(u_all), meas, mask, idx.numpy(), opt_scaler,
-            iterations=config.refine_iterations, x_guess=x_ik[0],
-            progress=lambda i, c: bar.update())
-        x_all, u_all = list(X), list(U)
-    polish_history = []
-    if polish:  # the raw-loss result, polished on the reported metric (scaling in the loss)
-        from .track_ilqr import refine
-
-        X, U, polish_history, converged = refine(
-            physics, config, x_all[0], np.array(u_all), meas, mask, idx.numpy(), scaler,
-            iterations=polish, x_guess=x_ik[0], progress=lambda i, c: bar.update())
-        x_all, u_all = list(X), list(U)
+            X, U, histories[stage], converged = refine(
+                physics, config, x_all[0], np.array(u_all), meas, mask, idx.numpy(),
+                stage_scaler, iterations=iterations, x_guess=x_ik[0],
+                progress=lambda i, c: bar.update())
+            x_all, u_all = list(X), list(U)
     bar.close()
     u = np.array(u_all)[skip:skip + n]
     meas, mask = meas[skip:skip + n + 1], mask[skip:skip + n + 1]
@@ -464,7 +459,7 @@ def track_shooting(physics, p_WM: np.ndarray, mask: np.ndarray, marker_names,
     return TrackResult(rollout=rollout, marker_rmse_m=rmse, converged=bool(converged),
                        seconds=time.perf_counter() - t_start, scaling=scale,
                        initial_rmse_m=init_rmse, method=config.method, history=history,
-                       refine_history=refine_history, polish_history=polish_history)
+                       refine_history=histories["refine"], polish_history=histories["polish"])
 
 
 def marker_rmse(x_hat: np.ndarray, meas: np.ndarray, mask: np.ndarray) -> float:
