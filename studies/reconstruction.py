@@ -211,13 +211,15 @@ def main(argv=None) -> int:
     physics_rows = [(name, cfg) for name, cfg, _ in rows if cfg.model.kind == "physics"]
     if args.track_windows > 0 and physics_rows:
         name, _ = physics_rows[0]
+        from gaitdrake.track import TrackConfig
+
         gap_path = args.out / "amortisation_gap.json"
         gap = json.loads(gap_path.read_text()) if gap_path.exists() else None
-        if gap is not None and gap.get("run") == slug(name) and gap.get("k") == args.track_windows:
+        key = {"run": slug(name), "k": args.track_windows, "tracker": repr(TrackConfig())}
+        if gap is not None and all(gap.get(f) == v for f, v in key.items()):
             print(f"amortisation gap: done before, reusing {gap_path} (delete it to re-track)")
-        else:
-            gap = {"run": slug(name), "k": args.track_windows,
-                   **amortisation_gap(args.out / slug(name), args.track_windows)}
+        else:  # the key includes the tracker's configuration, as the warm start's cache does
+            gap = {**key, **amortisation_gap(args.out / slug(name), args.track_windows)}
             gap_path.write_text(json.dumps(gap, indent=2))
         lines += ["", f"Amortisation gap ({name}, first {len(gap['vae_rmse_cm'])} test windows): "
                   f"VAE {np.mean(gap['vae_rmse_cm']):.2f} cm vs per-window trajectory "
