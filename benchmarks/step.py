@@ -146,27 +146,31 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer repetitions, T = 20")
     parser.add_argument("--json", type=Path, required=True)
-    parser.add_argument("--no-malloc-tuning", action="store_true",
-                        help="run this process with glibc's default malloc cache")
+    parser.add_argument("--allocator", choices=("mimalloc", "glibc-tuned", "glibc"),
+                        default="mimalloc", help="this process's and the workers' malloc "
+                        "(gaitdrake.pool.ALLOCATORS); the 1-worker pools compare all three")
     args = parser.parse_args(argv)
 
-    from gaitdrake.pool import WorkerPool, worker_environment
+    from gaitdrake.pool import ALLOCATORS, WorkerPool, worker_environment
 
-    # The workers get MALLOC_TUNABLE (gaitdrake.pool); give it to this process too, so that the
-    # in-process figures and the 1-worker rollout are comparable with the workers'.
-    if not args.no_malloc_tuning and "glibc.malloc.tcache_count" not in os.environ.get("GLIBC_TUNABLES", ""):
+    # Re-run this script in the workers' environment, so that the in-process figures (naive
+    # included) and the 1-worker rollout use the same allocator as the workers: the ratios then
+    # compare methods, not allocators.
+    env, allocator = worker_environment(args.allocator)
+    if os.environ.get("GAITDRAKE_BENCH_ALLOCATOR") != allocator:
         rest = sys.argv[1:] if argv is None else list(argv)
         os.execve(sys.executable, [sys.executable, str(Path(__file__).resolve()), *rest],
-                  worker_environment(True))
+                  {**env, "GAITDRAKE_BENCH_ALLOCATOR": allocator})
     from gaitdrake.physics import Physics
 
     rounds = 3 if args.quick else 9
     B = 16
     T = 20 if args.quick else 200
     res: dict = {"B": B, "cores": os.cpu_count(), "load_average_start": os.getloadavg()[0],
-                 "GLIBC_TUNABLES": os.environ.get("GLIBC_TUNABLES", "")}
+                 "allocator": allocator, "GLIBC_TUNABLES": os.environ.get("GLIBC_TUNABLES", ""),
+                 "LD_PRELOAD": os.environ.get("LD_PRELOAD", "")}
     engine_args = (1.75, 75.0, 0.005, 9.81, "symmetry", 1)
-    tuned, untuned = WorkerPool(1, engine_args, True), WorkerPool(1, engine_args, False)
+    single = {a: WorkerPool(1, engine_args, a) for a in ALLOCATORS}
     with Physics(workers=0) as ph, Physics(workers=0, seeding="full") as ph_full, \
             Physics(workers=0, threads=2) as ph_threads, Physics(workers=2) as ph2, \
             Physics(workers=0, seeding="reduced") as ph_reduced:
@@ -183,8 +187,8 @@ def main(argv=None) -> int:
                        "pool_symmetry_2workers": B,
                        "batch_symmetry_1thread_in_flight": B, "ad_seed_nothing": B,
                        "ad_seed_v_u_with_empty_q": B, "ad_seed_v_u_with_zero_q": B,
-                       "ad_seed_one_q": B, "pool_symmetry_1worker_malloc_tuned": B,
-                       "pool_symmetry_1worker_default_malloc": B}
+                       "ad_seed_one_q": B,
+                       **{f"pool_symmetry_1worker_{a}": B for a in ALLOCATORS}}
         t = interleaved({
             "batch_symmetry_1thread_in_flight": lambda: ph.step_jacobians(x_flight, u),
             "ad_seed_nothing": lambda: ad_eval(eng, x, u, [], True),
@@ -199,11 +203,10 @@ def main(argv=None) -> int:
             "batch_symmetry_2threads": lambda: ph_threads.step_jacobians(x, u),
             "batch_reduced_1thread": lambda: ph_reduced.step_jacobians(x, u),
             "pool_symmetry_2workers": lambda: ph2.step_jacobians(x, u),
-            "pool_symmetry_1worker_malloc_tuned": lambda: tuned.map("jacobians", [(x, u, 0, 0)]),
-            "pool_symmetry_1worker_default_malloc": lambda: untuned.map("jacobians", [(x, u, 0, 0)]),
+            **{f"pool_symmetry_1worker_{a}": (lambda pool=pool: pool.map("jacobians", [(x, u, 0, 0)]))
+               for a, pool in single.items()},
         }, rounds, {"pool_symmetry_2workers": ph2.worker_pids,
-                    "pool_symmetry_1worker_malloc_tuned": tuned.pids,
-                    "pool_symmetry_1worker_default_malloc": untuned.pids})
+                    **{f"pool_symmetry_1worker_{a}": pool.pids for a, pool in single.items()}})
         ms = {k: {"median_ms": 1e3 * v[0] / per_element[k], "min_ms": 1e3 * v[1] / per_element[k],
                   "cpu_ms": 1e3 * v[2] / per_element[k]} for k, v in t.items()}
         res["double_step_ms"] = ms["double_step"]["median_ms"]
@@ -212,7 +215,7 @@ def main(argv=None) -> int:
         variants = {k: ms[k] for k in ("batch_full_1thread", "batch_symmetry_1thread",
                                        "batch_reduced_1thread",
                                        "batch_symmetry_2threads", "pool_symmetry_2workers",
-                                       "pool_symmetry_1worker_malloc_tuned")}
+                                       f"pool_symmetry_1worker_{allocator}")}
 
         # Accuracy of the shipped method (default "symmetry" seeding) vs central differences.
         _, A, Bu = ph.step_jacobians(x[:4], u[:4])
@@ -235,8 +238,8 @@ def main(argv=None) -> int:
         cpu1 = statistics.mean(c for _, c in runs[1])
         cpu2 = statistics.mean(c for _, c in runs[2])
         res["rollout_runs_s"] = {"1worker": [w for w, _ in runs[1]], "2workers": [w for w, _ in runs[2]]}
-    tuned.close()
-    untuned.close()
+    for pool in single.values():
+        pool.close()
     res["T"] = T
     if args.quick:
         res["note"] = f"--quick: T = {T} instead of 200, {rounds} rounds"
@@ -253,8 +256,10 @@ def main(argv=None) -> int:
     res["jacobian_step_ms_1core"] = variants["batch_symmetry_1thread"]["median_ms"]
     res["jacobian_over_naive"] = res["jacobian_step_ms"] / res["naive_autodiff_step_ms"]
     res["jacobian_over_naive_1core"] = res["jacobian_step_ms_1core"] / res["naive_autodiff_step_ms"]
-    res["malloc_tuning_cpu_saving"] = 1 - (ms["pool_symmetry_1worker_malloc_tuned"]["cpu_ms"]
-                                           / ms["pool_symmetry_1worker_default_malloc"]["cpu_ms"])
+    # CPU saved per AutoDiffXd step by each allocator against plain glibc (1-worker pools).
+    res["allocator_cpu_saving_vs_glibc"] = {
+        a: 1 - ms[f"pool_symmetry_1worker_{a}"]["cpu_ms"] / ms["pool_symmetry_1worker_glibc"]["cpu_ms"]
+        for a in ALLOCATORS}
     # The same comparisons in CPU time (this process + its workers), which other processes on
     # a shared machine disturb far less than wall time.
     res["jacobian_step_cpu_ms_1core"] = ms["batch_symmetry_1thread"]["cpu_ms"]

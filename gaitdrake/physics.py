@@ -16,7 +16,8 @@ So removing directions barely pays, and the speed comes from running elements si
   from the others (gaitdrake.pool.Engine._complete_jacobian). seeding="reduced" also derives
   the torque columns; it is as exact and measured no faster.
 - The batch is split over persistent worker processes (gaitdrake.pool.WorkerPool), one per
-  core, started with a deeper glibc malloc cache (AutoDiffXd allocates per operation).
+  core, started with mimalloc preloaded (AutoDiffXd allocates per operation; ~10 % less CPU
+  than glibc's malloc).
 
 Divergence (non-finite values, penetration > 5 cm, joint rates > 50 rad/s, pelvis speed
 > 20 m/s or pelvis angular speed > 50 rad/s) raises DivergenceError("step t, batch element b:
@@ -31,7 +32,7 @@ import os
 import numpy as np
 import torch
 
-from .pool import Engine, WorkerPool
+from .pool import ALLOCATORS, Engine, WorkerPool
 from .records import Rollout
 from .skeleton import GRAVITY, MARKERS, Subject, load
 
@@ -87,6 +88,9 @@ class Physics:
     "reduced" (also the torque columns derived) or "full" (AutoDiffXd seeded on all 57 inputs,
     the naive baseline); see gaitdrake.pool.Engine.
     threads: C++ threads per process for the AutoDiffXd batch (BatchEvalUniquePeriodicDiscreteUpdate).
+    allocator: the worker processes' malloc, "mimalloc" (default; falls back to "glibc-tuned"
+    when not installed), "glibc-tuned" or "glibc" (gaitdrake.pool.ALLOCATORS; `self.allocator`
+    tells which is in use). Results are bit-identical whichever it is.
     `skeleton` is the double-precision skeleton (gaitdrake.skeleton.load(subject, dt)); it always
     has standard gravity.
     Use as a context manager or call close(); workers also stop at garbage collection and exit.
@@ -95,15 +99,19 @@ class Physics:
     """
 
     def __init__(self, subject: Subject = Subject(), dt: float = 0.005, workers: int | None = None,
-                 *, gravity_m_s2: float = GRAVITY, seeding: str = "symmetry", threads: int = 1):
+                 *, gravity_m_s2: float = GRAVITY, seeding: str = "symmetry", threads: int = 1,
+                 allocator: str = "mimalloc"):
         self.skeleton = load(subject, dt)
         self.subject, self.dt = subject, dt
         n = (os.cpu_count() or 1) if workers is None else int(workers)
         if n < 0:
             raise ValueError(f"workers must be None or >= 0, got {workers}")
+        if allocator not in ALLOCATORS:
+            raise ValueError(f"allocator must be one of {ALLOCATORS}, not {allocator!r}")
         args = (subject.height_m, subject.mass_kg, dt, float(gravity_m_s2), seeding, int(threads))
         self._local = Engine(*args)  # in-process: markers, and the whole step when n <= 1
-        self._pool = WorkerPool(n, args) if n > 1 else None
+        self._pool = WorkerPool(n, args, allocator) if n > 1 else None
+        self.allocator = self._pool.allocator if self._pool is not None else "this process's"
         self.workers = n if n > 1 else 1
         self._closed = False
 

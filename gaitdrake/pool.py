@@ -377,27 +377,65 @@ _WORKER_CODE = ("import sys, json; sys.path[:0] = json.loads(sys.argv[1]); "
                 "from gaitdrake.pool import _serve; _serve(int(sys.argv[2]), int(sys.argv[3]))")
 
 
-# AutoDiffXd allocates a derivative vector for nearly every scalar operation. glibc's per-thread
-# cache keeps only 7 free blocks per size class by default, so most frees and mallocs take the
-# slow path (~25 % of a step's samples in perf). A deeper cache made the AutoDiffXd step 8-13 %
-# cheaper in CPU time in paired runs on a loaded machine (benchmarks/step.py compares it too;
-# its run-to-run noise is about as large) for +6 MB per worker. The setting only changes where
-# memory comes from, never a computed value. It must be set before a process starts, so it
-# applies to the workers (and to an in-process Physics only if the user exported it).
+# AutoDiffXd allocates a derivative vector for nearly every scalar operation: malloc, free and
+# the copies between them were ~25 % of a step's samples in perf. Workers are fresh processes, so
+# their allocator can be chosen at start (never a computed value changes: a test checks results
+# are bit-identical):
+#   "mimalloc"     LD_PRELOAD of mimalloc (thread-local free lists; wheel cmeel-mimalloc). 8-11 %
+#                  less CPU per AutoDiffXd step than "glibc-tuned" in interleaved runs
+#                  (benchmarks/step.py compares all three). Falls back to "glibc-tuned" when the
+#                  library is not installed or the platform has no LD_PRELOAD.
+#   "glibc-tuned"  glibc with a deeper per-thread cache (MALLOC_TUNABLE; glibc keeps only 7 free
+#                  blocks per size class by default): +6 MB per worker; within the run-to-run
+#                  noise of plain glibc in paired runs.
+#   "glibc"        the environment as it is.
+# An in-process Physics uses whatever allocator its process was started with.
 MALLOC_TUNABLE = "glibc.malloc.tcache_count=65535"
+ALLOCATORS = ("mimalloc", "glibc-tuned", "glibc")
 
 
-def worker_environment(malloc_tuning: bool = True) -> dict:
-    """The environment for worker processes: ours, plus MALLOC_TUNABLE unless already set, and
-    single-threaded BLAS/OpenMP (a worker is one core's worth of work; idle BLAS threads spin,
-    2.9 % of an in-process step's samples in perf)."""
+def mimalloc_library() -> str | None:
+    """Path of libmimalloc.so from the cmeel-mimalloc wheel, or None when it is not installed."""
+    import sys
+    from importlib import metadata
+
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        files = metadata.files("cmeel-mimalloc") or []
+    except metadata.PackageNotFoundError:
+        return None
+    for f in files:
+        if f.name == "libmimalloc.so" and os.path.exists(path := str(f.locate())):
+            return path
+    return None
+
+
+def worker_environment(allocator: str = "mimalloc") -> tuple[dict, str]:
+    """(environment, allocator actually used) for worker processes: ours plus the allocator's
+    settings (see ALLOCATORS), and single-threaded BLAS/OpenMP (a worker is one core's worth of
+    work; idle BLAS threads spin, 2.9 % of an in-process step's samples in perf)."""
+    if allocator not in ALLOCATORS:
+        raise ValueError(f"allocator must be one of {ALLOCATORS}, not {allocator!r}")
     env = dict(os.environ)
     for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         env.setdefault(name, "1")
-    current = env.get("GLIBC_TUNABLES", "")
-    if malloc_tuning and "glibc.malloc.tcache_count" not in current:
-        env["GLIBC_TUNABLES"] = ":".join(filter(None, [current, MALLOC_TUNABLE]))
-    return env
+    library = mimalloc_library()
+    if allocator == "mimalloc" and library is None:
+        allocator = "glibc-tuned"
+    # Ours are added, or removed (the parent may run with them, e.g. benchmarks/step.py).
+    preload = [p for p in env.get("LD_PRELOAD", "").split() if p != library]
+    tunables = [t for t in env.get("GLIBC_TUNABLES", "").split(":") if t and t != MALLOC_TUNABLE]
+    if allocator == "mimalloc":
+        preload.insert(0, library)
+    if allocator == "glibc-tuned" and not any(t.startswith("glibc.malloc.tcache_count") for t in tunables):
+        tunables.append(MALLOC_TUNABLE)
+    for name, value in (("LD_PRELOAD", " ".join(preload)), ("GLIBC_TUNABLES", ":".join(tunables))):
+        if value:
+            env[name] = value
+        else:
+            env.pop(name, None)
+    return env, allocator
 
 
 def _serve(read_fd: int, write_fd: int):
@@ -469,8 +507,8 @@ def _shutdown(owner_pid: int, procs, links, graceful: bool = True):
 
 
 class WorkerPool:
-    """`n` persistent worker processes, each with its own Engine (built once); malloc_tuning:
-    start them with MALLOC_TUNABLE.
+    """`n` persistent worker processes, each with its own Engine (built once), started with
+    `allocator` (see ALLOCATORS; `self.allocator` is the one in use after any fallback).
 
     `map(method, chunks)` sends one argument tuple per worker and gathers the results in order.
     Shut down by close(), garbage collection, interpreter exit, or any exception (including
@@ -478,7 +516,7 @@ class WorkerPool:
     its parent disappears.
     """
 
-    def __init__(self, n: int, engine_args: tuple, malloc_tuning: bool = True):
+    def __init__(self, n: int, engine_args: tuple, allocator: str = "mimalloc"):
         import json
         import sys
         from multiprocessing.connection import Connection
@@ -488,6 +526,7 @@ class WorkerPool:
         self._owner_pid = os.getpid()
         self._finalizer = weakref.finalize(self, _shutdown, self._owner_pid, self._procs, self._links)
         paths = json.dumps([p for p in sys.path if p])
+        env, self.allocator = worker_environment(allocator)
         for _ in range(n):
             to_child_r, to_child_w = os.pipe()
             from_child_r, from_child_w = os.pipe()
@@ -495,7 +534,7 @@ class WorkerPool:
                 p = subprocess.Popen([sys.executable, "-c", _WORKER_CODE, paths,
                                       str(to_child_r), str(from_child_w)],
                                      pass_fds=(to_child_r, from_child_w), stdin=subprocess.DEVNULL,
-                                     env=worker_environment(malloc_tuning))
+                                     env=env)
             finally:
                 os.close(to_child_r)
                 os.close(from_child_w)

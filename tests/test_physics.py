@@ -190,11 +190,15 @@ def test_contact_forces_lie_in_friction_cone(physics):
 
 
 def test_one_and_two_workers_identical_and_no_orphans(physics):
+    """Also across allocators: this process runs glibc's malloc, the workers mimalloc."""
     x, u = perturbed_standing(physics, 5, seed=5)
     us = np.random.default_rng(6).normal(0, 10, (5, 4, 15))
     with Physics(workers=2) as two:
         pids = two.worker_pids
         assert len(pids) == 2
+        assert two.allocator == "mimalloc"  # cmeel-mimalloc is a dependency on Linux
+        for pid in pids:
+            assert "libmimalloc" in Path(f"/proc/{pid}/maps").read_text()
         for a, b in zip(physics.step_jacobians(x, u), two.step_jacobians(x, u)):
             assert np.array_equal(a, b)
         assert np.array_equal(physics.step(torch.tensor(x), torch.tensor(u)).numpy(),
@@ -218,6 +222,18 @@ def test_one_and_two_workers_identical_and_no_orphans(physics):
     for pid in pids:
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
+
+
+def test_glibc_workers_equal_mimalloc_workers(physics):
+    x, u = perturbed_standing(physics, 4, seed=11)
+    with Physics(workers=2, allocator="glibc") as plain, Physics(workers=2) as mim:
+        assert plain.allocator == "glibc"
+        for pid in plain.worker_pids:
+            assert "libmimalloc" not in Path(f"/proc/{pid}/maps").read_text()
+        for a, b in zip(plain.step_jacobians(x, u), mim.step_jacobians(x, u)):
+            assert np.array_equal(a, b)
+    with pytest.raises(ValueError, match="allocator must be one of"):
+        Physics(workers=0, allocator="jemalloc")
 
 
 def test_divergence_names_step_and_element(physics):
