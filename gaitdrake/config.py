@@ -76,6 +76,10 @@ class TrainConfig:
     val_windows / test_windows: cap on windows scored per validation / final test (0 = all).
     record_every: every this many epochs, write recordings/epoch_NNN.rrd (Rerun) of the first
     validation reconstructions with the loss curves so far (0 = only the final recording).
+    lr_schedule: "constant", or "cosine": lr · (f + (1 − f)(1 + cos(π i / N)) / 2) at iteration
+    i of the N the curriculum plans, f = lr_final (a fraction of lr). A function of the
+    iteration only, so resuming continues it exactly; a run stopped early by budget_seconds
+    ends before the schedule does.
     """
 
     stages: tuple[Stage, ...] = (Stage(20, 2), Stage(50, 2), Stage(100, 2))
@@ -90,6 +94,8 @@ class TrainConfig:
     test_windows: int = 0
     eval_length: int = 100
     record_every: int = 0
+    lr_schedule: str = "constant"
+    lr_final: float = 0.1
 
 
 @dataclass(frozen=True)
@@ -211,6 +217,10 @@ def validate(cfg: RunConfig) -> None:
             raise ConfigError(f"train.stages: length must be >= 3 and epochs >= 1, got {s}")
     if cfg.train.batch_size < 1 or cfg.train.lr <= 0:
         raise ConfigError("train.batch_size must be >= 1 and train.lr > 0")
+    if cfg.train.lr_schedule not in ("constant", "cosine"):
+        raise ConfigError(f"train.lr_schedule must be 'constant' or 'cosine', got {cfg.train.lr_schedule!r}")
+    if not 0.0 <= cfg.train.lr_final <= 1.0:
+        raise ConfigError(f"train.lr_final must be a fraction in [0, 1], got {cfg.train.lr_final}")
     if cfg.warm_start.windows and cfg.model.kind != "physics":
         raise ConfigError("warm_start.windows > 0 needs model.kind = 'physics' (it imitates "
                           "tracked torques)")

@@ -14,6 +14,7 @@ float summation order in the gradient all-reduce).
 from __future__ import annotations
 
 import json
+import math
 import os
 import random
 import time
@@ -113,6 +114,15 @@ def window_noise(seed: int, iteration: int, index, z_dim: int) -> torch.Tensor:
         g = torch.Generator().manual_seed((seed * 1_000_003 + iteration) * 1_000_033 + int(i))
         out.append(torch.randn(z_dim, generator=g))
     return torch.stack(out)
+
+
+def learning_rate(train_cfg, iteration: int, total: int) -> float:
+    """The learning rate of `iteration` (0-based) of `total` planned (TrainConfig.lr_schedule)."""
+    if train_cfg.lr_schedule == "constant" or total <= 1:
+        return train_cfg.lr
+    f = train_cfg.lr_final
+    progress = min(iteration, total - 1) / (total - 1)
+    return train_cfg.lr * (f + (1.0 - f) * 0.5 * (1.0 + math.cos(math.pi * progress)))
 
 
 def make_physics(cfg, dist: Dist):
@@ -347,6 +357,9 @@ def train(cfg, out_dir: str | Path, *, resume: bool = False, data=None, physics=
                 batch = collate([ds[i] for i in local])
                 terms = compute_gradients(model, noise, batch, cfg, physics, pos.iteration, dist)
                 gnorm = torch.nn.utils.clip_grad_norm_(params, cfg.train.grad_clip)
+                lr = learning_rate(cfg.train, pos.iteration, total)
+                for group in optimizer.param_groups:
+                    group["lr"] = lr
                 if not terms["failed"]:
                     optimizer.step()
                 else:
@@ -355,7 +368,7 @@ def train(cfg, out_dir: str | Path, *, resume: bool = False, data=None, physics=
                 pos.seconds = time.perf_counter() - t0
                 rec = {"kind": "train", "iteration": pos.iteration, "epoch": pos.global_epoch,
                        "stage": pos.stage, "length": stage.length, "grad_norm": float(gnorm),
-                       "seconds": round(pos.seconds, 3), **terms}
+                       "lr": lr, "seconds": round(pos.seconds, 3), **terms}
                 if dist.main:
                     _append(metrics_path, rec)
                 bar.update(1)

@@ -61,7 +61,8 @@ def test_a_few_steps_lower_the_loss_deterministically(data, kind):
 
 
 def test_resume_continues_identically(data, tmp_path):
-    cfg = tiny_cfg()
+    """Under a cosine learning-rate schedule, which must continue where it stopped."""
+    cfg = tiny_cfg(lr_schedule="cosine", lr_final=0.2)
     T.train(cfg, tmp_path / "straight", data=data, progress=False, finalize=False)
     assert T.train(cfg, tmp_path / "split", data=data, progress=False, finalize=False,
                    stop_after_epochs=1)
@@ -79,6 +80,23 @@ def test_resume_continues_identically(data, tmp_path):
     lb = (tmp_path / "split" / "metrics.jsonl").read_text()
     strip = lambda s: [{k: v for k, v in json.loads(ln).items() if k != "seconds"} for ln in s.splitlines()]  # noqa: E731
     assert strip(la) == strip(lb)
+    lrs = [r["lr"] for r in strip(la) if r["kind"] == "train"]
+    assert lrs[0] == pytest.approx(3e-3) and lrs[-1] == pytest.approx(0.2 * 3e-3)
+    assert all(a > b for a, b in zip(lrs, lrs[1:]))
+
+
+def test_learning_rate_schedules():
+    const = tiny_cfg().train
+    assert [T.learning_rate(const, i, 11) for i in (0, 5, 10)] == [3e-3] * 3
+    cos = tiny_cfg(lr_schedule="cosine", lr_final=0.1).train
+    lr = [T.learning_rate(cos, i, 11) for i in range(11)]
+    assert lr[0] == pytest.approx(3e-3) and lr[10] == pytest.approx(3e-4)
+    assert lr[5] == pytest.approx(3e-3 * (0.1 + 0.9 * 0.5))  # halfway down the cosine
+    assert T.learning_rate(cos, 15, 11) == pytest.approx(3e-4)  # past the plan: stays at the end
+    with pytest.raises(C.ConfigError, match="lr_schedule"):
+        C.validate(tiny_cfg(lr_schedule="step"))
+    with pytest.raises(C.ConfigError, match="lr_final"):
+        C.validate(tiny_cfg(lr_final=1.5))
 
 
 def _free_port() -> int:
