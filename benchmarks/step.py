@@ -188,7 +188,10 @@ def main(argv=None) -> int:
                        "batch_symmetry_1thread_in_flight": B, "ad_seed_nothing": B,
                        "ad_seed_v_u_with_empty_q": B, "ad_seed_v_u_with_zero_q": B,
                        "ad_seed_one_q": B,
-                       **{f"pool_symmetry_1worker_{a}": B for a in ALLOCATORS}}
+                       **{f"pool_symmetry_1worker_{a}": 3 * B for a in ALLOCATORS}}
+        # The allocator comparison runs 3B elements per call: a worker's CPU time is read in
+        # clock ticks (10 ms), too coarse for one 16-element call (~60 ms).
+        x3, u3 = np.tile(x, (3, 1)), np.tile(u, (3, 1))
         t = interleaved({
             "batch_symmetry_1thread_in_flight": lambda: ph.step_jacobians(x_flight, u),
             "ad_seed_nothing": lambda: ad_eval(eng, x, u, [], True),
@@ -203,7 +206,7 @@ def main(argv=None) -> int:
             "batch_symmetry_2threads": lambda: ph_threads.step_jacobians(x, u),
             "batch_reduced_1thread": lambda: ph_reduced.step_jacobians(x, u),
             "pool_symmetry_2workers": lambda: ph2.step_jacobians(x, u),
-            **{f"pool_symmetry_1worker_{a}": (lambda pool=pool: pool.map("jacobians", [(x, u, 0, 0)]))
+            **{f"pool_symmetry_1worker_{a}": (lambda pool=pool: pool.map("jacobians", [(x3, u3, 0, 0)]))
                for a, pool in single.items()},
         }, rounds, {"pool_symmetry_2workers": ph2.worker_pids,
                     **{f"pool_symmetry_1worker_{a}": pool.pids for a, pool in single.items()}})

@@ -381,15 +381,15 @@ _WORKER_CODE = ("import sys, json; sys.path[:0] = json.loads(sys.argv[1]); "
 # the copies between them were ~25 % of a step's samples in perf. Workers are fresh processes, so
 # their allocator can be chosen at start (never a computed value changes: a test checks results
 # are bit-identical):
-#   "mimalloc"     LD_PRELOAD of mimalloc (wheel cmeel-mimalloc). Interleaved runs on 2 cores,
-#                  against "glibc-tuned": B = 16, T = 100 rollout + backward with 2 workers
-#                  0.905x the wall time (3 runs each); Jacobian steps with 2 workers 12 % and
-#                  with 1 worker (B = 48) 10 % less CPU; equal CPU in one benchmarks/step.py run
-#                  (both 14 % below plain glibc there). Falls back to "glibc-tuned" when the
-#                  library is not installed or the platform has no LD_PRELOAD.
+#   "mimalloc"     LD_PRELOAD of mimalloc (wheel cmeel-mimalloc). CPU per element of a
+#                  1-worker Jacobian call (B = 48, 25-40 interleaved rounds, 2 cores): 3.49 /
+#                  4.52 / 5.15 ms for mimalloc / glibc-tuned / glibc in one run, 3.79 / 4.22 /
+#                  4.27 ms in another; with 2 workers (B = 16) 4.47 against 5.09 ms; a B = 16,
+#                  T = 100 rollout + backward with 2 workers 0.905x the wall time of glibc-tuned.
+#                  Falls back to "glibc-tuned" when the library is not installed or the
+#                  platform has no LD_PRELOAD.
 #   "glibc-tuned"  glibc with a deeper per-thread cache (MALLOC_TUNABLE; glibc keeps only 7 free
-#                  blocks per size class by default): +6 MB per worker; 0-14 % less CPU than
-#                  plain glibc in three benchmarks/step.py runs.
+#                  blocks per size class by default): +6 MB per worker.
 #   "glibc"        plain glibc: the environment without our MALLOC_TUNABLE or mimalloc.
 # An in-process Physics uses whatever allocator its process was started with.
 MALLOC_TUNABLE = "glibc.malloc.tcache_count=65535"
