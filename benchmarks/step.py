@@ -143,15 +143,15 @@ def rollout_backward(physics, B: int, T: int, seed: int = 1) -> tuple[float, flo
 
 
 def main(argv=None) -> int:
+    from gaitdrake.pool import ALLOCATORS, WorkerPool, worker_environment  # no torch, no pydrake
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer repetitions, T = 20")
     parser.add_argument("--json", type=Path, required=True)
-    parser.add_argument("--allocator", choices=("mimalloc", "glibc-tuned", "glibc"),
+    parser.add_argument("--allocator", choices=ALLOCATORS,
                         default="mimalloc", help="this process's and the workers' malloc "
                         "(gaitdrake.pool.ALLOCATORS); the 1-worker pools compare all three")
     args = parser.parse_args(argv)
-
-    from gaitdrake.pool import ALLOCATORS, WorkerPool, worker_environment
 
     # Re-run this script in the workers' environment, so that the in-process figures (naive
     # included) and the 1-worker rollout use the same allocator as the workers: the ratios then

@@ -90,7 +90,8 @@ class Physics:
     threads: C++ threads per process for the AutoDiffXd batch (BatchEvalUniquePeriodicDiscreteUpdate).
     allocator: the worker processes' malloc, "mimalloc" (default; falls back to "glibc-tuned"
     when not installed), "glibc-tuned" or "glibc" (gaitdrake.pool.ALLOCATORS; `self.allocator`
-    tells which is in use). Results are bit-identical whichever it is.
+    tells which is in use, "in-process" without workers: then it is the process's own).
+    Results are bit-identical whichever it is.
     `skeleton` is the double-precision skeleton (gaitdrake.skeleton.load(subject, dt)); it always
     has standard gravity.
     Use as a context manager or call close(); workers also stop at garbage collection and exit.
@@ -111,7 +112,7 @@ class Physics:
         args = (subject.height_m, subject.mass_kg, dt, float(gravity_m_s2), seeding, int(threads))
         self._local = Engine(*args)  # in-process: markers, and the whole step when n <= 1
         self._pool = WorkerPool(n, args, allocator) if n > 1 else None
-        self.allocator = self._pool.allocator if self._pool is not None else "this process's"
+        self.allocator = self._pool.allocator if self._pool is not None else "in-process"
         self.workers = n if n > 1 else 1
         self._closed = False
 
