@@ -1,0 +1,23 @@
+"""The run configs shipped in studies/configs/ load and validate (unknown keys are errors)."""
+from pathlib import Path
+
+import pytest
+
+from gaitdrake import config as C
+
+CONFIGS = Path(__file__).resolve().parent.parent / "studies" / "configs"
+
+
+@pytest.mark.parametrize("name", ["demo.toml", "long.toml"])
+def test_shipped_run_configs_load(name):
+    cfg = C.load(CONFIGS / name)
+    C.validate(cfg)
+    assert cfg.model.kind == "physics" and cfg.train.lr_schedule == "cosine"
+
+
+def test_long_run_differs_from_the_demo_only_in_length_and_budget():
+    demo, long = C.load(CONFIGS / "demo.toml"), C.load(CONFIGS / "long.toml")
+    assert demo.model == long.model and demo.loss == long.loss and demo.data == long.data
+    assert demo.train.lr == long.train.lr
+    planned = lambda c: sum(s.epochs for s in c.train.stages) * c.train.batches_per_epoch  # noqa: E731
+    assert planned(demo) == 100 and planned(long) == 1600
