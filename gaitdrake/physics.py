@@ -32,7 +32,7 @@ import os
 import numpy as np
 import torch
 
-from .pool import ALLOCATORS, Engine, WorkerPool
+from .pool import Engine, WorkerPool, check_allocator
 from .records import Rollout
 from .skeleton import GRAVITY, MARKERS, Subject, load
 
@@ -107,8 +107,7 @@ class Physics:
         n = (os.cpu_count() or 1) if workers is None else int(workers)
         if n < 0:
             raise ValueError(f"workers must be None or >= 0, got {workers}")
-        if allocator not in ALLOCATORS:
-            raise ValueError(f"allocator must be one of {ALLOCATORS}, not {allocator!r}")
+        check_allocator(allocator)  # also when in-process, where no pool would check it
         args = (subject.height_m, subject.mass_kg, dt, float(gravity_m_s2), seeding, int(threads))
         self._local = Engine(*args)  # in-process: markers, and the whole step when n <= 1
         self._pool = WorkerPool(n, args, allocator) if n > 1 else None

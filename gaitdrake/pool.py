@@ -396,6 +396,13 @@ MALLOC_TUNABLE = "glibc.malloc.tcache_count=65535"
 ALLOCATORS = ("mimalloc", "glibc-tuned", "glibc")
 
 
+def check_allocator(allocator: str) -> str:
+    """allocator, if it is one of ALLOCATORS; else ValueError naming the choices."""
+    if allocator not in ALLOCATORS:
+        raise ValueError(f"allocator must be one of {ALLOCATORS}, not {allocator!r}")
+    return allocator
+
+
 def mimalloc_library() -> str | None:
     """Path of libmimalloc.so from the cmeel-mimalloc wheel, or None when it is not installed."""
     import sys
@@ -417,8 +424,7 @@ def worker_environment(allocator: str = "mimalloc") -> tuple[dict, str]:
     """(environment, allocator actually used) for worker processes: ours plus the allocator's
     settings (see ALLOCATORS), and single-threaded BLAS/OpenMP (a worker is one core's worth of
     work; idle BLAS threads spin, 2.9 % of an in-process step's samples in perf)."""
-    if allocator not in ALLOCATORS:
-        raise ValueError(f"allocator must be one of {ALLOCATORS}, not {allocator!r}")
+    check_allocator(allocator)
     env = dict(os.environ)
     for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         env.setdefault(name, "1")
