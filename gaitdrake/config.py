@@ -46,6 +46,8 @@ class LossConfig:
     kl_weight: weight on KL(q(z|x) || N(0, I)), reached linearly over `kl_warmup` iterations.
     w_limit: joint-limit violation (rad²), w_power: mean |τ·q̇| (W, divided by body weight·1 m/s),
     w_dtorque: squared torque differences between steps, normalised by the torque limits.
+    w_vgrf: squared excess of the total vertical ground reaction over `vgrf_max` body weights
+        (from the simulated centre of mass; gaitdrake.loss). 0 turns it off.
     """
 
     sigma_x: float = 0.01
@@ -56,6 +58,8 @@ class LossConfig:
     w_limit: float = 10.0
     w_power: float = 1e-3
     w_dtorque: float = 1e-2
+    w_vgrf: float = 0.0
+    vgrf_max: float = 1.3
 
 
 @dataclass(frozen=True)
@@ -208,6 +212,12 @@ def validate(cfg: RunConfig) -> None:
         raise ConfigError(f"model.controller must be 'pd' or 'mlp', got {cfg.model.controller!r}")
     if cfg.model.scaling not in ("fit", "translation"):
         raise ConfigError(f"model.scaling must be 'fit' or 'translation', got {cfg.model.scaling!r}")
+    if cfg.model.clock not in ("none", "latent", "cadence"):
+        raise ConfigError(f"model.clock must be 'none', 'latent' or 'cadence', got {cfg.model.clock!r}")
+    if cfg.model.clock == "cadence" and "cadence" not in cfg.model.condition:
+        raise ConfigError("model.clock = 'cadence' needs 'cadence' in model.condition")
+    if cfg.model.clock_harmonics < 1 or cfg.model.clock_cadence <= 0:
+        raise ConfigError("model.clock_harmonics must be >= 1 and model.clock_cadence > 0")
     n = len(cfg.model.condition)
     if len(cfg.model.condition_mean) != n or len(cfg.model.condition_scale) != n:
         raise ConfigError(f"model.condition {cfg.model.condition} needs one condition_mean and "
@@ -226,3 +236,8 @@ def validate(cfg: RunConfig) -> None:
                           "tracked torques)")
     if cfg.loss.sigma_x <= 0 or cfg.loss.sigma_xdot <= 0:
         raise ConfigError("loss.sigma_x and loss.sigma_xdot must be positive")
+    for name in ("w_limit", "w_power", "w_dtorque", "w_vgrf"):
+        if getattr(cfg.loss, name) < 0:
+            raise ConfigError(f"loss.{name} must be >= 0, got {getattr(cfg.loss, name)}")
+    if cfg.loss.vgrf_max <= 0:
+        raise ConfigError(f"loss.vgrf_max must be positive (body weights), got {cfg.loss.vgrf_max}")

@@ -16,6 +16,14 @@ Regularisers (physics model only; zero for the kinematic baseline):
     limit:   mean over steps of Σ_j relu(q_j − hi_j)² + relu(lo_j − q_j)²   (rad²)
     power:   mean over steps of Σ_j |τ_j q̇_j| / (m g · 1 m/s)                (dimensionless)
     dtorque: mean over steps of Σ_j ((τ_{t+1} − τ_t) / τ_max_j)²
+    vgrf:    mean over steps of relu(F_z,t / (m g) − vgrf_max)²   (body weights²)
+
+vgrf penalises stomping. The only external forces are gravity and the ground, so the total
+vertical ground reaction follows from the simulated centre of mass c_z:
+    F_z,t / (m g) = 1 + (c_z,t+1 − 2 c_z,t + c_z,t−1) / (g dt²),
+the impulse of the step between frames t and t+1 (semi-implicit Euler; a test checks it
+against the simulator's contact forces). It needs no contact-force derivatives, only the centre
+of mass's Jacobian, and it is an exact function of the simulated positions.
 """
 from __future__ import annotations
 
@@ -24,6 +32,7 @@ import math
 import torch
 from torch import nn
 
+from .skeleton import GRAVITY
 
 
 class LearnedNoise(nn.Module):
@@ -56,12 +65,19 @@ def kl_weight(cfg, iteration: int) -> float:
     return cfg.kl_weight * min(1.0, (iteration + 1) / cfg.kl_warmup)
 
 
-def regularisers(dec, skeleton) -> dict[str, torch.Tensor]:
+def vgrf_bw(p_WCcm: torch.Tensor, dt: float) -> torch.Tensor:
+    """p_WCcm [B, T, 3] (m), frames dt (s) apart -> [B, T − 2] total vertical ground reaction
+    (body weights) between frames 1..T−2 and the next, from the centre of mass's acceleration."""
+    cz = p_WCcm[..., 2]
+    return 1.0 + (cz[:, 2:] - 2 * cz[:, 1:-1] + cz[:, :-2]) / (GRAVITY * dt * dt)
+
+
+def regularisers(dec, skeleton, vgrf_max: float = 1.3) -> dict[str, torch.Tensor]:
     """Physics regularisers [B] each (see module docstring); zeros without a rollout."""
     B = dec.x_hat.shape[0]
     if dec.state is None:
         z = dec.x_hat.new_zeros(B)
-        return {"limit": z, "power": z, "dtorque": z}
+        return {"limit": z, "power": z, "dtorque": z, "vgrf": z}
     L = skeleton.layout
     q = dec.state[..., L.joint_q]
     qd = dec.state[:, :-1, L.nq + L.joint_v]
@@ -72,7 +88,10 @@ def regularisers(dec, skeleton) -> dict[str, torch.Tensor]:
     tau = torch.as_tensor(skeleton.torque_limit, dtype=q.dtype)
     du = dec.u[:, 1:] - dec.u[:, :-1]
     dtorque = ((du / tau) ** 2).sum(-1).mean(-1) if du.shape[1] else dec.u.new_zeros(B)
-    return {"limit": limit, "power": power, "dtorque": dtorque}
+    vgrf = dec.x_hat.new_zeros(B)
+    if dec.p_WCcm is not None and dec.p_WCcm.shape[1] > 2:
+        vgrf = (torch.relu(vgrf_bw(dec.p_WCcm, skeleton.dt) - vgrf_max) ** 2).mean(-1)
+    return {"limit": limit, "power": power, "dtorque": dtorque, "vgrf": vgrf}
 
 
 def elbo_loss(batch, dec, mu, logvar, cfg, skeleton, iteration: int = 0,
@@ -93,9 +112,10 @@ def elbo_loss(batch, dec, mu, logvar, cfg, skeleton, iteration: int = 0,
     nll_xd = gaussian_nll(batch["xdot"], dec.xdot_hat, batch.get("xdot_mask", mask), ls_xd)
     kl = kl_normal(mu, logvar).to(dec.x_hat.dtype)
     w = kl_weight(cfg, iteration)
-    reg = regularisers(dec, skeleton)
+    reg = regularisers(dec, skeleton, cfg.vgrf_max)
     per_seq = ((nll_x + nll_xd + w * kl) / n_valid + cfg.w_limit * reg["limit"]
-               + cfg.w_power * reg["power"] + cfg.w_dtorque * reg["dtorque"])
+               + cfg.w_power * reg["power"] + cfg.w_dtorque * reg["dtorque"]
+               + cfg.w_vgrf * reg["vgrf"])
     loss = per_seq.mean()
     with torch.no_grad():
         terms = _terms(loss, nll_x, nll_xd, kl, n_valid, w, reg, batch, dec)

@@ -16,6 +16,13 @@ q*(z, t[, c]) strictly inside the joint limits plus a state-feedback feedforward
 u = τ_max tanh((k_p (q* − q) − k_d q̇ + τ_ff) / τ_max). At initialisation the heads output
 (almost) zero: the PD policy holds the standing pose, the MLP policy applies no torque.
 
+Gait clock (`clock`, physics model): "none" gives the controller sinusoids of the time since
+the window's start only, so it must infer the gait phase from the state. "latent" adds the
+harmonics sin/cos(k φ_t), k = 1..clock_harmonics, of a gait phase φ_t = φ₀(z) + 2π f(z) t with
+the stride frequency f = (clock_cadence / 120) exp(0.35 tanh(a(z))) Hz (a step is half a
+stride; cadence in steps/min). "cadence" takes f = cadence / 120 from the condition instead, so
+that a requested cadence sets the rate of the controller's clock directly (style transfer).
+
 kind = "kinematic": the same encoder, decoder = MLP(z, PE(t)[, c]) → marker positions around the
 standing template, then the same scaling fit; no physics.
 """
@@ -47,6 +54,8 @@ class ModelConfig:
     condition: names of batch fields used as condition (e.g. ("cadence",)), standardised by
         condition_mean / condition_scale.
     scaling: "fit" (α, β, γ by gaitdrake.scaling) or "translation" (γ only, α = β = 1).
+    clock: "none" | "latent" | "cadence" (module docstring); clock_harmonics: harmonics of the
+        gait phase; clock_cadence (steps/min): the centre of the latent clock's cadence range.
     height_m, mass_kg, dt (s): the simulated subject and time step.
     """
 
@@ -75,6 +84,9 @@ class ModelConfig:
     condition_mean: tuple[float, ...] = ()
     condition_scale: tuple[float, ...] = ()
     scaling: str = "fit"
+    clock: str = "none"
+    clock_harmonics: int = 3
+    clock_cadence: float = 110.0
     height_m: float = 1.75
     mass_kg: float = 75.0
     dt: float = 0.005
@@ -226,6 +238,44 @@ class Initializer(nn.Module):
         return torch.cat([q, v], dim=-1)
 
 
+class GaitClock(nn.Module):
+    """(z [B, z_dim][, c [B, C]]) -> (φ₀ [B] rad, f [B] Hz): the gait phase φ_t = φ₀ + 2π f t
+    of the controller's clock (module docstring). φ₀ is the angle of a 2-vector decoded from z
+    (it starts at (1, 0), away from the origin where the angle is undefined)."""
+
+    def __init__(self, cfg: ModelConfig, n_cond: int):
+        super().__init__()
+        self.cfg = cfg
+        self.offset = nn.Linear(cfg.z_dim + n_cond, 2)
+        if cfg.clock == "latent":
+            self.rate = nn.Linear(cfg.z_dim + n_cond, 1)
+            nn.init.zeros_(self.rate.weight)
+            nn.init.zeros_(self.rate.bias)
+        with torch.no_grad():
+            self.offset.weight.mul_(0.1)
+            self.offset.bias.copy_(torch.tensor([1.0, 0.0]))
+        if cfg.clock == "cadence":
+            self.k_cad = list(cfg.condition).index("cadence")
+
+    def forward(self, z, c=None):
+        inp = z if c is None else torch.cat([z, c], -1)
+        o = self.offset(inp)
+        phi0 = torch.atan2(o[:, 1], o[:, 0])
+        if self.cfg.clock == "cadence":
+            k = self.k_cad
+            cadence = c[:, k] * self.cfg.condition_scale[k] + self.cfg.condition_mean[k]
+        else:
+            cadence = self.cfg.clock_cadence * torch.exp(0.35 * torch.tanh(self.rate(inp)[:, 0]))
+        return phi0, cadence / 120.0
+
+    def features(self, z, t, c=None):
+        """t [B] s -> [B, 2 clock_harmonics] sin/cos(k φ_t), k = 1..clock_harmonics."""
+        phi0, f = self(z, c)
+        k = torch.arange(1, self.cfg.clock_harmonics + 1, dtype=torch.float32)
+        a = (phi0 + 2 * math.pi * f * t.to(torch.float32))[:, None] * k
+        return torch.cat([torch.sin(a), torch.cos(a)], dim=-1)
+
+
 class Controller(nn.Module):
     """(s [B, 42] f64, z [B, z_dim], t [B] s[, c]) -> u [B, 15] f64 joint torques (N m),
     |u_j| < torque_limit_j. See the module docstring for the "pd" and "mlp" forms."""
@@ -234,8 +284,9 @@ class Controller(nn.Module):
         super().__init__()
         L = skeleton.layout
         self.cfg, self.L = cfg, L
-        n_t = 2 * cfg.t_freqs
+        n_t = 2 * cfg.t_freqs + (2 * cfg.clock_harmonics if cfg.clock != "none" else 0)
         n_s = 15 + 3 + 1 + L.nv
+        self.clock = GaitClock(cfg, n_cond) if cfg.clock != "none" else None
         tau = skeleton.torque_limit
         self.register_buffer("tau", torch.from_numpy(tau))
         self.register_buffer("kp", torch.from_numpy(cfg.kp * tau / tau.max()))
@@ -259,19 +310,21 @@ class Controller(nn.Module):
                        q[:, L.base_xyz_q[2:]] - self.q_stand[L.base_xyz_q[2:]], 0.1 * v], dim=-1)
         return f.to(torch.float32)
 
-    def time_features(self, t):
-        c = self.cfg
-        return sinusoids(t.to(torch.float32), c.t_freqs, c.t_period_min, c.t_period_max)
+    def time_features(self, z, t, c=None):
+        """t [B] s -> [B, n_t]: sinusoids of t, then the gait clock's harmonics (if any)."""
+        g = self.cfg
+        f = sinusoids(t.to(torch.float32), g.t_freqs, g.t_period_min, g.t_period_max)
+        return f if self.clock is None else torch.cat([f, self.clock.features(z, t, c)], -1)
 
     def joint_targets(self, z, t, c=None):
         """(z [B, z_dim], t [B] s) -> q* [B, 15] (rad), strictly inside the joint limits."""
-        inp = [z, self.time_features(t)] + ([c] if c is not None else [])
+        inp = [z, self.time_features(z, t, c)] + ([c] if c is not None else [])
         a = self.target(torch.cat(inp, -1)).to(torch.float64)
         return self.lo + self.span * torch.sigmoid(a + self.logit0)
 
     def forward(self, s, z, t, c=None):
         L = self.L
-        inp = [self.features(s), z, self.time_features(t)] + ([c] if c is not None else [])
+        inp = [self.features(s), z, self.time_features(z, t, c)] + ([c] if c is not None else [])
         a = self.policy(torch.cat(inp, -1)).to(torch.float64)
         if self.cfg.controller == "mlp":
             return self.tau * torch.tanh(a)
@@ -305,8 +358,9 @@ class KinematicDecoder(nn.Module):
 @dataclass
 class Decoded:
     """A decoded batch. x_hat, p_WM, xdot_hat: [B, T, M, 3] (m, m/s); p_WFb [B, T, 3] (m);
-    state [B, T, 42] and u [B, T−1, 15] (N m) for the physics model (None for the baseline);
-    alpha, beta, gamma [B, 3] the scaling (None when no data was given)."""
+    state [B, T, 42], u [B, T−1, 15] (N m) and the simulated whole-body centre of mass
+    p_WCcm [B, T, 3] (m) for the physics model (None for the baseline); alpha, beta, gamma
+    [B, 3] the scaling (None when no data was given)."""
 
     x_hat: torch.Tensor
     xdot_hat: torch.Tensor
@@ -317,6 +371,7 @@ class Decoded:
     alpha: torch.Tensor | None = None
     beta: torch.Tensor | None = None
     gamma: torch.Tensor | None = None
+    p_WCcm: torch.Tensor | None = None
 
 
 class GaitVAE(nn.Module):
@@ -379,13 +434,14 @@ class GaitVAE(nn.Module):
         """z [B, z_dim] -> Decoded over `frames` frames; with x [B,T,M,3] and mask [B,T,M] the
         markers are scaled to the data by the box-constrained fit (else x_hat = p_WM)."""
         B = z.shape[0]
-        state = u = None
+        state = u = com = None
         if self.cfg.kind == "physics":
             if physics is None:
                 raise ValueError("the physics model needs a gaitdrake.physics.Physics to decode")
             state, u = self.rollout(z, frames, physics, c)
             nq = self.skeleton.layout.nq
-            p = physics.markers(state[..., :nq].reshape(B * frames, nq)).reshape(B, frames, -1, 3)
+            p, com = physics.markers_and_com(state[..., :nq].reshape(B * frames, nq))
+            p, com = p.reshape(B, frames, -1, 3), com.reshape(B, frames, 3)
             p_fb = state[..., self.skeleton.layout.base_xyz_q]
         else:
             t = torch.arange(frames, dtype=torch.float32) * self.cfg.dt
@@ -397,7 +453,7 @@ class GaitVAE(nn.Module):
             alpha, beta, gamma = self.scale(p, p_fb, x, mask)
             x_hat = scaling.apply(p, p_fb, alpha, beta, gamma)
         xdot_hat = torch.gradient(x_hat, spacing=self.cfg.dt, dim=1)[0]
-        return Decoded(x_hat, xdot_hat, p, p_fb, state, u, alpha, beta, gamma)
+        return Decoded(x_hat, xdot_hat, p, p_fb, state, u, alpha, beta, gamma, com)
 
     def scale(self, p, p_fb, x, mask):
         """(α, β, γ) [B, 3] fitting p [B,T,M,3] (with floating base p_fb [B,T,3]) to x."""

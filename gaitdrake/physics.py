@@ -58,17 +58,18 @@ class _LinearizedStep(torch.autograd.Function):
 
 
 class _MarkerFunction(torch.autograd.Function):
-    """q [B, 21] -> p_WM [B, 20, 3]; backward from the analytic Jacobian [B, 20, 3, 21]."""
+    """q [B, 21] -> p_WM [B, 20, 3] (with com: + p_WCcm, [B, 21, 3]); backward from the
+    analytic Jacobian [B, 20 (21), 3, 21]."""
 
     @staticmethod
-    def forward(ctx, q, engine):
-        p, J = engine.markers(q.detach().numpy(), True)
+    def forward(ctx, q, engine, com):
+        p, J = engine.markers(q.detach().numpy(), True, com)
         ctx.J = J
         return torch.from_numpy(p)
 
     @staticmethod
     def backward(ctx, g):
-        return torch.from_numpy(np.einsum("bmk,bmkj->bj", g.detach().numpy(), ctx.J)), None
+        return torch.from_numpy(np.einsum("bmk,bmkj->bj", g.detach().numpy(), ctx.J)), None, None
 
 
 def _as_batch(a, width: int, name: str) -> np.ndarray:
@@ -202,6 +203,15 @@ class Physics:
 
     def markers(self, q: torch.Tensor) -> torch.Tensor:
         """q: [B, 21] -> p_WM [B, 20, 3] (m), MARKERS order, exact gradient (analytic Jacobian)."""
+        return self._markers(q, False)
+
+    def markers_and_com(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """q: [B, 21] -> (p_WM [B, 20, 3], p_WCcm [B, 3]) (m): the markers and the whole-body
+        centre of mass, both with exact gradients, in one pass."""
+        p = self._markers(q, True)
+        return p[:, :-1], p[:, -1]
+
+    def _markers(self, q, com: bool) -> torch.Tensor:
         q = torch.as_tensor(q, dtype=torch.float64)
         nq = self._local.layout.nq
         if q.ndim != 2 or q.shape[1] != nq:
@@ -210,8 +220,8 @@ class Physics:
             b = int(torch.nonzero(~torch.isfinite(q))[0, 0])
             raise ValueError(f"markers: non-finite q in batch element {b}")
         if torch.is_grad_enabled() and q.requires_grad:
-            return _MarkerFunction.apply(q, self._local)
-        return torch.from_numpy(self._local.markers(q.numpy(), False))
+            return _MarkerFunction.apply(q, self._local, com)
+        return torch.from_numpy(self._local.markers(q.numpy(), False, com))
 
     def step_array(self, x: np.ndarray, u: np.ndarray, *, t: int = 0) -> np.ndarray:
         """Gradient-free step on arrays: x [B, 42], u [B, 15] (N m) -> x_next [B, 42].

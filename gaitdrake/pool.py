@@ -361,12 +361,13 @@ class Engine:
         self.plant_ad.SetPositionsAndVelocities(self.plant_ad_context, x_ad)
         return ExtractGradient(self.plant_ad.CalcBiasTerm(self.plant_ad_context))
 
-    def markers(self, q: np.ndarray, jacobian: bool):
-        """q [B, 21] -> p_WM [B, 20, 3] (m) (+ ∂p_WM/∂q [B, 20, 3, 21])."""
+    def markers(self, q: np.ndarray, jacobian: bool, com: bool = False):
+        """q [B, 21] -> p_WM [B, 20, 3] (m) (+ ∂p_WM/∂q [B, 20, 3, 21]); with com, the centre
+        of mass as an extra last row (21 rows)."""
         if jacobian:
-            pj = [self._mk.positions_and_jacobian(qb) for qb in q]
+            pj = [self._mk.positions_and_jacobian(qb, com) for qb in q]
             return np.array([p for p, _ in pj]), np.array([j for _, j in pj])
-        return np.array([self._mk.positions(qb) for qb in q])
+        return np.array([self._mk.positions(qb, com) for qb in q])
 
 
 # --------------------------------------------------------------------- worker processes

@@ -361,13 +361,19 @@ class MarkerKinematics:
         self.frames = skeleton.marker_frames
         self._zero = np.zeros(3)
 
-    def positions(self, q: np.ndarray) -> np.ndarray:
-        """q: [21] -> p_WM: [M, 3] marker positions in world (m)."""
+    def positions(self, q: np.ndarray, com: bool = False) -> np.ndarray:
+        """q: [21] -> p_WM: [M, 3] marker positions in world (m); with com, the whole-body
+        centre of mass p_WCcm as an extra last row ([M + 1, 3])."""
         self.plant.SetPositions(self.context, q)
-        return np.stack([f.CalcPoseInWorld(self.context).translation() for f in self.frames])
+        rows = [f.CalcPoseInWorld(self.context).translation() for f in self.frames]
+        if com:
+            rows.append(self.plant.CalcCenterOfMassPositionInWorld(self.context))
+        return np.stack(rows)
 
-    def positions_and_jacobian(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """q: [21] -> (p_WM [M, 3] (m), dp_WM/dq [M, 3, 21] (m/rad or m/m)).
+    def positions_and_jacobian(self, q: np.ndarray, com: bool = False
+                               ) -> tuple[np.ndarray, np.ndarray]:
+        """q: [21] -> (p_WM [M, 3] (m), dp_WM/dq [M, 3, 21] (m/rad or m/m)); with com, the
+        centre of mass and its Jacobian as an extra last row (M + 1 rows).
 
         The Jacobian is w.r.t. q̇ (JacobianWrtVariable.kQDot), which is ∂p/∂q exactly.
         """
@@ -375,12 +381,17 @@ class MarkerKinematics:
 
         self.plant.SetPositions(self.context, q)
         world = self.plant.world_frame()
-        p = np.empty((len(self.frames), 3))
-        J = np.empty((len(self.frames), 3, self.plant.num_positions()))
+        n = len(self.frames) + int(com)
+        p = np.empty((n, 3))
+        J = np.empty((n, 3, self.plant.num_positions()))
         for i, f in enumerate(self.frames):
             p[i] = f.CalcPoseInWorld(self.context).translation()
             J[i] = self.plant.CalcJacobianTranslationalVelocity(
                 self.context, JacobianWrtVariable.kQDot, f, self._zero, world, world)
+        if com:
+            p[-1] = self.plant.CalcCenterOfMassPositionInWorld(self.context)
+            J[-1] = self.plant.CalcJacobianCenterOfMassTranslationalVelocity(
+                self.context, JacobianWrtVariable.kQDot, world, world)
         return p, J
 
 

@@ -132,10 +132,10 @@ def test_lowest_foot_point_gradient_matches_finite_differences(skeleton):
     assert np.abs(fd).max() > 0.1
 
 
-@pytest.mark.parametrize("controller", ["pd", "mlp"])
-def test_controller_torques_bounded(skeleton, controller):
+@pytest.mark.parametrize("controller,clock", [("pd", "none"), ("mlp", "none"), ("mlp", "latent")])
+def test_controller_torques_bounded(skeleton, controller, clock):
     torch.manual_seed(0)
-    model = GaitVAE(ModelConfig(kind="physics", controller=controller, **TINY), skeleton)
+    model = GaitVAE(ModelConfig(kind="physics", controller=controller, clock=clock, **TINY), skeleton)
     with torch.no_grad():
         for p in model.controller.parameters():
             p.mul_(100.0)
@@ -155,6 +155,40 @@ def test_pd_controller_holds_standing_at_init(skeleton):
             p.zero_()
         u = model.controller(s, torch.zeros(1, 4), torch.zeros(1))
     np.testing.assert_allclose(u.numpy(), 0.0, atol=3.0)  # logit clip of 1e-3 at the ankles
+
+
+def test_gait_clock_runs_at_the_requested_cadence():
+    """clock = "cadence": f = cadence / 120 Hz whatever z; the harmonics are those of
+    φ₀ + 2π f t; the latent clock starts at clock_cadence and stays within its ±35 % band."""
+    from gaitdrake.model import GaitClock
+
+    cfg = ModelConfig(clock="cadence", condition=("cadence",), condition_mean=(110.0,),
+                      condition_scale=(10.0,), clock_harmonics=2, **TINY)
+    clock = GaitClock(cfg, 1)
+    g = torch.Generator().manual_seed(0)
+    z = torch.randn(3, 4, generator=g)
+    c = (torch.tensor([[90.0], [110.0], [130.0]]) - 110.0) / 10.0
+    phi0, f = clock(z, c)
+    torch.testing.assert_close(f, torch.tensor([90.0, 110.0, 130.0]) / 120.0)
+    t = torch.full((3,), 0.37)
+    a = phi0 + 2 * math.pi * f * 0.37
+    want = torch.stack([torch.sin(a), torch.sin(2 * a), torch.cos(a), torch.cos(2 * a)], -1)
+    torch.testing.assert_close(clock.features(z, t, c), want)
+    latent = GaitClock(ModelConfig(clock="latent", **TINY), 0)
+    torch.testing.assert_close(latent(z)[1], torch.full((3,), 110.0 / 120.0))
+    with torch.no_grad():
+        latent.rate.bias.fill_(50.0)
+    assert float(latent(z)[1].detach().max()) <= 110.0 / 120.0 * math.exp(0.35) + 1e-6
+
+
+def test_clock_config_is_validated():
+    from gaitdrake import config as C
+
+    base = {"model": {"kind": "physics", **TINY}, "train": {"stages": [{"length": 8, "epochs": 1}]}}
+    with pytest.raises(C.ConfigError, match="model.clock"):
+        C.from_dict({**base, "model": {**base["model"], "clock": "sundial"}})
+    with pytest.raises(C.ConfigError, match="needs 'cadence' in model.condition"):
+        C.from_dict({**base, "model": {**base["model"], "clock": "cadence"}})
 
 
 def test_gaussian_nll_and_kl_against_references():
@@ -184,6 +218,29 @@ def test_physics_decode_shapes(skeleton):
     assert dec.state.shape == (2, 4, 42) and dec.u.shape == (2, 3, 15)
     assert dec.x_hat.shape == (2, 4, 20, 3) and dec.alpha.shape == (2, 3)
     assert dec.state.dtype == torch.float64 and dec.x_hat.requires_grad
+    assert dec.p_WCcm.shape == (2, 4, 3) and dec.p_WCcm.requires_grad
+
+
+def test_vgrf_regulariser_is_the_squared_excess_over_the_threshold(skeleton):
+    """A centre of mass on a parabola of vertical acceleration a has F_z = m (g + a); the
+    penalty is relu(1 + a/g − vgrf_max)², zero below the threshold, and its gradient flows."""
+    from gaitdrake.loss import regularisers
+    from gaitdrake.model import Decoded
+    from gaitdrake.skeleton import GRAVITY
+
+    dt, T = skeleton.dt, 12
+    t = torch.arange(T, dtype=torch.float64) * dt
+    a = torch.tensor([2.0 * GRAVITY, 0.1 * GRAVITY], dtype=torch.float64)  # 3 and 1.1 BW
+    com = torch.zeros(2, T, 3, dtype=torch.float64)
+    com[..., 2] = 0.9 + 0.5 * a[:, None] * t ** 2
+    com.requires_grad_(True)
+    x = torch.zeros(2, T, 20, 3, dtype=torch.float64)
+    dec = Decoded(x_hat=x, xdot_hat=x, p_WM=x, p_WFb=x[:, :, 0], state=torch.zeros(2, T, 42),
+                  u=torch.zeros(2, T - 1, 15), p_WCcm=com)
+    vgrf = regularisers(dec, skeleton, vgrf_max=1.3)["vgrf"]
+    torch.testing.assert_close(vgrf, torch.tensor([(3.0 - 1.3) ** 2, 0.0], dtype=torch.float64))
+    vgrf.sum().backward()
+    assert com.grad[0].abs().sum() > 0 and com.grad[1].abs().sum() == 0
 
 
 def test_learned_noise_converges_to_the_residual_scale(skeleton):

@@ -270,6 +270,38 @@ def test_markers_equal_marker_kinematics_and_gradcheck(physics):
     assert torch.autograd.gradcheck(physics.markers, (qt,), eps=1e-6, atol=1e-7)
 
 
+def test_centre_of_mass_equals_drake_and_gradcheck(physics):
+    from gaitdrake.skeleton import center_of_mass
+
+    sk = physics.skeleton
+    rng = np.random.default_rng(8)
+    q = np.tile(sk.standing_q(), (3, 1)) + rng.normal(0, 0.2, (3, 21))
+    p, com = physics.markers_and_com(torch.tensor(q))
+    assert p.shape == (3, 20, 3) and com.shape == (3, 3)
+    assert np.allclose(p.numpy(), physics.markers(torch.tensor(q)).numpy(), atol=1e-14)
+    assert np.allclose(com.numpy(), center_of_mass(sk, q), atol=1e-14)
+    qt = torch.tensor(q[:2], requires_grad=True)
+    assert torch.autograd.gradcheck(lambda a: physics.markers_and_com(a)[1], (qt,), eps=1e-6, atol=1e-7)
+
+
+def test_vertical_grf_from_the_centre_of_mass_equals_contact_forces(physics):
+    """A 3 cm drop onto both feet with damped joints: the landing's peak is several body
+    weights; the loss's COM estimate must follow the simulator's summed normal forces."""
+    from gaitdrake.loss import vgrf_bw
+
+    sk = physics.skeleton
+    L = sk.layout
+    x0 = sk.standing_x()
+    x0[L.base_xyz_q[2]] += 0.03
+    T = 60
+    ro = physics.simulate(x0[None], np.zeros((1, T, L.nu)))[0]
+    _, com = physics.markers_and_com(torch.from_numpy(ro.x[:, :L.nq]))
+    est = vgrf_bw(com[None], physics.dt)[0].numpy()          # steps 1..T-1
+    fz = np.nansum(ro.contact_force[..., 2], axis=1) / sk.weight_n
+    assert fz.max() > 2.0                                    # an impact, not quiet stance
+    assert np.abs(est - fz[1:]).max() < 0.005 * fz.max()
+
+
 def wait_gone(pids, timeout=10.0):
     """True once none of pids exists (reaped or never a child of ours)."""
     end = time.monotonic() + timeout

@@ -99,6 +99,15 @@ def test_learning_rate_schedules():
         C.validate(tiny_cfg(lr_final=1.5))
 
 
+def test_loss_weights_are_validated():
+    base = {"seed": 3, "model": {"kind": "physics", **TINY}, "train": {"stages": [{"length": 8, "epochs": 1}]}}
+    with pytest.raises(C.ConfigError, match="loss.w_vgrf"):
+        C.from_dict({**base, "loss": {"w_vgrf": -1.0}})
+    with pytest.raises(C.ConfigError, match="loss.vgrf_max"):
+        C.from_dict({**base, "loss": {"vgrf_max": 0.0}})
+    assert C.from_dict({**base, "loss": {"w_vgrf": 3.0}}).loss.w_vgrf == 3.0
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
