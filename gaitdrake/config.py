@@ -84,6 +84,9 @@ class TrainConfig:
     i of the N the curriculum plans, f = lr_final (a fraction of lr). A function of the
     iteration only, so resuming continues it exactly; a run stopped early by budget_seconds
     ends before the schedule does.
+    init_from: a run folder (or its checkpoint.pt) whose model weights a new run starts from
+    (fine-tuning: e.g. longer windows or other data); its model config must equal this one.
+    The optimizer, schedule and curriculum start afresh. "" = random initialisation.
     """
 
     stages: tuple[Stage, ...] = (Stage(20, 2), Stage(50, 2), Stage(100, 2))
@@ -100,6 +103,7 @@ class TrainConfig:
     record_every: int = 0
     lr_schedule: str = "constant"
     lr_final: float = 0.1
+    init_from: str = ""
 
 
 @dataclass(frozen=True)
@@ -231,6 +235,9 @@ def validate(cfg: RunConfig) -> None:
         raise ConfigError(f"train.lr_schedule must be 'constant' or 'cosine', got {cfg.train.lr_schedule!r}")
     if not 0.0 <= cfg.train.lr_final <= 1.0:
         raise ConfigError(f"train.lr_final must be a fraction in [0, 1], got {cfg.train.lr_final}")
+    if cfg.warm_start.windows and cfg.train.init_from:
+        raise ConfigError("train.init_from and warm_start.windows exclude each other: both set "
+                          "the initial weights")
     if cfg.warm_start.windows and cfg.model.kind != "physics":
         raise ConfigError("warm_start.windows > 0 needs model.kind = 'physics' (it imitates "
                           "tracked torques)")

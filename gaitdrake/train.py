@@ -245,6 +245,28 @@ def load_model(run_dir: str | Path):
     return model, cfg, ck
 
 
+def init_weights_from(model, cfg) -> Path:
+    """Load the model weights of the run cfg.train.init_from (a folder or a checkpoint file)
+    into `model`; its model config must equal cfg.model. Returns the checkpoint's path."""
+    from .errors import DataError
+
+    src = Path(cfg.train.init_from)
+    path = src / CHECKPOINT if src.is_dir() else src
+    if not path.is_file():
+        raise ConfigError(f"train.init_from = {cfg.train.init_from!r}: no checkpoint at {path}")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+        theirs = config_mod.from_dict(ck["config"]).model
+    except Exception as e:
+        raise DataError(f"{path}: unreadable checkpoint ({e})") from None
+    if theirs != cfg.model:
+        diff = [f.name for f in fields(theirs) if getattr(theirs, f.name) != getattr(cfg.model, f.name)]
+        raise ConfigError(f"train.init_from: the model config of {path} differs in {diff}; "
+                          "fine-tuning needs the same model")
+    model.load_state_dict(ck["model"])
+    return path
+
+
 def _seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
     np.random.seed(seed % 2**32)
@@ -308,6 +330,7 @@ def train(cfg, out_dir: str | Path, *, resume: bool = False, data=None, physics=
     params = list(model.parameters()) + (list(noise.parameters()) if cfg.loss.learn_sigma else [])
     optimizer = torch.optim.Adam(params, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
     pos = Position()
+    init_path = init_weights_from(model, cfg) if not resume and cfg.train.init_from else None
     if resume:
         model.load_state_dict(ck["model"])
         noise.load_state_dict(ck["noise"])
@@ -330,6 +353,8 @@ def train(cfg, out_dir: str | Path, *, resume: bool = False, data=None, physics=
     total = sum(_n_batches(len(train_windows[s.length]), cfg) * s.epochs for s in stages)
     bar = tqdm(total=total, initial=min(pos.iteration, total), unit="it", disable=not (progress and dist.main),
                desc="train")
+    if init_path is not None and dist.main:
+        bar.write(f"model weights from {init_path}")
     result, epochs_run, t0 = {}, 0, time.perf_counter() - pos.seconds
     try:
         if not resume and cfg.warm_start.windows:

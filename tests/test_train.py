@@ -85,6 +85,27 @@ def test_resume_continues_identically(data, tmp_path):
     assert all(a > b for a, b in zip(lrs, lrs[1:]))
 
 
+def test_init_from_starts_a_new_run_from_another_runs_weights(data, tmp_path):
+    """Fine-tuning: at a vanishing learning rate the new run ends where the source ended; from
+    scratch it does not. Another model config, or no checkpoint, is a ConfigError."""
+    T.train(tiny_cfg(), tmp_path / "a", data=data, progress=False, finalize=False)
+    src = torch.load(tmp_path / "a" / T.CHECKPOINT, weights_only=False)["model"]
+    for name, init in (("b", str(tmp_path / "a")), ("c", "")):
+        T.train(tiny_cfg(lr=1e-12, init_from=init), tmp_path / name, data=data, progress=False,
+                finalize=False)
+    b = torch.load(tmp_path / "b" / T.CHECKPOINT, weights_only=False)["model"]
+    c = torch.load(tmp_path / "c" / T.CHECKPOINT, weights_only=False)["model"]
+    assert all(torch.allclose(b[k], v, atol=1e-9) for k, v in src.items())
+    assert not all(torch.allclose(c[k], v, atol=1e-3) for k, v in src.items())
+    other = C.from_dict({**C.to_dict(tiny_cfg(init_from=str(tmp_path / "a"))),
+                         "model": {"kind": "kinematic", **TINY, "z_dim": 5}})
+    with pytest.raises(C.ConfigError, match="differs in \\['z_dim'\\]"):
+        T.train(other, tmp_path / "d", data=data, progress=False, finalize=False)
+    with pytest.raises(C.ConfigError, match="no checkpoint"):
+        T.train(tiny_cfg(init_from=str(tmp_path / "nowhere")), tmp_path / "e", data=data,
+                progress=False, finalize=False)
+
+
 def test_learning_rate_schedules():
     const = tiny_cfg().train
     assert [T.learning_rate(const, i, 11) for i in (0, 5, 10)] == [3e-3] * 3
