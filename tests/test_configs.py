@@ -21,3 +21,21 @@ def test_long_run_differs_from_the_demo_only_in_length_and_budget():
     assert demo.train.lr == long.train.lr
     planned = lambda c: sum(s.epochs for s in c.train.stages) * c.train.batches_per_epoch  # noqa: E731
     assert planned(demo) == 100 and planned(long) == 1600
+
+
+def test_finetune_config_matches_the_model_it_starts_from():
+    """train.init_from needs the same [model]: the shipped fine-tune config must stay in step
+    with the run it fine-tunes."""
+    ft, long = C.load(CONFIGS / "finetune200.toml"), C.load(CONFIGS / "long.toml")
+    assert ft.train.init_from == "runs/long" and ft.model == long.model
+    assert ft.train.eval_length == max(s.length for s in ft.train.stages) == 200
+
+
+@pytest.mark.parametrize("name", ["style_transfer.toml", "style_transfer_long.toml"])
+def test_style_transfer_configs_validate(name):
+    import tomllib
+
+    d = tomllib.loads((CONFIGS / name).read_text())
+    d.pop("study")
+    cfg = C.from_dict(d)
+    assert "cadence" in cfg.model.condition
