@@ -130,9 +130,16 @@ def main(argv=None) -> int:
         s = sim[i][ok[i]]
         lines.append(f"| {c:.0f} | {s.mean():.1f} ± {s.std():.1f} | {ok[i].sum()}/{len(ds)} |" if s.size
                      else f"| {c:.0f} | no steps | 0/{len(ds)} |")
+    own = np.array(results["reconstruction_cadence"])
+    own_err = np.abs(own - np.array(results["data_cadence"]))
+    own_line = (f"Under each window's own cadence (a plain reconstruction) the simulated cadence is "
+                f"{np.nanmean(own):.1f} ± {np.nanstd(own):.1f} steps/min, off the data's by "
+                f"{np.nanmean(own_err):.1f} on average ({np.isfinite(own).sum()}/{own.size} windows measurable)."
+                if np.isfinite(own).any() else
+                "Under each window's own cadence (a plain reconstruction) no window took two steps.")
     lines += ["", f"Mean absolute error {mae:.1f} steps/min; slope of simulated on requested {slope:.2f} "
               f"(1 = perfect control); data cadence of these windows "
-              f"{np.nanmean(results['data_cadence']):.1f} steps/min."]
+              f"{np.nanmean(results['data_cadence']):.1f} steps/min.", "", own_line]
     (args.out / "results.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0

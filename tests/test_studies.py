@@ -1,0 +1,44 @@
+"""studies/style_transfer.py's cadence measurement on contact-force patterns with known steps."""
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "studies"))
+from style_transfer import cadence_of, foot_strikes  # noqa: E402
+
+DT, W = 0.005, 735.0
+
+
+def walking_forces(cadence: float, seconds: float, stance: float = 0.62, first: float = 0.05):
+    """[T, 8, 3] normal forces (N) of alternating feet: a step every 60/cadence s, each foot
+    loaded for `stance` of its stride (2 steps), the right foot starting half a stride later."""
+    T = int(round(seconds / DT))
+    f = np.zeros((T, 8, 3))
+    stride = 120.0 / cadence
+    t = np.arange(T) * DT
+    for side, offset in ((slice(0, 4), first), (slice(4, 8), first + stride / 2)):
+        phase = ((t - offset) % stride) / stride
+        loaded = (phase < stance) & (t >= offset)
+        f[loaded, side, 2] = 0.3 * W  # 4 spheres x 0.3 BW
+    return f
+
+
+def test_cadence_of_regular_walking_is_recovered():
+    for cadence in (90.0, 110.0, 130.0):
+        strikes = foot_strikes(walking_forces(cadence, 3.0), DT, W)
+        assert len(strikes) >= 3
+        assert math.isclose(cadence_of(strikes), cadence, rel_tol=0.02)
+
+
+def test_touchdown_chatter_is_one_strike_and_short_lifts_are_none():
+    f = walking_forces(110.0, 2.0)
+    on = np.flatnonzero(f[:, 0, 2] > 0)
+    f[on[3]:on[3] + 3, :4] = 0.0  # a 15 ms bounce just after the first left touchdown
+    assert foot_strikes(f, DT, W) == foot_strikes(walking_forces(110.0, 2.0), DT, W)
+    tap = np.zeros((200, 8, 3))
+    tap[:, 4:, 2] = 0.3 * W                     # right foot always loaded
+    tap[:40, :4, 2] = tap[50:, :4, 2] = 0.3 * W  # left lifted for 50 ms only: no step
+    assert foot_strikes(tap, DT, W) == []
+    assert math.isnan(cadence_of([0.4]))
