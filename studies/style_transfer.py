@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import tomllib
 from pathlib import Path
@@ -109,7 +110,11 @@ def main(argv=None) -> int:
     err = np.abs(sim - np.array(requested)[:, None])
     mae = float(np.nanmean(err)) if ok.any() else float("nan")
     slope = float(np.polyfit(np.repeat(requested, ok.sum(1)), sim[ok], 1)[0]) if ok.sum() > 2 else float("nan")
-    results.update(mean_abs_error_steps_per_min=mae, slope=slope, measurable_fraction=float(ok.mean()))
+    # per window: the pooled slope mixes windows whose gaits run at different cadences
+    per_window = [float(np.polyfit(np.array(requested)[ok[:, w]], sim[ok[:, w], w], 1)[0])
+                  if ok[:, w].sum() >= 3 else float("nan") for w in range(sim.shape[1])]
+    results.update(mean_abs_error_steps_per_min=mae, slope=slope, measurable_fraction=float(ok.mean()),
+                   slope_per_window=per_window)
     (args.out / "style_transfer.json").write_text(json.dumps(results, indent=2))
     fig, ax = plt.subplots(figsize=(5, 4))
     for i, c in enumerate(requested):
@@ -139,7 +144,11 @@ def main(argv=None) -> int:
                 "Under each window's own cadence (a plain reconstruction) no window took two steps.")
     lines += ["", f"Mean absolute error {mae:.1f} steps/min; slope of simulated on requested {slope:.2f} "
               f"(1 = perfect control); data cadence of these windows "
-              f"{np.nanmean(results['data_cadence']):.1f} steps/min.", "", own_line]
+              f"{np.nanmean(results['data_cadence']):.1f} steps/min.", "",
+              "Slope per window (≥ 3 measurable cadences): "
+              + ", ".join("–" if math.isnan(v) else f"{v:.2f}" for v in per_window)
+              + (f"; median {np.nanmedian(per_window):.2f}." if np.isfinite(per_window).any() else "."),
+              "", own_line]
     (args.out / "results.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0
