@@ -35,7 +35,9 @@ def test_cadence_of_regular_walking_is_recovered():
 def test_touchdown_chatter_is_one_strike_and_short_lifts_are_none():
     f = walking_forces(110.0, 2.0)
     on = np.flatnonzero(f[:, 0, 2] > 0)
-    f[on[3]:on[3] + 3, :4] = 0.0  # a 15 ms bounce just after the first left touchdown
+    second = on[np.flatnonzero(np.diff(on) > 1)[0] + 1]  # the left foot's first real strike
+    f[second + 3:second + 6, :4] = 0.0  # a 15 ms bounce just after that touchdown
+    assert second * DT in foot_strikes(f, DT, W)
     assert foot_strikes(f, DT, W) == foot_strikes(walking_forces(110.0, 2.0), DT, W)
     tap = np.zeros((200, 8, 3))
     tap[:, 4:, 2] = 0.3 * W                     # right foot always loaded
