@@ -72,8 +72,9 @@ def vgrf_bw(p_WCcm: torch.Tensor, dt: float) -> torch.Tensor:
     return 1.0 + (cz[:, 2:] - 2 * cz[:, 1:-1] + cz[:, :-2]) / (GRAVITY * dt * dt)
 
 
-def regularisers(dec, skeleton, vgrf_max: float = 1.3) -> dict[str, torch.Tensor]:
-    """Physics regularisers [B] each (see module docstring); zeros without a rollout."""
+def regularisers(dec, skeleton, vgrf_max: float) -> dict[str, torch.Tensor]:
+    """Physics regularisers [B] each (see module docstring); zeros without a rollout.
+    vgrf_max (body weights): the stomping threshold, LossConfig.vgrf_max."""
     B = dec.x_hat.shape[0]
     if dec.state is None:
         z = dec.x_hat.new_zeros(B)

@@ -226,19 +226,25 @@ def save_checkpoint(path: Path, cfg, model, noise, optimizer, pos: Position) -> 
     }, path)
 
 
+def read_checkpoint(path: Path) -> tuple[dict, "config_mod.RunConfig"]:
+    """(checkpoint dict, its RunConfig) from a checkpoint file; DataError if unreadable."""
+    from .errors import DataError
+
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+        return ck, config_mod.from_dict(ck["config"])
+    except Exception as e:
+        raise DataError(f"{path}: unreadable checkpoint ({e})") from None
+
+
 def load_model(run_dir: str | Path):
     """(model in eval mode, RunConfig, checkpoint dict) from RUN_DIR/checkpoint.pt."""
-    from .errors import DataError
     from .model import GaitVAE
 
     path = Path(run_dir) / CHECKPOINT
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no checkpoint (is {run_dir} a training run folder?)")
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:
-        raise DataError(f"{path}: unreadable checkpoint ({e})") from None
-    cfg = config_mod.from_dict(ck["config"])
+    ck, cfg = read_checkpoint(path)
     model = GaitVAE(cfg.model)
     model.load_state_dict(ck["model"])
     model.eval()
@@ -248,19 +254,14 @@ def load_model(run_dir: str | Path):
 def init_weights_from(model, cfg) -> Path:
     """Load the model weights of the run cfg.train.init_from (a folder or a checkpoint file)
     into `model`; its model config must equal cfg.model. Returns the checkpoint's path."""
-    from .errors import DataError
-
     src = Path(cfg.train.init_from)
     path = src / CHECKPOINT if src.is_dir() else src
     if not path.is_file():
         raise ConfigError(f"train.init_from = {cfg.train.init_from!r}: no checkpoint at {path}")
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=False)
-        theirs = config_mod.from_dict(ck["config"]).model
-    except Exception as e:
-        raise DataError(f"{path}: unreadable checkpoint ({e})") from None
-    if theirs != cfg.model:
-        diff = [f.name for f in fields(theirs) if getattr(theirs, f.name) != getattr(cfg.model, f.name)]
+    ck, theirs = read_checkpoint(path)
+    if theirs.model != cfg.model:
+        diff = [f.name for f in fields(theirs.model)
+                if getattr(theirs.model, f.name) != getattr(cfg.model, f.name)]
         raise ConfigError(f"train.init_from: the model config of {path} differs in {diff}; "
                           "fine-tuning needs the same model")
     model.load_state_dict(ck["model"])
@@ -313,8 +314,7 @@ def train(cfg, out_dir: str | Path, *, resume: bool = False, data=None, physics=
     if resume and not ck_path.exists():
         raise FileNotFoundError(f"{ck_path}: nothing to resume")
     if resume:
-        ck = torch.load(ck_path, map_location="cpu", weights_only=False)
-        stored = config_mod.from_dict(ck["config"])
+        ck, stored = read_checkpoint(ck_path)
         if cfg is not None and cfg != stored:
             # the checkpoint's config is the run's; silently preferring either would mislead
             raise ConfigError(f"the config given differs from the one in {ck_path}: resume "
