@@ -87,6 +87,10 @@ class TrainConfig:
     init_from: a run folder (or its checkpoint.pt) whose model weights a new run starts from
     (fine-tuning: e.g. longer windows or other data); its model config must equal this one.
     The optimizer, schedule and curriculum start afresh. "" = random initialisation.
+    spike_factor: skip an update whose gradient norm (before clipping) exceeds spike_factor ×
+    the median of the last spike_window norms (needs 5 or more; 0 = off). Every norm enters
+    that history, applied or not, so a lasting change of scale (a longer curriculum stage) is
+    followed after about spike_window / 2 iterations instead of stalling training.
     """
 
     stages: tuple[Stage, ...] = (Stage(20, 2), Stage(50, 2), Stage(100, 2))
@@ -104,6 +108,8 @@ class TrainConfig:
     lr_schedule: str = "constant"
     lr_final: float = 0.1
     init_from: str = ""
+    spike_factor: float = 0.0
+    spike_window: int = 20
 
 
 @dataclass(frozen=True)
@@ -235,6 +241,10 @@ def validate(cfg: RunConfig) -> None:
         raise ConfigError(f"train.lr_schedule must be 'constant' or 'cosine', got {cfg.train.lr_schedule!r}")
     if not 0.0 <= cfg.train.lr_final <= 1.0:
         raise ConfigError(f"train.lr_final must be a fraction in [0, 1], got {cfg.train.lr_final}")
+    if cfg.train.spike_factor and not cfg.train.spike_factor > 1.0:
+        raise ConfigError(f"train.spike_factor must be 0 (off) or > 1, got {cfg.train.spike_factor}")
+    if cfg.train.spike_window < 5:
+        raise ConfigError(f"train.spike_window must be >= 5, got {cfg.train.spike_window}")
     if cfg.warm_start.windows and cfg.train.init_from:
         raise ConfigError("train.init_from and warm_start.windows exclude each other: both set "
                           "the initial weights")

@@ -101,6 +101,7 @@ def finalize(run_dir: Path, model, cfg, test_set, physics, pos) -> dict:
                "best_val_rmse_cm": pos.best_val_rmse_cm,
                "budget": {"iterations": pos.iteration, "seconds": round(pos.seconds, 1),
                           "epochs": pos.global_epoch, "skipped_iterations": pos.skipped,
+                          "spike_skipped_iterations": pos.spikes,
                           "batch_size": cfg.train.batch_size,
                           "stages": [[st.length, st.epochs] for st in cfg.train.stages]}}
     rec_dir = run_dir / "reconstructions"

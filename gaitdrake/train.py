@@ -18,7 +18,7 @@ import math
 import os
 import random
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +34,9 @@ CHECKPOINT = "checkpoint.pt"
 
 @dataclass
 class Position:
-    """Where training is: curriculum stage, epoch within it, epochs and iterations so far."""
+    """Where training is: curriculum stage, epoch within it, epochs and iterations so far.
+    skipped: updates dropped because the simulation diverged; spikes: updates dropped by the
+    gradient-spike guard; grad_norms: the guard's history (recent norms before clipping)."""
 
     stage: int = 0
     epoch: int = 0
@@ -42,6 +44,8 @@ class Position:
     iteration: int = 0
     seconds: float = 0.0
     skipped: int = 0
+    spikes: int = 0
+    grad_norms: list = field(default_factory=list)
     done: bool = False
     best_val_rmse_cm: float = float("inf")
 
@@ -123,6 +127,17 @@ def learning_rate(train_cfg, iteration: int, total: int) -> float:
     f = train_cfg.lr_final
     progress = min(iteration, total - 1) / (total - 1)
     return train_cfg.lr * (f + (1.0 - f) * 0.5 * (1.0 + math.cos(math.pi * progress)))
+
+
+def is_spike(norm: float, history: list, train_cfg) -> bool:
+    """The gradient-spike guard (TrainConfig.spike_factor): is this norm (before clipping) more
+    than spike_factor × the median of the recent ones? Clipping bounds a spike's size but not
+    its direction, and Adam's moments carry that direction on for ~10 iterations."""
+    if not train_cfg.spike_factor:
+        return False
+    if not math.isfinite(norm):
+        return True
+    return len(history) >= 5 and norm > train_cfg.spike_factor * float(np.median(history))
 
 
 def make_physics(cfg, dist: Dist):
@@ -385,15 +400,20 @@ def train(cfg, out_dir: str | Path, *, resume: bool = False, data=None, physics=
                 lr = learning_rate(cfg.train, pos.iteration, total)
                 for group in optimizer.param_groups:
                     group["lr"] = lr
-                if not terms["failed"]:
-                    optimizer.step()
-                else:
+                spike = not terms["failed"] and is_spike(float(gnorm), pos.grad_norms, cfg.train)
+                if terms["failed"]:
                     pos.skipped += 1
+                elif spike:
+                    pos.spikes += 1
+                else:
+                    optimizer.step()
+                if not terms["failed"] and math.isfinite(float(gnorm)):
+                    pos.grad_norms = (pos.grad_norms + [float(gnorm)])[-cfg.train.spike_window:]
                 pos.iteration += 1
                 pos.seconds = time.perf_counter() - t0
                 rec = {"kind": "train", "iteration": pos.iteration, "epoch": pos.global_epoch,
                        "stage": pos.stage, "length": stage.length, "grad_norm": float(gnorm),
-                       "lr": lr, "seconds": round(pos.seconds, 3), **terms}
+                       "lr": lr, "seconds": round(pos.seconds, 3), "spike": spike, **terms}
                 if dist.main:
                     _append(metrics_path, rec)
                 bar.update(1)

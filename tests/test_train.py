@@ -286,3 +286,36 @@ def test_read_metrics_rows_torn_lines_and_old_warm_start_rows(tmp_path):
     assert [(r["kind"], r["iteration"]) for r in rows] == [("warm_start", 0), ("train", 1)]
     assert bad == 3
     assert read_metrics(tmp_path / "missing.jsonl") == ([], 0)
+
+
+def test_spike_guard_flags_norms_far_above_the_recent_median():
+    off, on = tiny_cfg().train, tiny_cfg(spike_factor=10.0).train
+    hist = [1.0, 2.0, 1.5, 1.2, 0.8]
+    assert not T.is_spike(1e6, hist, off) and not T.is_spike(float("nan"), hist, off)
+    assert T.is_spike(12.1, hist, on) and not T.is_spike(11.9, hist, on)  # median 1.2
+    assert not T.is_spike(1e6, hist[:4], on)  # fewer than 5 norms: no judgement yet
+    assert T.is_spike(float("inf"), [], on)
+    for bad in ({"spike_factor": 1.0}, {"spike_factor": -2.0}, {"spike_window": 4}):
+        with pytest.raises(C.ConfigError, match="spike_"):
+            C.validate(tiny_cfg(**bad))
+
+
+def test_spike_guard_skips_updates_and_resumes_with_its_history(data, tmp_path):
+    """A factor just above 1 flags about every other norm once 5 are known: those updates are
+    not applied (Adam's step count falls short by their number), a flagged norm still enters
+    the history, and a resumed run continues the guard exactly."""
+    cfg = tiny_cfg(spike_factor=1.0001, spike_window=6, stages=[{"length": 8, "epochs": 5}])
+    T.train(cfg, tmp_path / "straight", data=data, progress=False, finalize=False)
+    T.train(cfg, tmp_path / "split", data=data, progress=False, finalize=False, stop_after_epochs=3)
+    T.train(cfg, tmp_path / "split", data=data, progress=False, finalize=False, resume=True)
+    rows = [json.loads(ln) for ln in (tmp_path / "straight" / "metrics.jsonl").read_text().splitlines()]
+    train = [r for r in rows if r["kind"] == "train"]
+    flagged = [r["iteration"] for r in train if r["spike"]]
+    assert len(train) == 10 and 1 <= len(flagged) <= 5 and min(flagged) >= 6
+    ck = torch.load(tmp_path / "straight" / T.CHECKPOINT, weights_only=False)
+    assert ck["position"]["spikes"] == len(flagged)
+    assert ck["position"]["grad_norms"] == [r["grad_norm"] for r in train][-6:]
+    assert max(int(s["step"]) for s in ck["optimizer"]["state"].values()) == 10 - len(flagged)
+    b = torch.load(tmp_path / "split" / T.CHECKPOINT, weights_only=False)
+    for k, v in ck["model"].items():
+        assert torch.equal(v, b["model"][k]), k
