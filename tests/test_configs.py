@@ -8,19 +8,34 @@ from gaitdrake import config as C
 CONFIGS = Path(__file__).resolve().parent.parent / "studies" / "configs"
 
 
-@pytest.mark.parametrize("name", ["demo.toml", "long.toml"])
+@pytest.mark.parametrize("name", ["demo.toml", "long.toml", "long_10ms.toml"])
 def test_shipped_run_configs_load(name):
     cfg = C.load(CONFIGS / name)
     C.validate(cfg)
     assert cfg.model.kind == "physics" and cfg.train.lr_schedule == "cosine"
 
 
+def _planned(c):
+    return sum(s.epochs for s in c.train.stages) * c.train.batches_per_epoch
+
+
 def test_long_run_differs_from_the_demo_only_in_length_and_budget():
-    demo, long = C.load(CONFIGS / "demo.toml"), C.load(CONFIGS / "long.toml")
+    demo, long = C.load(CONFIGS / "demo.toml"), C.load(CONFIGS / "long_10ms.toml")
     assert demo.model == long.model and demo.loss == long.loss and demo.data == long.data
-    assert demo.train.lr == long.train.lr
-    planned = lambda c: sum(s.epochs for s in c.train.stages) * c.train.batches_per_epoch  # noqa: E731
-    assert planned(demo) == 100 and planned(long) == 1600
+    assert demo.train.lr == long.train.lr and demo.train.eval_length == long.train.eval_length
+    assert [s.length for s in demo.train.stages] == [s.length for s in long.train.stages]
+    assert _planned(demo) == 300 and _planned(long) == 1600
+
+
+def test_the_5ms_long_run_covers_the_same_seconds_as_the_demo():
+    """long.toml (the earlier demo's 5 ms step) trains and evaluates on windows of the same
+    duration as the 10 ms demo, so their test RMSEs compare."""
+    demo, long = C.load(CONFIGS / "demo.toml"), C.load(CONFIGS / "long.toml")
+    assert demo.model.dt == 2 * long.model.dt == 0.01
+    seconds = lambda c, n: n * c.model.dt  # noqa: E731
+    assert seconds(demo, demo.train.eval_length) == pytest.approx(0.5)
+    assert seconds(long, long.train.eval_length) == pytest.approx(0.5)
+    assert demo.loss == long.loss and demo.train.lr == long.train.lr
 
 
 def test_finetune_config_matches_the_model_it_starts_from():
