@@ -36,7 +36,7 @@ CHECKPOINT = "checkpoint.pt"
 class Position:
     """Where training is: curriculum stage, epoch within it, epochs and iterations so far.
     skipped: updates dropped because the simulation diverged; spikes: updates dropped by the
-    gradient-spike guard; grad_norms: the guard's history (recent norms before clipping)."""
+    gradient-spike guard or for a non-finite gradient; grad_norms: the guard's history (recent norms before clipping)."""
 
     stage: int = 0
     epoch: int = 0
@@ -132,11 +132,13 @@ def learning_rate(train_cfg, iteration: int, total: int) -> float:
 def is_spike(norm: float, history: list, train_cfg) -> bool:
     """The gradient-spike guard (TrainConfig.spike_factor): is this norm (before clipping) more
     than spike_factor × the median of the recent ones? Clipping bounds a spike's size but not
-    its direction, and Adam's moments carry that direction on for ~10 iterations."""
-    if not train_cfg.spike_factor:
-        return False
+    its direction, and Adam's moments carry that direction on for ~10 iterations. A non-finite
+    norm counts as a spike whether the guard is on or not: applied, it would make every
+    parameter NaN."""
     if not math.isfinite(norm):
         return True
+    if not train_cfg.spike_factor:
+        return False
     return len(history) >= 5 and norm > train_cfg.spike_factor * float(np.median(history))
 
 

@@ -291,7 +291,8 @@ def test_read_metrics_rows_torn_lines_and_old_warm_start_rows(tmp_path):
 def test_spike_guard_flags_norms_far_above_the_recent_median():
     off, on = tiny_cfg().train, tiny_cfg(spike_factor=10.0).train
     hist = [1.0, 2.0, 1.5, 1.2, 0.8]
-    assert not T.is_spike(1e6, hist, off) and not T.is_spike(float("nan"), hist, off)
+    assert not T.is_spike(1e6, hist, off)
+    assert T.is_spike(float("nan"), hist, off)  # never applied, guard or not
     assert T.is_spike(12.1, hist, on) and not T.is_spike(11.9, hist, on)  # median 1.2
     assert not T.is_spike(1e6, hist[:4], on)  # fewer than 5 norms: no judgement yet
     assert T.is_spike(float("inf"), [], on)
