@@ -46,7 +46,8 @@ def test_finetune_config_matches_the_model_it_starts_from():
     assert ft.train.eval_length == max(s.length for s in ft.train.stages) == 200
 
 
-@pytest.mark.parametrize("name", ["style_transfer.toml", "style_transfer_long.toml"])
+@pytest.mark.parametrize("name", ["style_transfer.toml", "style_transfer_long.toml",
+                                  "style_transfer_long_10ms.toml"])
 def test_style_transfer_configs_validate(name):
     import tomllib
 
@@ -54,3 +55,17 @@ def test_style_transfer_configs_validate(name):
     d.pop("study")
     cfg = C.from_dict(d)
     assert "cadence" in cfg.model.condition
+
+
+def test_the_10ms_style_config_is_the_5ms_one_over_the_same_seconds():
+    import tomllib
+
+    a, b = (tomllib.loads((CONFIGS / n).read_text())
+            for n in ("style_transfer_long.toml", "style_transfer_long_10ms.toml"))
+    ca, cb = (C.from_dict({k: v for k, v in d.items() if k != "study"}) for d in (a, b))
+    assert cb.model.dt == 2 * ca.model.dt
+    assert [2 * s.length for s in cb.train.stages] == [s.length for s in ca.train.stages]
+    assert [s.epochs for s in cb.train.stages] == [s.epochs for s in ca.train.stages]
+    assert 2 * cb.train.eval_length == ca.train.eval_length
+    assert 2 * b["study"]["frames"] == a["study"]["frames"]
+    assert cb.loss == ca.loss and cb.train.lr == ca.train.lr
