@@ -19,12 +19,13 @@ def _planned(c):
     return sum(s.epochs for s in c.train.stages) * c.train.batches_per_epoch
 
 
-def test_long_run_differs_from_the_demo_only_in_length_and_budget():
+def test_long_run_differs_from_the_demo_only_in_batch_length_and_budget():
     demo, long = C.load(CONFIGS / "demo.toml"), C.load(CONFIGS / "long_10ms.toml")
     assert demo.model == long.model and demo.loss == long.loss and demo.data == long.data
     assert demo.train.lr == long.train.lr and demo.train.eval_length == long.train.eval_length
     assert [s.length for s in demo.train.stages] == [s.length for s in long.train.stages]
-    assert _planned(demo) == 300 and _planned(long) == 1600
+    assert _planned(demo) == 600 and _planned(long) == 1600
+    assert (demo.train.batch_size, long.train.batch_size) == (4, 8)
 
 
 def test_the_5ms_long_run_covers_the_same_seconds_as_the_demo():
