@@ -36,7 +36,8 @@ CHECKPOINT = "checkpoint.pt"
 class Position:
     """Where training is: curriculum stage, epoch within it, epochs and iterations so far.
     skipped: updates dropped because the simulation diverged; spikes: updates dropped by the
-    gradient-spike guard or for a non-finite gradient; grad_norms: the guard's history (recent norms before clipping)."""
+    gradient-spike guard or for a non-finite gradient; grad_norms: the guard's history (the
+    recent norms before clipping)."""
 
     stage: int = 0
     epoch: int = 0
@@ -402,19 +403,21 @@ def train(cfg, out_dir: str | Path, *, resume: bool = False, data=None, physics=
                 lr = learning_rate(cfg.train, pos.iteration, total)
                 for group in optimizer.param_groups:
                     group["lr"] = lr
-                spike = not terms["failed"] and is_spike(float(gnorm), pos.grad_norms, cfg.train)
+                gnorm, spike = float(gnorm), False
                 if terms["failed"]:
                     pos.skipped += 1
-                elif spike:
-                    pos.spikes += 1
                 else:
-                    optimizer.step()
-                if not terms["failed"] and math.isfinite(float(gnorm)):
-                    pos.grad_norms = (pos.grad_norms + [float(gnorm)])[-cfg.train.spike_window:]
+                    spike = is_spike(gnorm, pos.grad_norms, cfg.train)
+                    if spike:
+                        pos.spikes += 1
+                    else:
+                        optimizer.step()
+                    if math.isfinite(gnorm):
+                        pos.grad_norms = (pos.grad_norms + [gnorm])[-cfg.train.spike_window:]
                 pos.iteration += 1
                 pos.seconds = time.perf_counter() - t0
                 rec = {"kind": "train", "iteration": pos.iteration, "epoch": pos.global_epoch,
-                       "stage": pos.stage, "length": stage.length, "grad_norm": float(gnorm),
+                       "stage": pos.stage, "length": stage.length, "grad_norm": gnorm,
                        "lr": lr, "seconds": round(pos.seconds, 3), "spike": spike, **terms}
                 if dist.main:
                     _append(metrics_path, rec)

@@ -107,11 +107,12 @@ def main(argv=None) -> int:
         physics.close()
     sim = np.array([results["simulated"][str(c)] for c in requested])  # [C, N]
     ok = np.isfinite(sim)
-    err = np.abs(sim - np.array(requested)[:, None])
+    req = np.asarray(requested, dtype=float)
+    err = np.abs(sim - req[:, None])
     mae = float(np.nanmean(err)) if ok.any() else float("nan")
-    slope = float(np.polyfit(np.repeat(requested, ok.sum(1)), sim[ok], 1)[0]) if ok.sum() > 2 else float("nan")
+    slope = float(np.polyfit(np.repeat(req, ok.sum(1)), sim[ok], 1)[0]) if ok.sum() > 2 else float("nan")
     # per window: the pooled slope mixes windows whose gaits run at different cadences
-    per_window = [float(np.polyfit(np.array(requested)[ok[:, w]], sim[ok[:, w], w], 1)[0])
+    per_window = [float(np.polyfit(req[ok[:, w]], sim[ok[:, w], w], 1)[0])
                   if ok[:, w].sum() >= 3 else float("nan") for w in range(sim.shape[1])]
     results.update(mean_abs_error_steps_per_min=mae, slope=slope, measurable_fraction=float(ok.mean()),
                    slope_per_window=per_window)
