@@ -91,6 +91,10 @@ class TrainConfig:
     the median of the last spike_window norms (needs 5 or more; 0 = off). Every norm enters
     that history, applied or not, so a lasting change of scale (a longer curriculum stage) is
     followed after about spike_window / 2 iterations instead of stalling training.
+    rewind_after: after this many consecutive iterations whose simulation diverged (no update
+    is possible), restore the model and optimizer of the last validation whose windows all
+    simulated, and scale the learning rate by rewind_lr_factor from then on (0 = off). Without
+    it a policy that diverges on every batch can never change again.
     """
 
     stages: tuple[Stage, ...] = (Stage(20, 2), Stage(50, 2), Stage(100, 2))
@@ -110,6 +114,8 @@ class TrainConfig:
     init_from: str = ""
     spike_factor: float = 0.0
     spike_window: int = 20
+    rewind_after: int = 25
+    rewind_lr_factor: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -243,6 +249,10 @@ def validate(cfg: RunConfig) -> None:
         raise ConfigError(f"train.lr_final must be a fraction in [0, 1], got {cfg.train.lr_final}")
     if cfg.train.spike_factor and not cfg.train.spike_factor > 1.0:
         raise ConfigError(f"train.spike_factor must be 0 (off) or > 1, got {cfg.train.spike_factor}")
+    if cfg.train.rewind_after < 0:
+        raise ConfigError(f"train.rewind_after must be >= 0 (0 = off), got {cfg.train.rewind_after}")
+    if not 0.0 < cfg.train.rewind_lr_factor <= 1.0:
+        raise ConfigError(f"train.rewind_lr_factor must be in (0, 1], got {cfg.train.rewind_lr_factor}")
     if cfg.train.spike_window < 5:
         raise ConfigError(f"train.spike_window must be >= 5, got {cfg.train.spike_window}")
     if cfg.warm_start.windows and cfg.train.init_from:

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import DivergenceError
+
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "studies" / "configs" / "demo.toml"
 # Files a training run writes; a fresh demo removes them so that `make demo` can be re-run.
 RUN_FILES = ("checkpoint.pt", "metrics.jsonl", "metrics.json", "config.toml", "loss.png",
@@ -78,7 +80,10 @@ def run(cfg, out: Path, *, resume: bool = False, samples: int = 2) -> dict:
         cond = None
         if cfg.model.condition:
             cond = dict(zip(cfg.model.condition, cfg.model.condition_mean))
-        synthesize(out, samples, out / "samples", condition=cond)
+        try:
+            synthesize(out, samples, out / "samples", condition=cond)
+        except DivergenceError as e:  # the trained run and its evaluation stand
+            print(f"warning: {e}")
     return metrics
 
 

@@ -102,6 +102,7 @@ def finalize(run_dir: Path, model, cfg, test_set, physics, pos) -> dict:
                "budget": {"iterations": pos.iteration, "seconds": round(pos.seconds, 1),
                           "epochs": pos.global_epoch, "skipped_iterations": pos.skipped,
                           "spike_skipped_iterations": pos.spikes,
+                          "rewinds": pos.rewinds, "lr_scale": pos.lr_scale,
                           "batch_size": cfg.train.batch_size,
                           "stages": [[st.length, st.epochs] for st in cfg.train.stages]}}
     rec_dir = run_dir / "reconstructions"
@@ -163,7 +164,7 @@ def plot_run(run_dir: Path, recon: list, dt: float) -> None:
 
     recs = read_metrics(run_dir / "metrics.jsonl")[0]
     tr = [r for r in recs if r["kind"] == "train" and "loss" in r]
-    va = [r for r in recs if r["kind"] == "val"]
+    va = [r for r in recs if r["kind"] == "val" and r["val_rmse_cm"] is not None]
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
     ax[0].plot([r["iteration"] for r in tr], [r["loss"] for r in tr], lw=0.8)
     ax[0].set(xlabel="iteration", ylabel="loss (−ELBO per datum + reg.)", yscale="symlog")
@@ -229,7 +230,9 @@ def synthesize(run_dir, n: int, out_dir, *, condition: dict | None = None, frame
                seed: int = 0, physics=None) -> list[Path]:
     """`gaitdrake synthesize`: n prior samples (optionally conditioned, e.g. {"cadence": 110})
     of `frames` frames (default the run's eval_length) rolled out through the physics without
-    gradients; each written as OUT/sample_XX.npz (Rollout) and OUT/sample_XX.c3d. Returns paths."""
+    gradients; each written as OUT/sample_XX.npz (Rollout) and OUT/sample_XX.c3d. Returns paths.
+    A sample whose simulation diverges is not written: the others are, and then a
+    DivergenceError names every diverged sample and where it left the bounds."""
     from .errors import ConfigError
     from .records import Trial
     from .train import load_model, make_physics, Dist
@@ -244,20 +247,35 @@ def synthesize(run_dir, n: int, out_dir, *, condition: dict | None = None, frame
     out_dir.mkdir(parents=True, exist_ok=True)
     own = physics is None
     physics = make_physics(cfg, Dist()) if own else physics
+    z = torch.randn(n, model.cfg.z_dim, generator=torch.Generator().manual_seed(seed))
+    rolls, failed = {}, []
     try:
-        g = torch.Generator().manual_seed(seed)
-        dec = model.sample(n, frames, physics, condition, generator=g)
-        rolls = physics.simulate(dec.state[:, 0].numpy(), dec.u.numpy())
+        try:
+            rolls = dict(enumerate(_sample_rollouts(model, z, frames, physics, condition)))
+        except DivergenceError:  # find which: one by one, from the same draws
+            for i in range(n):
+                try:
+                    rolls[i] = _sample_rollouts(model, z[i:i + 1], frames, physics, condition)[0]
+                except DivergenceError as e:
+                    failed.append(f"sample_{i:02d} ({str(e).replace('batch element 0: ', '')})")
     finally:
         if own:
             physics.close()
     from .mocap import write_c3d
 
     paths = []
-    for i, r in enumerate(rolls):
+    for i, r in rolls.items():
         p = r.save(out_dir / f"sample_{i:02d}.npz")
         trial = Trial(marker_names=MARKERS, p_WM=r.markers, mask=np.ones(r.markers.shape[:2], bool),
                       rate_hz=1.0 / r.dt, height_m=r.height_m, mass_kg=r.mass_kg,
                       subject=f"sample_{i:02d}", source=str(p))
         paths += [p, Path(write_c3d(out_dir / f"sample_{i:02d}.c3d", trial))]
+    if failed:
+        raise DivergenceError(f"{len(failed)} of {n} samples diverged and were not written "
+                              f"({len(rolls)} were, in {out_dir}): " + "; ".join(failed))
     return paths
+
+
+def _sample_rollouts(model, z, frames: int, physics, condition):
+    dec = model.sample(len(z), frames, physics, condition, z=z)
+    return physics.simulate(dec.state[:, 0].numpy(), dec.u.numpy())

@@ -475,10 +475,11 @@ class GaitVAE(nn.Module):
         return self.decode(z, x.shape[1], physics, x, mask, c), mu, logvar
 
     def sample(self, n: int, frames: int, physics=None, condition: dict | None = None,
-               generator: torch.Generator | None = None) -> Decoded:
+               generator: torch.Generator | None = None, z: torch.Tensor | None = None) -> Decoded:
         """n draws from the prior N(0, I) (with condition fields, e.g. {"cadence": 110.0}),
-        decoded over `frames` frames, unscaled (simulated marker positions)."""
-        z = torch.randn(n, self.cfg.z_dim, generator=generator)
+        decoded over `frames` frames, unscaled (simulated marker positions). z [n, z_dim]: given
+        draws instead of new ones."""
+        z = torch.randn(n, self.cfg.z_dim, generator=generator) if z is None else z
         c = None
         if self.cfg.condition:
             condition = condition or {}

@@ -13,6 +13,7 @@ float summation order in the gradient all-reduce).
 """
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -37,7 +38,9 @@ class Position:
     """Where training is: curriculum stage, epoch within it, epochs and iterations so far.
     skipped: updates dropped because the simulation diverged; spikes: updates dropped by the
     gradient-spike guard or for a non-finite gradient; grad_norms: the guard's history (the
-    recent norms before clipping)."""
+    recent norms before clipping). streak: consecutive diverged iterations; rewinds, lr_scale:
+    how often training went back to the last healthy state (TrainConfig.rewind_after) and the
+    learning-rate factor that left it with."""
 
     stage: int = 0
     epoch: int = 0
@@ -47,6 +50,9 @@ class Position:
     skipped: int = 0
     spikes: int = 0
     grad_norms: list = field(default_factory=list)
+    streak: int = 0
+    rewinds: int = 0
+    lr_scale: float = 1.0
     done: bool = False
     best_val_rmse_cm: float = float("inf")
 
@@ -205,7 +211,8 @@ def compute_gradients(model, noise, batch, cfg, physics, iteration: int, dist: D
 @torch.no_grad()
 def validate(model, dataset, cfg, physics, dist: Dist) -> dict:
     """Posterior-mean reconstruction RMSE (cm) on `dataset`, gradient-free physics, sharded over
-    ranks. Returns val_rmse_cm (mean over windows), val_rmse_cm_sd, val_windows, val_failed."""
+    ranks. Returns val_rmse_cm (mean over windows), val_rmse_cm_sd, val_windows, val_failed;
+    the RMSEs are None when no window simulated (an error of 0 would read as a perfect model)."""
     from torch.utils.data import Subset
 
     from .evaluate import evaluate_windows
@@ -218,9 +225,9 @@ def validate(model, dataset, cfg, physics, dist: Dist) -> dict:
         import torch.distributed as tdist
 
         tdist.all_reduce(s)
-    n = max(float(s[2]), 1.0)
-    mean = float(s[0]) / n
-    sd = max(float(s[1]) / n - mean ** 2, 0.0) ** 0.5
+    n = float(s[2])
+    mean = float(s[0]) / n if n else None
+    sd = max(float(s[1]) / n - mean ** 2, 0.0) ** 0.5 if n else None
     return {"val_rmse_cm": mean, "val_rmse_cm_sd": sd, "val_windows": int(s[2]),
             "val_failed": int(s[3])}
 
@@ -231,14 +238,23 @@ def _atomic_save(obj, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def save_checkpoint(path: Path, cfg, model, noise, optimizer, pos: Position) -> None:
-    """Atomically write model, optimizer, RNG states, curriculum position and config."""
+def snapshot(model, noise, optimizer, pos: Position) -> dict:
+    """Copies of the state a rewind restores (TrainConfig.rewind_after)."""
+    return copy.deepcopy({"model": model.state_dict(), "noise": noise.state_dict(),
+                          "optimizer": optimizer.state_dict(), "iteration": pos.iteration})
+
+
+def save_checkpoint(path: Path, cfg, model, noise, optimizer, pos: Position,
+                    healthy: dict | None = None) -> None:
+    """Atomically write model, optimizer, RNG states, curriculum position and config, and the
+    last healthy snapshot (in the same file, so a resumed run rewinds exactly as it would have)."""
     _atomic_save({
         "config": config_mod.to_dict(cfg),
         "model": model.state_dict(),
         "noise": noise.state_dict(),
         "optimizer": optimizer.state_dict(),
         "position": pos.__dict__,
+        "healthy": healthy,
         "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
                 "python": random.getstate()},
     }, path)
@@ -347,7 +363,7 @@ def train(cfg, out_dir: str | Path, *, resume: bool = False, data=None, physics=
     noise = LearnedNoise(cfg.loss.sigma_x, cfg.loss.sigma_xdot)
     params = list(model.parameters()) + (list(noise.parameters()) if cfg.loss.learn_sigma else [])
     optimizer = torch.optim.Adam(params, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
-    pos = Position()
+    pos, healthy = Position(), None
     init_path = init_weights_from(model, cfg) if not resume and cfg.train.init_from else None
     if resume:
         model.load_state_dict(ck["model"])
@@ -356,6 +372,7 @@ def train(cfg, out_dir: str | Path, *, resume: bool = False, data=None, physics=
         # fields only: checkpoints before this version also stored a validation history
         known = {f.name for f in fields(Position)}
         pos = Position(**{k: v for k, v in ck["position"].items() if k in known})
+        healthy = ck.get("healthy")
         torch.set_rng_state(ck["rng"]["torch"])
         np.random.set_state(ck["rng"]["numpy"])
         random.setstate(ck["rng"]["python"])
@@ -389,7 +406,7 @@ def train(cfg, out_dir: str | Path, *, resume: bool = False, data=None, physics=
                           f"{rec['track_rmse_cm_mean']:.2f} cm in {rec['track_seconds']:.0f} s, "
                           f"imitation loss {rec['imitation_loss_first']:.3g} -> "
                           f"{rec['imitation_loss_last']:.3g} in {rec['imitation_seconds']:.0f} s; "
-                          f"val RMSE {after['val_rmse_cm']:.2f} cm")
+                          f"val RMSE {after['val_rmse_cm'] or float('nan'):.2f} cm")
         while not pos.done:
             stage = stages[pos.stage]
             ds = train_windows[stage.length]
@@ -400,13 +417,18 @@ def train(cfg, out_dir: str | Path, *, resume: bool = False, data=None, physics=
                 batch = collate([ds[i] for i in local])
                 terms = compute_gradients(model, noise, batch, cfg, physics, pos.iteration, dist)
                 gnorm = torch.nn.utils.clip_grad_norm_(params, cfg.train.grad_clip)
-                lr = learning_rate(cfg.train, pos.iteration, total)
+                lr = learning_rate(cfg.train, pos.iteration, total) * pos.lr_scale
                 for group in optimizer.param_groups:
                     group["lr"] = lr
                 gnorm, spike = float(gnorm), False
+                rewind = None
                 if terms["failed"]:
                     pos.skipped += 1
+                    pos.streak += 1
+                    if cfg.train.rewind_after and pos.streak >= cfg.train.rewind_after and healthy:
+                        rewind = _rewind(model, noise, optimizer, pos, healthy, cfg.train)
                 else:
+                    pos.streak = 0
                     spike = is_spike(gnorm, pos.grad_norms, cfg.train)
                     if spike:
                         pos.spikes += 1
@@ -421,6 +443,11 @@ def train(cfg, out_dir: str | Path, *, resume: bool = False, data=None, physics=
                        "lr": lr, "seconds": round(pos.seconds, 3), "spike": spike, **terms}
                 if dist.main:
                     _append(metrics_path, rec)
+                    if rewind is not None:
+                        _append(metrics_path, rewind)
+                        bar.write(f"iteration {pos.iteration}: {cfg.train.rewind_after} diverged "
+                                  f"iterations in a row; back to the state of iteration "
+                                  f"{rewind['to_iteration']}, learning rate x{pos.lr_scale:g}")
                 bar.update(1)
                 bar.set_postfix(T=stage.length, loss=f"{terms.get('loss', float('nan')):.3g}",
                                 rmse=f"{terms.get('rmse_cm', float('nan')):.2f}cm")
@@ -429,10 +456,15 @@ def train(cfg, out_dir: str | Path, *, resume: bool = False, data=None, physics=
             pos.seconds = time.perf_counter() - t0
             val.update(kind="val", iteration=pos.iteration, epoch=pos.global_epoch,
                        stage=pos.stage, length=stage.length, seconds=round(pos.seconds, 3))
-            pos.best_val_rmse_cm = min(pos.best_val_rmse_cm, val["val_rmse_cm"])
+            if val["val_windows"]:
+                pos.best_val_rmse_cm = min(pos.best_val_rmse_cm, val["val_rmse_cm"])
+            if val["val_windows"] and not val["val_failed"]:
+                healthy = snapshot(model, noise, optimizer, pos)
             if dist.main:
-                bar.write(f"epoch {pos.global_epoch} (T={stage.length}): val RMSE "
-                          f"{val['val_rmse_cm']:.2f} ± {val['val_rmse_cm_sd']:.2f} cm")
+                failed = f" ({val['val_failed']} windows diverged)" if val["val_failed"] else ""
+                score = (f"{val['val_rmse_cm']:.2f} ± {val['val_rmse_cm_sd']:.2f} cm"
+                         if val["val_windows"] else "none (every window diverged)")
+                bar.write(f"epoch {pos.global_epoch} (T={stage.length}): val RMSE {score}{failed}")
             pos.epoch += 1
             pos.global_epoch += 1
             if pos.epoch >= stage.epochs:
@@ -441,7 +473,7 @@ def train(cfg, out_dir: str | Path, *, resume: bool = False, data=None, physics=
             pos.done = pos.stage >= len(stages) or bool(over_budget)
             if dist.main:
                 _append(metrics_path, val)
-                save_checkpoint(ck_path, cfg, model, noise, optimizer, pos)
+                save_checkpoint(ck_path, cfg, model, noise, optimizer, pos, healthy)
                 every = cfg.train.record_every
                 if every and pos.global_epoch % every == 0:
                     from .evaluate import record_epoch
@@ -461,6 +493,20 @@ def train(cfg, out_dir: str | Path, *, resume: bool = False, data=None, physics=
         bar.close()
         if own_physics and physics is not None:
             physics.close()
+
+
+def _rewind(model, noise, optimizer, pos: Position, healthy: dict, train_cfg) -> dict:
+    """Restore the healthy snapshot's model, noise and optimizer (every rank holds the same
+    one: validation is all-reduced) and lower the learning rate for the rest of the run. The
+    iteration count, curriculum and data order go on: only the parameters go back."""
+    model.load_state_dict(healthy["model"])
+    noise.load_state_dict(healthy["noise"])
+    optimizer.load_state_dict(copy.deepcopy(healthy["optimizer"]))
+    pos.lr_scale *= train_cfg.rewind_lr_factor
+    pos.rewinds += 1
+    pos.streak = 0
+    return {"kind": "rewind", "iteration": pos.iteration + 1, "to_iteration": healthy["iteration"],
+            "lr_scale": pos.lr_scale}
 
 
 def _warm_start(model, cfg, train_set, out: Path, dist: Dist, progress: bool) -> dict:

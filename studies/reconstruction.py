@@ -75,7 +75,7 @@ def val_curve(recs: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(seconds, iterations, val RMSE cm) of each validation among metrics.jsonl rows."""
     val = [r for r in recs if r.get("kind") == "val"]
     return (np.array([r["seconds"] for r in val]), np.array([r["iteration"] for r in val]),
-            np.array([r["val_rmse_cm"] for r in val]))
+            np.array([np.nan if r["val_rmse_cm"] is None else r["val_rmse_cm"] for r in val], float))
 
 
 def first_reaching(curve, target: float):

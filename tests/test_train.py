@@ -211,6 +211,28 @@ def test_evaluate_and_synthesize_on_a_tiny_run(data, skeleton, tmp_path):
     np.testing.assert_allclose(r.markers[-1], fk.positions(r.x[-1, :21]), atol=1e-9)
     assert (tmp_path / "syn" / "sample_01.c3d").exists()
     assert main(["evaluate", str(tmp_path / "nope"), "--data", str(c3d)]) == 2
+    # a diverging sample: the others are written (the same draws), the CLI names it and fails
+    import gaitdrake.evaluate as E
+    from gaitdrake.errors import DivergenceError
+
+    real = E._sample_rollouts
+
+    def second_diverges(model, z, frames, physics, condition):
+        if len(z) > 1 or torch.equal(z[0], second):
+            raise DivergenceError("step 3, batch element 0: injected")
+        return real(model, z, frames, physics, condition)
+
+    second = torch.randn(3, cfg.model.z_dim, generator=torch.Generator().manual_seed(0))[1]
+    E._sample_rollouts = second_diverges
+    try:
+        assert main(["synthesize", str(run), "--n", "3", "--frames", "5", "--out", str(tmp_path / "s3")]) == 2
+    finally:
+        E._sample_rollouts = real
+    for i, written in enumerate([True, False, True]):
+        assert (tmp_path / "s3" / f"sample_{i:02d}.npz").exists() == written
+    again = Rollout.load(tmp_path / "s3" / "sample_00.npz")
+    # the same draw, decoded alone: equal to the float32 rounding of the networks
+    np.testing.assert_allclose(again.x, Rollout.load(tmp_path / "syn" / "sample_00.npz").x, atol=1e-5)
 
 
 def test_training_writes_recordings_at_the_chosen_interval(data, tmp_path):
@@ -320,3 +342,75 @@ def test_spike_guard_skips_updates_and_resumes_with_its_history(data, tmp_path):
     b = torch.load(tmp_path / "split" / T.CHECKPOINT, weights_only=False)
     for k, v in ck["model"].items():
         assert torch.equal(v, b["model"][k]), k
+
+
+def _diverging_at(monkeypatch, failing: set, seen: dict):
+    """compute_gradients that reports a diverged simulation at the given 0-based iterations
+    and records the parameters it was called with."""
+    real = T.compute_gradients
+
+    def fake(model, noise, batch, cfg, physics, iteration, dist):
+        seen[iteration] = torch.cat([p.detach().reshape(-1).clone() for p in model.parameters()])
+        if iteration in failing:
+            for p in model.parameters():
+                p.grad = torch.zeros_like(p)
+            return {"diverged": "step 1, batch element 0: injected", "failed": 1.0}
+        return real(model, noise, batch, cfg, physics, iteration, dist)
+
+    monkeypatch.setattr(T, "compute_gradients", fake)
+
+
+def test_a_divergence_streak_rewinds_to_the_last_healthy_state_and_resumes_exactly(
+        data, tmp_path, monkeypatch):
+    """Iterations 5-7 diverge (rewind_after = 3): at the third, the parameters go back to those
+    of the validation after iteration 4 (undoing that iteration's update), the learning rate
+    halves for the rest of the run, and a run resumed on either side of the rewind (the
+    snapshot lives in the checkpoint) ends bit-identical."""
+    cfg = tiny_cfg(rewind_after=3, batches_per_epoch=4, stages=[{"length": 8, "epochs": 3}])
+    seen = {}
+    _diverging_at(monkeypatch, {5, 6, 7}, seen)
+    T.train(cfg, tmp_path / "straight", data=data, progress=False, finalize=False)
+    assert not torch.equal(seen[5], seen[4])  # iteration 4 updated the model ...
+    assert torch.equal(seen[8], seen[4])  # ... and the rewind undid it
+    rows = [json.loads(ln) for ln in (tmp_path / "straight" / "metrics.jsonl").read_text().splitlines()]
+    assert [(r["iteration"], r["to_iteration"], r["lr_scale"]) for r in rows
+            if r["kind"] == "rewind"] == [(8, 4, 0.5)]
+    lrs = {r["iteration"]: r["lr"] for r in rows if r["kind"] == "train"}
+    assert lrs[8] == pytest.approx(3e-3) and lrs[9] == lrs[12] == pytest.approx(1.5e-3)
+    ck = torch.load(tmp_path / "straight" / T.CHECKPOINT, weights_only=False)
+    pos = ck["position"]
+    assert (pos["rewinds"], pos["lr_scale"], pos["skipped"], pos["streak"]) == (1, 0.5, 3, 0)
+    assert ck["healthy"]["iteration"] == 12
+    for stop in (1, 2):  # before the rewind (needs the stored snapshot) and after it
+        run = tmp_path / f"split{stop}"
+        T.train(cfg, run, data=data, progress=False, finalize=False, stop_after_epochs=stop)
+        T.train(cfg, run, data=data, progress=False, finalize=False, resume=True)
+        b = torch.load(run / T.CHECKPOINT, weights_only=False)
+        drop = lambda d: {k: v for k, v in d.items() if k != "seconds"}  # noqa: E731
+        assert drop(b["position"]) == drop(pos)
+        for k, v in ck["model"].items():
+            assert torch.equal(v, b["model"][k]), (stop, k)
+    C.validate(cfg)
+    for bad in ({"rewind_after": -1}, {"rewind_lr_factor": 0.0}, {"rewind_lr_factor": 1.5}):
+        with pytest.raises(C.ConfigError, match="rewind_"):
+            C.validate(tiny_cfg(**bad))
+
+
+def test_without_rewind_a_streak_only_skips(data, tmp_path, monkeypatch):
+    cfg = tiny_cfg(rewind_after=0, batches_per_epoch=4, stages=[{"length": 8, "epochs": 3}])
+    seen = {}
+    _diverging_at(monkeypatch, {5, 6, 7}, seen)
+    T.train(cfg, tmp_path / "run", data=data, progress=False, finalize=False)
+    assert torch.equal(seen[8], seen[5]) and not torch.equal(seen[8], seen[4])
+    pos = torch.load(tmp_path / "run" / T.CHECKPOINT, weights_only=False)["position"]
+    assert (pos["rewinds"], pos["lr_scale"], pos["skipped"]) == (0, 1.0, 3)
+
+
+def test_a_validation_where_every_window_diverged_scores_none(data, monkeypatch):
+    """No simulated window means no RMSE (None), not 0 cm: it must never become the best."""
+    import gaitdrake.evaluate as E
+
+    monkeypatch.setattr(E, "evaluate_windows",
+                        lambda *a, **k: {"rmse_cm": [], "failed": 4, "per_marker_cm": []})
+    val = T.validate(None, list(range(4)), tiny_cfg(), None, T.Dist())
+    assert val == {"val_rmse_cm": None, "val_rmse_cm_sd": None, "val_windows": 0, "val_failed": 4}
