@@ -41,19 +41,28 @@ def evaluate_windows(model, cfg, dataset, physics, *, keep: int = 0, progress: b
     starts = range(0, len(dataset), B)
     for k in tqdm(starts, desc="evaluate", unit="batch", disable=not progress, leave=False):
         items = [dataset[i] for i in range(k, min(k + B, len(dataset)))]
-        batch = collate(items)
         try:
-            dec, _, _ = model(batch, physics, sample=False)
+            _score(model, physics, collate(items), items, keep, out)
         except DivergenceError:
-            out["failed"] += len(items)
-            continue
-        out["rmse_cm"] += rmse_cm(batch["x"], dec.x_hat, batch["mask"]).tolist()
-        out["per_marker_cm"] += rmse_cm_per_marker(batch["x"], dec.x_hat, batch["mask"]).tolist()
-        out["windows"] += [(int(it.get("trial", -1)), int(it.get("start", -1))) for it in items]
-        need = keep - len(out["rollouts"])
-        if need > 0:
-            out["rollouts"] += _reconstructions(model, physics, batch, dec, need)
+            # one diverged window must not take its batch-mates' scores with it: one by one
+            for it in items:
+                try:
+                    _score(model, physics, collate([it]), [it], keep, out)
+                except DivergenceError:
+                    out["failed"] += 1
     return out
+
+
+def _score(model, physics, batch, items, keep: int, out: dict) -> None:
+    """Reconstruct one batch and append its scores (and reconstructions up to `keep`) to out;
+    nothing is appended when it raises."""
+    dec, _, _ = model(batch, physics, sample=False)
+    need = keep - len(out["rollouts"])
+    rolls = _reconstructions(model, physics, batch, dec, need) if need > 0 else []
+    out["rmse_cm"] += rmse_cm(batch["x"], dec.x_hat, batch["mask"]).tolist()
+    out["per_marker_cm"] += rmse_cm_per_marker(batch["x"], dec.x_hat, batch["mask"]).tolist()
+    out["windows"] += [(int(it.get("trial", -1)), int(it.get("start", -1))) for it in items]
+    out["rollouts"] += rolls
 
 
 def _reconstructions(model, physics, batch, dec, n: int) -> list:

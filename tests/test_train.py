@@ -414,3 +414,27 @@ def test_a_validation_where_every_window_diverged_scores_none(data, monkeypatch)
                         lambda *a, **k: {"rmse_cm": [], "failed": 4, "per_marker_cm": []})
     val = T.validate(None, list(range(4)), tiny_cfg(), None, T.Dist())
     assert val == {"val_rmse_cm": None, "val_rmse_cm_sd": None, "val_windows": 0, "val_failed": 4}
+
+
+def test_one_diverged_window_costs_only_its_own_score(data):
+    """evaluate_windows retries a diverged batch window by window: its batch-mates keep their
+    scores (equal, to float32 rounding, to those of the batched evaluation)."""
+    from gaitdrake.errors import DivergenceError
+    from gaitdrake.evaluate import evaluate_windows
+
+    cfg = tiny_cfg()
+    torch.manual_seed(0)
+    model = GaitVAE(cfg.model).eval()
+    ds = T.windows(data[1], 8, cfg)
+    bad = int(ds[1]["index"])
+
+    def diverging(batch, physics, sample=False):
+        if bad in batch["index"].tolist():
+            raise DivergenceError("step 2, batch element 1: injected")
+        return model(batch, physics, sample=sample)
+
+    ok = evaluate_windows(model, cfg, ds, None)
+    ev = evaluate_windows(diverging, cfg, ds, None)
+    assert ok["failed"] == 0 and ev["failed"] == 1 and len(ev["rmse_cm"]) == len(ds) - 1
+    np.testing.assert_allclose(ev["rmse_cm"], ok["rmse_cm"][:1] + ok["rmse_cm"][2:], rtol=1e-5)
+    assert ev["windows"] == ok["windows"][:1] + ok["windows"][2:]
