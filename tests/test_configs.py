@@ -19,24 +19,24 @@ def _planned(c):
     return sum(s.epochs for s in c.train.stages) * c.train.batches_per_epoch
 
 
-def test_long_run_differs_from_the_demo_only_in_batch_length_and_budget():
-    demo, long = C.load(CONFIGS / "demo.toml"), C.load(CONFIGS / "long_10ms.toml")
-    assert demo.model == long.model and demo.loss == long.loss and demo.data == long.data
-    assert demo.train.lr == long.train.lr and demo.train.eval_length == long.train.eval_length
-    assert [s.length for s in demo.train.stages] == [s.length for s in long.train.stages]
-    assert _planned(demo) == 600 and _planned(long) == 1600
-    assert (demo.train.batch_size, long.train.batch_size) == (4, 8)
+def _seconds(c, frames):
+    return frames * c.model.dt
 
 
-def test_the_5ms_long_run_covers_the_same_seconds_as_the_demo():
-    """long.toml (the earlier demo's 5 ms step) trains and evaluates on windows of the same
-    duration as the 10 ms demo, so their test RMSEs compare."""
-    demo, long = C.load(CONFIGS / "demo.toml"), C.load(CONFIGS / "long.toml")
-    assert demo.model.dt == 2 * long.model.dt == 0.01
-    seconds = lambda c, n: n * c.model.dt  # noqa: E731
-    assert seconds(demo, demo.train.eval_length) == pytest.approx(0.5)
-    assert seconds(long, long.train.eval_length) == pytest.approx(0.5)
-    assert demo.loss == long.loss and demo.train.lr == long.train.lr
+def test_the_demo_and_the_long_runs_train_and_score_the_same_seconds_of_gait():
+    """The demo (20 ms step), long_10ms.toml (10 ms) and long.toml (5 ms) train on windows of
+    0.1 s growing to 0.5 s and score 0.5 s windows, with the same loss and learning rate, so
+    their test RMSEs compare; they differ in step, batch and iterations."""
+    demo = C.load(CONFIGS / "demo.toml")
+    runs = [demo, C.load(CONFIGS / "long_10ms.toml"), C.load(CONFIGS / "long.toml")]
+    assert [c.model.dt for c in runs] == [0.02, 0.01, 0.005]
+    for c in runs:
+        assert _seconds(c, c.train.eval_length) == pytest.approx(0.5)
+        assert _seconds(c, c.train.stages[0].length) == pytest.approx(0.1)
+        assert _seconds(c, c.train.stages[-1].length) == pytest.approx(0.5)
+        assert c.loss == demo.loss and c.train.lr == demo.train.lr
+        assert c.train.lr_final == demo.train.lr_final
+    assert [(c.train.batch_size, _planned(c)) for c in runs] == [(4, 1500), (8, 1600), (8, 1600)]
 
 
 def test_finetune_config_matches_the_model_it_starts_from():
