@@ -44,3 +44,26 @@ def test_touchdown_chatter_is_one_strike_and_short_lifts_are_none():
     tap[:40, :4, 2] = tap[50:, :4, 2] = 0.3 * W  # left lifted for 50 ms only: no step
     assert foot_strikes(tap, DT, W) == []
     assert math.isnan(cadence_of([0.4]))
+
+
+def test_the_reconstruction_study_trains_each_variant_by_the_demo_recipe():
+    """studies/configs/reconstruction.toml: the demo's config with only the model kind and
+    controller varied, so its MLP row is the demo's run."""
+    from reconstruction import variants
+
+    from gaitdrake import config as C
+
+    configs = Path(__file__).resolve().parent.parent / "studies" / "configs"
+    demo = C.load(configs / "demo.toml")
+    got = variants(configs / "reconstruction.toml")
+    assert [(c.model.kind, c.model.controller) for _, c in got] == [
+        ("physics", "pd"), ("physics", "mlp"), ("kinematic", "mlp")]
+    for _, c in got:
+        C.validate(c)
+        assert c.data == demo.data and c.loss == demo.loss and c.seed == demo.seed
+        assert c.model.dt == demo.model.dt and c.train.stages == demo.train.stages
+    mlp = got[1][1]
+    assert mlp.model == demo.model
+    assert mlp.train == type(demo.train)(**{**demo.train.__dict__, "record_every": 0})
+    for _, c in variants(configs / "reconstruction_5ms.toml"):
+        C.validate(c)
