@@ -205,7 +205,9 @@ def main(argv=None) -> int:
         lines.append(f"| {name} | {m['test_rmse_cm_mean']:.2f} ± {m['test_rmse_cm_sd']:.2f} | "
                      f"{m['test_windows']} | {m['best_val_rmse_cm']:.2f} | {b['iterations']} | "
                      f"{b['seconds']:.0f} | {b['batch_size']} | {cur} |")
-    lines += ["", f"Windows of {rows[0][2]['eval_length_frames'] if rows else '?'} frames (5 ms). "
+    frames = rows[0][2]["eval_length_frames"] if rows else 0
+    dt_ms = rows[0][1].model.dt * 1e3 if rows else float("nan")
+    lines += ["", f"Windows of {frames} frames of {dt_ms:g} ms ({frames * dt_ms / 1e3:g} s). "
               "Budget = what each run used (2 shared CPU cores); a run stops at the end of its "
               "curriculum or after the epoch in which `train.budget_seconds` is exceeded."]
     physics_rows = [(name, cfg) for name, cfg, _ in rows if cfg.model.kind == "physics"]
@@ -231,7 +233,7 @@ def main(argv=None) -> int:
     if rows:
         fig, ax = plt.subplots(1, 2, figsize=(11, 4))
         names = [r[0] for r in rows]
-        ax[0].bar(names, [r[2]["test_rmse_cm_mean"] for r in rows],
+        ax[0].bar([n.replace(", ", ",\n") for n in names], [r[2]["test_rmse_cm_mean"] for r in rows],
                   yerr=[r[2]["test_rmse_cm_sd"] for r in rows], capsize=4)
         ax[0].set(ylabel="test marker RMSE (cm)")
         for name, _, m in rows:
