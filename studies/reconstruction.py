@@ -37,12 +37,18 @@ def merge(base: dict, over: dict) -> dict:
 
 
 def variants(path: Path) -> list[tuple[str, object]]:
-    """[(name, RunConfig)] of a study config file."""
+    """[(name, RunConfig)] of a study config file. `[study] base = "FILE.toml"` (relative to
+    the study config) starts every variant from that run config, the file's own tables over it."""
     from gaitdrake import config
     from gaitdrake.errors import ConfigError
 
     d = tomllib.loads(path.read_text())
     study = d.pop("study", {})
+    if "base" in study:
+        base = path.parent / study["base"]
+        if not base.is_file():
+            raise ConfigError(f"{path}: study.base = {study['base']!r}: no file {base}")
+        d = merge(tomllib.loads(base.read_text()), d)
     items = study.get("variants", [])
     if not items:
         raise ConfigError(f"{path}: no [[study.variants]]")

@@ -4,6 +4,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "studies"))
 from style_transfer import cadence_of, foot_strikes  # noqa: E402
@@ -67,3 +68,14 @@ def test_the_reconstruction_study_trains_each_variant_by_the_demo_recipe():
     assert mlp.train == type(demo.train)(**{**demo.train.__dict__, "record_every": 0})
     for _, c in variants(configs / "reconstruction_5ms.toml"):
         C.validate(c)
+
+
+def test_a_study_base_that_does_not_exist_is_a_config_error(tmp_path):
+    from reconstruction import variants
+
+    from gaitdrake.errors import ConfigError
+
+    p = tmp_path / "study.toml"
+    p.write_text('[study]\nbase = "nope.toml"\n\n[[study.variants]]\nname = "a"\n')
+    with pytest.raises(ConfigError, match="nope.toml"):
+        variants(p)
