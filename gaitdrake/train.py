@@ -458,8 +458,8 @@ def train(cfg, out_dir: str | Path, *, resume: bool = False, data=None, physics=
                        stage=pos.stage, length=stage.length, seconds=round(pos.seconds, 3))
             if val["val_windows"]:
                 pos.best_val_rmse_cm = min(pos.best_val_rmse_cm, val["val_rmse_cm"])
-            if val["val_windows"] and not val["val_failed"]:
-                healthy = snapshot(model, noise, optimizer, pos)
+            if cfg.train.rewind_after and val["val_windows"] and not val["val_failed"]:
+                healthy = snapshot(model, noise, optimizer, pos)  # only a rewind reads it
             if dist.main:
                 failed = f" ({val['val_failed']} windows diverged)" if val["val_failed"] else ""
                 score = (f"{val['val_rmse_cm']:.2f} ± {val['val_rmse_cm_sd']:.2f} cm"
