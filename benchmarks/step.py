@@ -172,7 +172,9 @@ def main(argv=None) -> int:
     engine_args = (1.75, 75.0, 0.005, 9.81, "symmetry", 1)
     single = {a: WorkerPool(1, engine_args, a) for a in ALLOCATORS}
     with Physics(workers=0) as ph, Physics(workers=0, seeding="full") as ph_full, \
-            Physics(workers=0, threads=2) as ph_threads, Physics(workers=2) as ph2, \
+            Physics(workers=0, seeding="symmetry") as ph_sym, \
+            Physics(workers=0, seeding="symmetry", threads=2) as ph_threads, \
+            Physics(workers=2) as ph2, Physics(workers=2, seeding="symmetry") as ph2_sym, \
             Physics(workers=0, seeding="reduced") as ph_reduced:
         eng = ph._local
         x, u = states(ph.skeleton, B)
@@ -182,6 +184,8 @@ def main(argv=None) -> int:
         x_flight[:, L.base_xyz_q[2]] += 1.0
         vu = list(range(L.nq, L.nx + L.nu))
         per_element = {"double_step": B, "naive_autodiff": B, "fd_jacobian": nfd,
+                       "implicit_1thread": B, "implicit_1thread_in_flight": B,
+                       "pool_implicit_2workers": B,
                        "batch_full_1thread": B, "batch_symmetry_1thread": B,
                        "batch_symmetry_2threads": B, "batch_reduced_1thread": B,
                        "pool_symmetry_2workers": B,
@@ -193,7 +197,10 @@ def main(argv=None) -> int:
         # clock ticks (10 ms), too coarse for one 16-element call (~60 ms).
         x3, u3 = np.tile(x, (3, 1)), np.tile(u, (3, 1))
         t = interleaved({
-            "batch_symmetry_1thread_in_flight": lambda: ph.step_jacobians(x_flight, u),
+            "implicit_1thread": lambda: ph.step_jacobians(x, u),
+            "implicit_1thread_in_flight": lambda: ph.step_jacobians(x_flight, u),
+            "pool_implicit_2workers": lambda: ph2.step_jacobians(x, u),
+            "batch_symmetry_1thread_in_flight": lambda: ph_sym.step_jacobians(x_flight, u),
             "ad_seed_nothing": lambda: ad_eval(eng, x, u, [], True),
             "ad_seed_v_u_with_empty_q": lambda: ad_eval(eng, x, u, vu, True),
             "ad_seed_v_u_with_zero_q": lambda: ad_eval(eng, x, u, vu, False),
@@ -202,25 +209,27 @@ def main(argv=None) -> int:
             "naive_autodiff": lambda: naive_jacobian(eng, x, u),
             "fd_jacobian": lambda: [fd_jacobian(eng, x[b], u[b]) for b in range(nfd)],
             "batch_full_1thread": lambda: ph_full.step_jacobians(x, u),
-            "batch_symmetry_1thread": lambda: ph.step_jacobians(x, u),
+            "batch_symmetry_1thread": lambda: ph_sym.step_jacobians(x, u),
             "batch_symmetry_2threads": lambda: ph_threads.step_jacobians(x, u),
             "batch_reduced_1thread": lambda: ph_reduced.step_jacobians(x, u),
-            "pool_symmetry_2workers": lambda: ph2.step_jacobians(x, u),
+            "pool_symmetry_2workers": lambda: ph2_sym.step_jacobians(x, u),
             **{f"pool_symmetry_1worker_{a}": (lambda pool=pool: pool.map("jacobians", [(x3, u3, 0, 0)]))
                for a, pool in single.items()},
-        }, rounds, {"pool_symmetry_2workers": ph2.worker_pids,
+        }, rounds, {"pool_symmetry_2workers": ph2_sym.worker_pids,
+                    "pool_implicit_2workers": ph2.worker_pids,
                     **{f"pool_symmetry_1worker_{a}": pool.pids for a, pool in single.items()}})
         ms = {k: {"median_ms": 1e3 * v[0] / per_element[k], "min_ms": 1e3 * v[1] / per_element[k],
                   "cpu_ms": 1e3 * v[2] / per_element[k]} for k, v in t.items()}
         res["double_step_ms"] = ms["double_step"]["median_ms"]
         res["naive_autodiff_step_ms"] = ms["naive_autodiff"]["median_ms"]
         res["fd_jacobian_ms"] = ms["fd_jacobian"]["median_ms"]
-        variants = {k: ms[k] for k in ("batch_full_1thread", "batch_symmetry_1thread",
+        variants = {k: ms[k] for k in ("implicit_1thread", "pool_implicit_2workers",
+                                       "batch_full_1thread", "batch_symmetry_1thread",
                                        "batch_reduced_1thread",
                                        "batch_symmetry_2threads", "pool_symmetry_2workers",
                                        f"pool_symmetry_1worker_{allocator}")}
 
-        # Accuracy of the shipped method (default "symmetry" seeding) vs central differences.
+        # Accuracy of the shipped method (default "implicit") vs central differences.
         _, A, Bu = ph.step_jacobians(x[:4], u[:4])
         errs = []
         for b in range(4):
@@ -229,6 +238,7 @@ def main(argv=None) -> int:
             errs.append(float(np.linalg.norm(J - J_fd) / np.linalg.norm(J_fd)))
         res["jacobian_fd_rel_error"] = max(errs)
         naive_J = naive_jacobian(eng, x[:4], u[:4])
+        res["implicit_elements"] = dict(eng.implicit.stats)  # implicit / fell back to AutoDiffXd
         res["naive_vs_shipped_rel_diff"] = max(
             float(np.linalg.norm(np.concatenate([A[b], Bu[b]], 1) - naive_J[b]) / np.linalg.norm(naive_J[b]))
             for b in range(4))
@@ -256,7 +266,7 @@ def main(argv=None) -> int:
     best = min(variants, key=lambda k: variants[k]["median_ms"])
     res["jacobian_step_ms"] = variants[best]["median_ms"]
     res["jacobian_method"] = best
-    res["jacobian_step_ms_1core"] = variants["batch_symmetry_1thread"]["median_ms"]
+    res["jacobian_step_ms_1core"] = variants["implicit_1thread"]["median_ms"]
     res["jacobian_over_naive"] = res["jacobian_step_ms"] / res["naive_autodiff_step_ms"]
     res["jacobian_over_naive_1core"] = res["jacobian_step_ms_1core"] / res["naive_autodiff_step_ms"]
     # CPU saved per AutoDiffXd step by each allocator against plain glibc (1-worker pools).
@@ -265,7 +275,7 @@ def main(argv=None) -> int:
         for a in ALLOCATORS}
     # The same comparisons in CPU time (this process + its workers), which other processes on
     # a shared machine disturb far less than wall time.
-    res["jacobian_step_cpu_ms_1core"] = ms["batch_symmetry_1thread"]["cpu_ms"]
+    res["jacobian_step_cpu_ms_1core"] = ms["implicit_1thread"]["cpu_ms"]
     res["naive_autodiff_step_cpu_ms"] = ms["naive_autodiff"]["cpu_ms"]
     res["jacobian_over_naive_cpu"] = res["jacobian_step_cpu_ms_1core"] / res["naive_autodiff_step_cpu_ms"]
     res["nimble_jacobian_ms"] = None

@@ -101,7 +101,7 @@ class Physics:
     """
 
     def __init__(self, subject: Subject = Subject(), dt: float = 0.005, workers: int | None = None,
-                 *, gravity_m_s2: float = GRAVITY, seeding: str = "symmetry", threads: int = 1,
+                 *, gravity_m_s2: float = GRAVITY, seeding: str = "implicit", threads: int = 1,
                  allocator: str = "mimalloc"):
         self.skeleton = load(subject, dt)
         self.subject, self.dt = subject, dt

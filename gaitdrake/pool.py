@@ -34,7 +34,7 @@ MAX_PENETRATION_M = 0.05
 MAX_JOINT_RATE_RAD_S = 50.0
 MAX_PELVIS_SPEED_M_S = 20.0
 MAX_PELVIS_RATE_RAD_S = 50.0
-SEEDINGS = ("reduced", "symmetry", "full")
+SEEDINGS = ("implicit", "reduced", "symmetry", "full")
 
 
 def build_diagram(subject, dt: float, gravity_m_s2: float):
@@ -71,7 +71,7 @@ class Engine:
     """
 
     def __init__(self, height_m: float, mass_kg: float, dt: float, gravity_m_s2: float,
-                 seeding: str = "symmetry", threads: int = 1):
+                 seeding: str = "implicit", threads: int = 1):
         from .skeleton import GRAVITY, MarkerKinematics, Subject, _foot_spheres, load, make_layout
 
         if seeding not in SEEDINGS:
@@ -84,6 +84,7 @@ class Engine:
         else:
             self.diagram, self.plant, scene_graph = build_diagram(subject, dt, gravity_m_s2)
         # Geometry ids are unique per scene graph: a plant of our own has its own spheres.
+        self.scene_graph = scene_graph
         self.foot_spheres = _foot_spheres(self.plant, scene_graph)
         self.layout = make_layout(self.plant)
         self.dt = dt
@@ -99,6 +100,10 @@ class Engine:
         self.port.FixValue(self.context, np.zeros(self.layout.nu))
         self._setup_contacts()
         self._setup_seeding()
+        self.implicit = None
+        if seeding == "implicit":
+            from .sap_ift import SapImplicitJacobian
+            self.implicit = SapImplicitJacobian(self)
 
     # ----------------------------------------------------------------- set-up
     def _setup_contacts(self):
@@ -120,7 +125,7 @@ class Engine:
         L = self.layout
         nz = L.nx + L.nu
         derived = [L.base_xyz_q[0], L.base_xyz_q[1], L.base_rpy_q[2]]
-        if self.seeding == "full":
+        if self.seeding in ("full", "implicit"):
             self.seeded = np.arange(nz)
         elif self.seeding == "symmetry":
             self.seeded = np.setdiff1d(np.arange(nz), derived)
@@ -205,13 +210,15 @@ class Engine:
         except RuntimeError as e:
             raise DivergenceError(f"step {t}, batch element {b}: Drake step failed ({e})") from None
 
-    def contacts(self) -> tuple[np.ndarray, np.ndarray]:
+    def contacts(self, report_others: bool = False):
         """Contact results of the step last evaluated: force [8, 3] (N, on each sphere from the
         ground, world) and point [8, 3] (m, NaN when not touching the ground). A contact between
-        the two feet is no ground reaction and is left out of both."""
+        the two feet is no ground reaction and is left out of both; report_others: also return
+        whether every contact was a sphere on the ground."""
         force = np.zeros((len(self.radius), 3))
         point = np.full((len(self.radius), 3), np.nan)
         results = self.plant.get_contact_results_output_port().Eval(self.plant_context)
+        ground_only = True
         for i in range(results.num_point_pair_contacts()):
             info = results.point_pair_contact_info(i)
             pair = info.point_pair()
@@ -221,10 +228,11 @@ class Engine:
             elif pair.id_B == self.ground_id:
                 s, sign = self.sphere_of_geometry[pair.id_A], -1.0
             else:
+                ground_only = False
                 continue
             force[s] += sign * info.contact_force()
             point[s] = info.contact_point()
-        return force, point
+        return (force, point, ground_only) if report_others else (force, point)
 
     def step(self, x: np.ndarray, u: np.ndarray, t: int = 0, contacts: bool = False,
              offset: int = 0):
@@ -264,11 +272,57 @@ class Engine:
                   offset: int = 0):
         """x [B, 42], u [B, 15] -> x_next [B, 42], A = ∂x_next/∂x [B, 42, 42],
         Bu = ∂x_next/∂u [B, 42, 15] (+ contact force/point [B, 8, 3] when `contacts`)."""
+        self.check_inputs(x, u, t, offset)
+        L = self.layout
+        B = x.shape[0]
+        force = point = None
+        if self.implicit is not None:
+            x_next, G, force, point = self._implicit_columns(x, u, t, offset)
+        else:
+            x_next, G = self._autodiff_columns(x, u, t, offset)
+        J = np.empty((B, L.nx, L.nx + L.nu))
+        for b in range(B):
+            J[b] = self._complete_jacobian(x[b], x_next[b], G[b])
+            self.check_next(x_next[b], t, b + offset)
+        out = (x_next, J[:, :, :L.nx].copy(), J[:, :, L.nx:].copy())
+        if contacts:
+            if force is None:
+                _, force, point = self.step(x, u, t, True, offset)
+            out = out + (force, point)
+        return out
+
+    def _implicit_columns(self, x, u, t, offset):
+        """The double step of every element, then its Jacobian columns by the implicit function
+        theorem (gaitdrake.sap_ift); elements it does not cover go to AutoDiffXd."""
+        B = x.shape[0]
+        x_next = np.empty_like(x)
+        force = np.zeros((B, len(self.radius), 3))
+        point = np.full((B, len(self.radius), 3), np.nan)
+        impulses = []
+        gc_was_enabled = gc.isenabled()
+        gc.disable()  # as in _autodiff_columns: the AutoDiffXd objects form no cycles
+        try:
+            for b in range(B):
+                x_next[b] = self._double_update(x[b], u[b], t, b + offset)
+                force[b], point[b], ground_only = self.contacts(report_others=True)
+                touching = np.flatnonzero(~np.isnan(point[b, :, 0]))
+                impulses.append({s: force[b, s] * self.dt for s in touching} if ground_only else None)
+            G, ok = self.implicit.columns(x, u, x_next, impulses)
+        finally:
+            if gc_was_enabled:
+                gc.enable()
+        todo = np.flatnonzero(~ok)
+        if todo.size:
+            _, G[todo] = self._autodiff_columns(x[todo], u[todo], t, offset)
+        return x_next, G, force, point
+
+    def _autodiff_columns(self, x, u, t, offset):
+        """x [B, 42], u [B, 15] -> x_next [B, 42], seeded columns G [B, 42, k] from one
+        AutoDiffXd batch (Drake's BatchEvalUniquePeriodicDiscreteUpdate)."""
         from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
         from pydrake.common import Parallelism
         from pydrake.systems.analysis import BatchEvalUniquePeriodicDiscreteUpdate
 
-        self.check_inputs(x, u, t, offset)
         L = self.layout
         B = x.shape[0]
         z = np.concatenate([x, u], axis=1)
@@ -302,15 +356,7 @@ class Engine:
         finally:
             if gc_was_enabled:
                 gc.enable()
-        J = np.empty((B, L.nx, L.nx + L.nu))
-        for b in range(B):
-            J[b] = self._complete_jacobian(x[b], x_next[b], G[b])
-            self.check_next(x_next[b], t, b + offset)
-        out = (x_next, J[:, :, :L.nx].copy(), J[:, :, L.nx:].copy())
-        if contacts:
-            _, force, point = self.step(x, u, t, True, offset)
-            out = out + (force, point)
-        return out
+        return x_next, G
 
     def _complete_jacobian(self, x, x_next, G):
         """x, x_next [42]; G [42, k] seeded columns -> ∂x_next/∂[x, u] [42, 57].
@@ -329,7 +375,7 @@ class Engine:
         nq, nx = L.nq, L.nx
         J = np.zeros((nx, nx + L.nu))
         J[:, self.seeded] = G
-        if self.seeding == "full":
+        if self.seeding in ("full", "implicit"):
             return J
         plant, ctx = self.plant, self.kin_context
         plant.SetPositionsAndVelocities(ctx, x)

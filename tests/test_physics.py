@@ -68,10 +68,11 @@ def test_jacobians_match_central_differences_in_contact(physics):
 
 
 def test_derived_columns_equal_full_seeding(physics):
-    """The default ("symmetry") and "reduced" Jacobians against AutoDiffXd seeded on everything."""
+    """The "symmetry" and "reduced" Jacobians against AutoDiffXd seeded on everything."""
     x, u = perturbed_standing(physics, 3, seed=1)
-    _, A, Bu = physics.step_jacobians(x, u)
-    with Physics(workers=0, seeding="full") as full, Physics(workers=0, seeding="reduced") as red:
+    with Physics(workers=0, seeding="full") as full, Physics(workers=0, seeding="reduced") as red, \
+            Physics(workers=0, seeding="symmetry") as sym:
+        _, A, Bu = sym.step_jacobians(x, u)
         _, A_full, Bu_full = full.step_jacobians(x, u)
         _, A_red, Bu_red = red.step_jacobians(x, u)
     assert np.array_equal(Bu, Bu_full)  # seeded in both
