@@ -2,26 +2,28 @@
 
 `Physics.step(x [B, 42], u [B, 15]) -> x_next [B, 42]` is one time step of Drake's discrete
 MultibodyPlant (SAP, point contact, dt = 5 ms by default) in float64. Its backward is the exact
-vector-Jacobian product gᵀ[A, Bu] with A = ∂x_next/∂x, Bu = ∂x_next/∂u from AutoDiffXd, computed
-in the forward pass only when a gradient is needed (otherwise the cheaper double path runs).
+vector-Jacobian product gᵀ[A, Bu] with A = ∂x_next/∂x, Bu = ∂x_next/∂u, computed in the forward
+pass only when a gradient is needed (otherwise the cheaper double path runs).
 
-What the exact Jacobian costs (benchmarks/step.py; ~4 ms per element on one core, about the
-naive fully seeded AutoDiffXd step): giving q any derivative at all makes kinematics, mass
-matrix and contact geometry AutoDiffXd and costs ~1.3 ms; each further direction only ~0.03 ms.
-So removing directions barely pays, and the speed comes from running elements side by side:
-- Drake's C++ BatchEvalUniquePeriodicDiscreteUpdate evaluates the AutoDiffXd step of a whole
-  chunk in one call (no per-element Python in the AutoDiff path, GC paused meanwhile).
-- The pelvis x, y and yaw columns are not seeded: a flat, isotropic ground makes the dynamics
-  invariant to horizontal translation and equivariant to yaw, so those columns follow exactly
-  from the others (gaitdrake.pool.Engine._complete_jacobian). seeding="reduced" also derives
-  the torque columns; it is as exact and measured no faster.
+How the exact Jacobian is obtained (seeding, benchmarks/step.py for the costs):
+- "implicit" (default, gaitdrake.sap_ift): Drake takes the step in double; the Jacobian then
+  follows from SAP's optimality conditions by the implicit function theorem, with SAP's contact
+  and joint-limit model reproduced and checked against Drake's own impulses every step.
+  AutoDiffXd differentiates only the inverse dynamics; the contact-Jacobian and mass-matrix
+  derivatives are closed-form (gaitdrake.tree_derivatives). Equal to the fully seeded
+  AutoDiffXd Jacobian to ~1e-11; an element it does not model (two feet touching) falls back to
+  AutoDiffXd.
+- "symmetry": Drake's AutoDiffXd step for a whole chunk in one C++ call
+  (BatchEvalUniquePeriodicDiscreteUpdate), with the pelvis x, y and yaw columns derived from
+  the flat, isotropic ground's symmetries (gaitdrake.engine.Engine._complete_jacobian; exact up
+  to SAP's solver tolerance). "reduced" also derives the torque columns; "full" seeds all 57
+  inputs (the naive baseline).
 - The batch is split over persistent worker processes (gaitdrake.pool.WorkerPool), one per
-  core, started with mimalloc preloaded (AutoDiffXd allocates per operation; ~10 % less CPU
-  than glibc's malloc).
+  core, started with mimalloc preloaded (AutoDiffXd allocates per operation).
 
 Divergence (non-finite values, penetration > 5 cm, joint rates > 50 rad/s, pelvis speed
 > 20 m/s or pelvis angular speed > 50 rad/s) raises DivergenceError("step t, batch element b:
-…"); the bounds are documented in gaitdrake.pool.
+…"); the bounds are documented in gaitdrake.engine.
 
 State and torque layout: gaitdrake.skeleton (x = [q (21), v (21)], u in JOINTS order).
 """
@@ -32,7 +34,8 @@ import os
 import numpy as np
 import torch
 
-from .pool import Engine, WorkerPool, check_allocator
+from .engine import Engine
+from .pool import WorkerPool, check_allocator
 from .records import Rollout
 from .skeleton import GRAVITY, MARKERS, Subject, load
 
@@ -85,9 +88,10 @@ class Physics:
     subject, dt (s): the simulated body and time step. workers: None = one worker process per
     core; 0 or 1 = in-process (no subprocesses). gravity_m_s2: magnitude of gravity along −z
     (default Drake's 9.81; tests of conservation laws set 0). seeding: how the exact Jacobian is
-    obtained, "symmetry" (default: pelvis x, y, yaw columns from the ground's symmetries),
-    "reduced" (also the torque columns derived) or "full" (AutoDiffXd seeded on all 57 inputs,
-    the naive baseline); see gaitdrake.pool.Engine.
+    obtained, "implicit" (default: implicit function theorem on SAP's optimality conditions),
+    "symmetry" (AutoDiffXd, pelvis x, y, yaw columns from the ground's symmetries), "reduced"
+    (also the torque columns derived) or "full" (AutoDiffXd seeded on all 57 inputs, the naive
+    baseline); see the module docstring and gaitdrake.engine.Engine.
     threads: C++ threads per process for the AutoDiffXd batch (BatchEvalUniquePeriodicDiscreteUpdate).
     allocator: the worker processes' malloc, "mimalloc" (default; falls back to "glibc-tuned"
     when not installed), "glibc-tuned" or "glibc" (gaitdrake.pool.ALLOCATORS; `self.allocator`

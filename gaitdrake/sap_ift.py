@@ -28,7 +28,7 @@ What this module replicates of Drake 1.51's model, and checks on every step:
 Every derivative of these, R's through w(q) included, enters ∂F/∂q: AutoDiffXd is used only for
 the smooth rigid-body pieces (inverse dynamics, the diagonal of M, the contact Jacobians, N(q)v),
 all in one context seeded on 18 q directions (pelvis x, y and yaw follow from the ground's
-symmetries, gaitdrake.pool.Engine._complete_jacobian) and the 21 v directions.
+symmetries, gaitdrake.engine.Engine._complete_jacobian) and the 21 v directions.
 
 Tested against Drake's fully seeded AutoDiffXd step (tests/test_physics.py: equal to 1e-9 in
 contact, near joint limits and in flight).
@@ -256,30 +256,34 @@ class SapImplicitJacobian:
 
     def _contacts(self, elem, spheres, v, Adiag, dMd, Fq, H, r):
         """The foot-ground friction-cone constraints (contact c: sphere spheres[c] of batch
-        element elem[c], sorted by element) into Fq, H and r [B, ...]; returns the impulses
-        γ [c, 3] (on the spheres, world)."""
+        element elem[c]) into Fq, H and r [B, ...]; returns the impulses γ [c, 3] (on the
+        spheres, world). Contacts are processed together per chain length (one group here:
+        both feet hang on 12 coordinates)."""
         g = np.empty((len(elem), 3))
         body = self.sphere_body_array[spheres]
-        for b in np.unique(body):
-            rows = np.flatnonzero(body == b)
-            g[rows] = self._contacts_on(int(b), elem[rows], spheres[rows], v, Adiag, dMd, Fq, H, r)
+        lengths = np.array([len(self.tree.chain(b)) for b in body])
+        for m in np.unique(lengths):
+            rows = np.flatnonzero(lengths == m)
+            g[rows] = self._contacts_on(elem[rows], spheres[rows], v, Adiag, dMd, Fq, H, r)
         return g
 
-    def _contacts_on(self, body, elem, spheres, v, Adiag, dMd, Fq, H, r):
-        """_contacts for the spheres of one body: everything lives on its chain of m
-        coordinates (12 for a foot: pelvis 6, hip 3, knee, ankle, subtalar), except ∂w/∂q,
+    def _contacts_on(self, elem, spheres, v, Adiag, dMd, Fq, H, r):
+        """_contacts for spheres whose bodies have chains of one length m: everything lives on
+        each body's chain (a foot: pelvis 6, hip 3, knee, ankle, subtalar), except ∂w/∂q,
         which sees all of q through the pelvis rows of ∂diag(M)/∂q."""
         e, tree, dt = self.engine, self.tree, self.dt
-        ch = tree.chain(body)
+        body = self.sphere_body_array[spheres]
+        ch = tree.chains(body)                                      # [c, m]
+        ec = elem[:, None]
         wS, k, tau, mu = self.contact_array[spheres].T
         p_S = np.einsum("cij,cj->ci", tree.R[elem, body], e.p_BS[spheres]) + tree.p[elem, body]
-        dp_S = tree.point_motion(elem, body, p_S)                 # [c, 3, m]
+        dp_S = tree.point_motion(elem, body, p_S)                  # [c, 3, m]
         scale = np.stack([np.ones_like(wS), np.ones_like(wS), wS], axis=1)
         p_C = p_S * scale
         p_C[:, 2] -= wS * e.radius[spheres]
         J, dJ = tree.contact_jacobians(elem, body, p_C, dp_S * scale[:, :, None])  # [c, 3, m]
         phi, dphi = p_S[:, 2] - e.radius[spheres], dp_S[:, 2]
-        Ad = Adiag[elem][:, ch]
+        Ad = Adiag[ec, ch]
         Y = np.transpose(J, (0, 2, 1)) / Ad[:, :, None]            # diag(A)⁻¹ Jᵀ [c, m, 3]
         W = J @ Y                                                   # [c, 3, 3]
         normW = np.sqrt((W * W).sum(axis=(1, 2)))
@@ -287,32 +291,31 @@ class SapImplicitJacobian:
         rigid, soft = self.beta_factor * w, 1.0 / (dt * k * (dt + tau))
         Rt, Rn = SIGMA * w, np.maximum(rigid, soft)
         R = np.stack([Rt, Rt, Rn], axis=1)
-        v_ch = v[elem][:, ch]
+        v_ch = v[ec, ch]
         y = -(J @ v_ch[:, :, None])[..., 0] / R
         y[:, 2] -= phi / (dt + tau) / Rn
         g, dP, dg_dmuhat = project_cones(y, mu, Rt, Rn)
         # ∂w/∂q from W = J diag(A)⁻¹ Jᵀ: ∂W = ∂J Y + Yᵀ ∂Jᵀ − J diag(∂A/A²) Jᵀ.
         WY = W @ np.transpose(Y, (0, 2, 1))                         # [c, 3, m]
         JWJ = (J * (W @ J)).sum(axis=1)                             # (Jᵀ W J)_jj [c, m]
-        dw = -((JWJ / Ad ** 2)[:, None, :] @ dMd[elem][:, ch])[:, 0]  # [c, n]
-        dw[:, ch] += 2.0 * dJ.weighted(WY)
+        dw = -((JWJ / Ad ** 2)[:, None, :] @ dMd[ec, ch])[:, 0]     # [c, n]
+        rows = np.arange(len(elem))[:, None]
+        dw[rows, ch] += 2.0 * dJ.weighted(WY)
         dw /= 3.0 * normW[:, None]
         dR = np.stack([np.full_like(w, SIGMA), np.full_like(w, SIGMA),
                        np.where(rigid > soft, self.beta_factor, 0.0)], axis=1)[:, :, None] * dw[:, None, :]
         dy = -(y / R)[:, :, None] * dR                              # [c, 3, n]
-        dy[:, :, ch] -= dJ.times(v_ch) / R[:, :, None]
-        dy[:, 2, ch] -= dphi / ((dt + tau) * Rn)[:, None]
+        dych = -dJ.times(v_ch) / R[:, :, None]
+        dych[:, 2] -= dphi / ((dt + tau) * Rn)[:, None]
+        dy[rows[:, :, None], np.arange(3)[None, :, None], ch[:, None, :]] += dych
         dmuhat = mu[:, None] * (dR[:, 0] / Rn[:, None] - (Rt / Rn ** 2)[:, None] * dR[:, 2])
         dg = dP @ dy + dg_dmuhat[:, :, None] * dmuhat[:, None, :]   # [c, 3, n]
         JT = np.transpose(J, (0, 2, 1))
-        starts = np.flatnonzero(np.r_[True, elem[1:] != elem[:-1]])
-        at = elem[starts]
-        dFq = np.add.reduceat(JT @ dg, starts, axis=0)              # [e, m, n]
-        dFq[:, :, ch] += np.add.reduceat(dJ.transposed(g), starts, axis=0)
-        Fq[at[:, None], ch[None, :]] -= dFq
-        H[at[:, None, None], ch[None, :, None], ch[None, None, :]] += np.add.reduceat(
-            JT @ ((dP / R[:, None, :]) @ J), starts, axis=0)
-        r[at[:, None], ch[None, :]] -= np.add.reduceat((JT @ g[:, :, None])[..., 0], starts, axis=0)
+        dFq = JT @ dg                                               # [c, m, n]
+        dFq[rows[:, :, None], np.arange(ch.shape[1])[None, :, None], ch[:, None, :]] += dJ.transposed(g)
+        np.subtract.at(Fq, (ec, ch), dFq)
+        np.add.at(H, (elem[:, None, None], ch[:, :, None], ch[:, None, :]), JT @ ((dP / R[:, None, :]) @ J))
+        np.subtract.at(r, (ec, ch), (JT @ g[:, :, None])[..., 0])
         return g
 
     def _limits(self, q, v0, v, A, Adiag, tau_free, dMd, Fq, H, r):

@@ -150,42 +150,55 @@ class TreeDerivatives:
         self.u, self.o, self.a = u, o, a
         self.c = np.einsum("bnij,nj->bni", self.R, self.com_B) + self.p  # centres of mass
         self.X = self.R @ self.I_com_B[None] @ np.transpose(self.R, (0, 1, 3, 2))
-        # ∂u_d/∂q_k and u_d × ∂o_d/∂q_k [B, k, d, 3], for the contact Jacobians.
-        du = cross(a[:, :, None, :], u[:, None, :, :])
-        du *= (self.axis_moves & self.is_rot_v[:, None])[None, :, :, None]
-        do = cross(a[:, :, None, :], o[:, None, :, :] - o[:, :, None, :])
-        do[:, 3:6] = np.eye(3)[None, :, None, :]
-        do *= self.point_moves[None, :, :, None]
-        self.du, self.u_do = du, cross(u[:, None, :, :], do)
 
     def chain(self, body: int) -> np.ndarray:
         """The coordinates (q and v alike) that move body `body`, in order: every other
         coordinate leaves its points, and their Jacobian columns, alone."""
         return self._chains[body]
 
-    def point_motion(self, elem: np.ndarray, body: int, p: np.ndarray) -> np.ndarray:
-        """∂p/∂q_chain [c, 3, m] of points p [c, 3] (world) fixed on body `body` in batch
-        elements elem [c]; m = len(self.chain(body))."""
-        ch = self._chains[body]
-        d = cross(self.a[elem][:, ch], p[:, None, :] - self.o[elem][:, ch])  # [c, m, 3]
-        d[:, ~self.is_rot_v[ch]] = self._trans_dir[ch][~self.is_rot_v[ch]]
+    def chains(self, bodies: np.ndarray) -> np.ndarray:
+        """[c, m] the chains of bodies [c], which must all have the same length m."""
+        lengths = {len(self._chains[b]) for b in bodies}
+        if len(lengths) != 1:
+            raise ValueError("chains of different lengths: group the bodies by chain length")
+        return np.array([self._chains[b] for b in bodies]).reshape(len(bodies), -1)
+
+    def point_motion(self, elem: np.ndarray, bodies: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """∂p/∂q_chain [c, 3, m] of points p [c, 3] (world) fixed on bodies[c] in batch
+        elements elem [c], over each body's chain (self.chains(bodies))."""
+        ch, e = self.chains(bodies), elem[:, None]
+        d = cross(self.a[e, ch], p[:, None, :] - self.o[e, ch])  # [c, m, 3]
+        trans = ~self.is_rot_v[ch]
+        d[trans] = self._trans_dir[ch[trans]]
         return np.transpose(d, (0, 2, 1))
 
-    def contact_jacobians(self, elem: np.ndarray, body: int, p: np.ndarray, dp: np.ndarray):
-        """J [c, 3, m] = ∂v_Bc/∂v_chain of the points Bc of body `body` at p [c, 3] (world) in
+    def contact_jacobians(self, elem: np.ndarray, bodies: np.ndarray, p: np.ndarray,
+                          dp: np.ndarray):
+        """J [c, 3, m] = ∂v_Bc/∂v_chain of the points Bc of bodies[c] at p [c, 3] (world) in
         batch elements elem [c], and ∂J/∂q_chain as a JacobianDerivative, for points that
         themselves move as dp = ∂p/∂q_chain [c, 3, m] (a contact point is not fixed on its
-        body). Columns and derivatives outside the body's chain are zero."""
-        ch = self._chains[body]
+        body). Columns and derivatives outside a body's chain are zero."""
+        ch, e = self.chains(bodies), elem[:, None]
         rot = self.is_rot_v[ch]
-        u = self.u[elem][:, ch]
-        r = p[:, None, :] - self.o[elem][:, ch]            # [c, m, 3]
+        u = self.u[e, ch]
+        r = p[:, None, :] - self.o[e, ch]                  # [c, m, 3]
         J = cross(u, r)
-        J[:, ~rot] = self._trans_dir[ch][~rot]
-        e, k, d = elem[:, None, None], ch[None, :, None], ch[None, None, :]
+        J[~rot] = self._trans_dir[ch[~rot]]
+        # ∂u_d/∂q_k and u_d × ∂o_d/∂q_k [k, d, 3] once per (element, body) with contacts.
+        keys = elem * len(self.bodies) + bodies
+        uniq, first, inv = np.unique(keys, return_index=True, return_inverse=True)
+        pe, pc = elem[first][:, None], ch[first]
+        a, up, o = self.a[pe, pc], self.u[pe, pc], self.o[pe, pc]          # [P, m, 3]
+        k, d = pc[:, :, None], pc[:, None, :]
+        du = cross(a[:, :, None, :], up[:, None, :, :])
+        du *= (self.axis_moves[k, d] & self.is_rot_v[k])[..., None]
+        do = cross(a[:, :, None, :], o[:, None, :, :] - o[:, :, None, :])
+        trans = ~self.is_rot_v[pc]                                         # [P, m]
+        do[trans] = self._trans_dir[pc[trans]][:, None, :]
+        do *= self.point_moves[k, d][..., None]
+        u_do = cross(up[:, None, :, :], do)
         return np.transpose(J, (0, 2, 1)), JacobianDerivative(
-            self.du[e, k, d], self.u_do[e, k, d], u, r, np.transpose(dp, (0, 2, 1)),
-            np.broadcast_to(rot, (len(elem), len(ch))))
+            du[inv], u_do[inv], u, r, np.transpose(dp, (0, 2, 1)), rot)
 
     def mass_diagonal_derivative(self) -> np.ndarray:
         """∂M_dd/∂q_k [B, n (d), n (k)].

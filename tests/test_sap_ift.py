@@ -4,7 +4,7 @@ near joint limits, in flight, at 5 and 20 ms, and where it must fall back."""
 import numpy as np
 import pytest
 
-from gaitdrake.pool import Engine
+from gaitdrake.engine import Engine
 from gaitdrake.skeleton import BASE_JOINT, Subject
 from gaitdrake.tree_derivatives import TreeDerivatives, rpy_rate_map
 
@@ -78,10 +78,10 @@ def test_tree_derivatives_equal_autodiff(engines):
             off = np.setdiff1d(np.arange(21), ch)
             assert len(ch) == 12 and not dpS_ad[:, off].any() and not J_val[:, off].any()
             assert not dJ_ad[:, off].any() and not dJ_ad[:, :, off].any()
-            dp = tree.point_motion(np.array([b]), i, pS[None])
+            dp = tree.point_motion(np.array([b]), np.array([i]), pS[None])
             assert np.allclose(dp[0], dpS_ad[:, ch], atol=1e-13)
             pC = pS * scale - [0, 0, 0.01 * s.radius]
-            J, dJ = tree.contact_jacobians(np.array([b]), i, pC[None], dp * scale[None, :, None])
+            J, dJ = tree.contact_jacobians(np.array([b]), np.array([i]), pC[None], dp * scale[None, :, None])
             assert np.allclose(J[0], J_val[:, ch], atol=1e-13)
             dense = dJ.dense()
             assert np.allclose(dense[0], dJ_ad[:, ch][:, :, ch], atol=1e-12)
