@@ -25,13 +25,14 @@ What this module replicates of Drake 1.51's model, and checks on every step:
   q ± 2 dt max(|v0|, |v*|); g = q − q_lower (or q_upper − q), v̂ = −g / (2 dt),
   R = max(0.1²/(4π²) / A_kk, 1 / (2 dt² 10¹²)), γ = max(y, 0).
 - anything else (a foot-foot contact, whose normal turns with q) makes the step fall back.
-Every derivative of these, R's through w(q) included, enters ∂F/∂q: AutoDiffXd is used only for
-the smooth rigid-body pieces (inverse dynamics, the diagonal of M, the contact Jacobians, N(q)v),
-all in one context seeded on 18 q directions (pelvis x, y and yaw follow from the ground's
-symmetries, gaitdrake.engine.Engine._complete_jacobian) and the 21 v directions.
+Every derivative of these, R's through w(q) included, enters ∂F/∂q. AutoDiffXd is used only
+for the inverse dynamics M(q) a + C(q, v) v (seeded on the 18 q it depends on and the 21 v);
+the contact Jacobians' and diag(M)'s q-derivatives are closed-form (gaitdrake.tree_derivatives),
+N(q)'s too (tree_derivatives.rpy_rate_map). All Drake calls are per element; the rest is numpy
+batched over the elements (a call has ~1.3 ms of fixed cost, so larger batches pay less).
 
-Tested against Drake's fully seeded AutoDiffXd step (tests/test_physics.py: equal to 1e-9 in
-contact, near joint limits and in flight).
+Tested against Drake's fully seeded AutoDiffXd step (tests/test_sap_ift.py: equal to 1e-9 in
+contact, at joint limits and in flight, at dt = 5 and 20 ms; ~1e-11 measured).
 """
 from __future__ import annotations
 
@@ -48,6 +49,7 @@ LIMIT_BETA = 0.1          # SapDriver::AddLimitConstraints: near-rigid parameter
 LIMIT_STIFFNESS = 1.0e12  # ... stiffness (N m/rad), dissipation time scale = dt
 LIMIT_WINDOW = 2.0        # ... window factor
 GAMMA_RTOL = 1e-8         # our γ against Drake's reported impulses
+RESIDUAL_RTOL = 1e-4      # the momentum residual at Drake's v, relative (measured <= 9e-7 in rollouts)
 
 
 def _material(inspector, gid, name: str, default=None):
@@ -59,33 +61,11 @@ def _material(inspector, gid, name: str, default=None):
     return default
 
 
-def project_cone(y: np.ndarray, mu: float, Rt: float, Rn: float):
-    """SAP's projection of y [3] (tangential, tangential, normal) onto the friction cone in the
-    R norm: returns γ [3], ∂γ/∂y [3, 3] and ∂γ/∂μ̂ [3] with μ̂ = μ Rt / Rn (the projection's own
-    dependence on R, besides y's)."""
-    yt, yn = y[:2], y[2]
-    yr = math.sqrt(yt @ yt + SOFT_NORM_EPS ** 2)
-    mu_hat = mu * Rt / Rn
-    if yr <= mu * yn:  # stiction
-        return y.copy(), np.eye(3), np.zeros(3)
-    if -mu_hat * yr < yn < yr / mu:  # sliding
-        t = yt / yr
-        f = 1.0 / (1.0 + mu * mu_hat)
-        gn = (yn + mu_hat * yr) * f
-        dP = np.empty((3, 3))
-        P = np.outer(t, t)
-        dP[:2, :2] = mu * (gn / yr * (np.eye(2) - P) + mu_hat * f * P)
-        dP[:2, 2] = mu * f * t
-        dP[2, :2] = mu_hat * f * t
-        dP[2, 2] = f
-        dir_ = np.array([mu * t[0], mu * t[1], 1.0])
-        return gn * dir_, dP, dir_ * (f * (yr - mu * gn))
-    return np.zeros(3), np.zeros((3, 3)), np.zeros(3)
-
-
 def project_cones(y: np.ndarray, mu: np.ndarray, Rt: np.ndarray, Rn: np.ndarray):
-    """project_cone for c cones at once: y [c, 3], mu, Rt, Rn [c] -> γ [c, 3], ∂γ/∂y [c, 3, 3],
-    ∂γ/∂μ̂ [c, 3]."""
+    """SAP's projection of y [c, 3] (tangential, tangential, normal) onto c friction cones in
+    the R norm (R = diag(Rt, Rt, Rn)): returns γ [c, 3], ∂γ/∂y [c, 3, 3] and ∂γ/∂μ̂ [c, 3] with
+    μ̂ = μ Rt / Rn, the projection's own dependence on R besides y's. Regions: stiction
+    ‖y_t‖ₛ ≤ μ y_n (γ = y), sliding (γ on the cone), separation (γ = 0)."""
     yt, yn = y[:, :2], y[:, 2]
     yr = np.sqrt((yt * yt).sum(axis=1) + SOFT_NORM_EPS ** 2)
     mu_hat = mu * Rt / Rn
@@ -225,6 +205,7 @@ class SapImplicitJacobian:
         Fv0 = dt * dID[:, :, nq:] - M
         H = A.copy()
         r = np.einsum("bij,bj->bi", A, v - v0) - dt * tau_free
+        scale = np.abs(r + dt * tau_free).max(axis=1) + dt * np.abs(tau_free).max(axis=1) + 1e-12
         ok = np.array([imp is not None for imp in impulses])
         elem = np.array([b for b, imp in enumerate(impulses) if imp is not None for _ in imp], dtype=int)
         if elem.size:
@@ -234,8 +215,8 @@ class SapImplicitJacobian:
             bad = np.abs(g - ref).max(axis=1) > GAMMA_RTOL * np.maximum(1.0, np.abs(ref).max(axis=1))
             ok[elem[bad]] = False
         self._limits(q, v0, v, A, Adiag, tau_free, dMd, Fq, H, r)
-        scale = np.abs(r + dt * tau_free).max(axis=1) + dt * np.abs(tau_free).max(axis=1) + 1e-12
-        ok &= np.abs(r).max(axis=1) <= 1e-3 * scale  # a constraint we do not model
+        self.last_residual = np.abs(r).max(axis=1) / scale
+        ok &= self.last_residual <= RESIDUAL_RTOL  # else a constraint we do not model
         rhs = np.concatenate([Fq, Fv0, np.broadcast_to(-dt * self.actuation, (B, nv, self.nu))],
                              axis=2)
         H[~ok] = np.eye(nv)  # keep the batched solve well posed; those columns are discarded

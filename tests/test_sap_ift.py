@@ -154,6 +154,16 @@ def test_joint_driven_into_its_limit(engines):
     assert x_next[0, L.joint_q[j]] > sk.joint_lower[j] - 0.005 * 5.0  # held, not run through
     J, J_full = np.concatenate([A, Bu], axis=2), full_jacobian(engines, x, u, 0.005)
     assert np.linalg.norm(J[0] - J_full[0]) <= 1e-9 * np.linalg.norm(J_full[0])
+    # The safety net: with the limit left out of our model the momentum residual at Drake's v
+    # no longer vanishes, and the element goes to AutoDiffXd instead of a wrong Jacobian.
+    ij, saved = e.implicit, e.implicit.limit_arrays
+    ij.limit_arrays = tuple(a[:0] for a in saved)
+    try:
+        _, A2, Bu2 = e.jacobians(x, u)
+    finally:
+        ij.limit_arrays = saved
+    assert ij.stats["fallback"] == before["fallback"] + 1
+    assert np.array_equal(np.concatenate([A2, Bu2], axis=2), J_full)
 
 
 def test_foot_on_foot_contact_falls_back_to_autodiff(engines):
@@ -169,3 +179,29 @@ def test_foot_on_foot_contact_falls_back_to_autodiff(engines):
     J = np.concatenate([A, Bu], axis=2)
     J_full = full_jacobian(engines, x, u, 0.005)
     assert np.linalg.norm(J[0] - J_full[0]) <= 1e-12 * np.linalg.norm(J_full[0])
+
+
+def test_cone_projection_derivatives_equal_central_differences():
+    """project_cones in each region (stiction, sliding, separation): γ against the closed form
+    of the R-norm projection, ∂γ/∂y and ∂γ/∂μ̂ against central differences."""
+    from gaitdrake.sap_ift import project_cones
+
+    mu = np.full(3, 0.8)
+    Rt, Rn = np.full(3, 2e-4), np.full(3, 2e-2)
+    y = np.array([[10.0, -5.0, 40.0],      # stiction: ‖y_t‖ < μ y_n
+                  [150.0, 80.0, -1.3],     # sliding
+                  [1.0, 1.0, -10.0]])      # separation
+    g, dP, dmh = project_cones(y, mu, Rt, Rn)
+    assert np.allclose(g[0], y[0]) and np.allclose(g[2], 0.0)
+    t = y[1, :2] / np.linalg.norm(y[1, :2])
+    assert np.allclose(g[1, :2], 0.8 * g[1, 2] * t) and g[1, 2] > 0  # on the cone, in y_t's direction
+    h = 1e-6
+    for i in range(3):
+        dy = np.zeros((3, 3))
+        dy[:, i] = h
+        fd = (project_cones(y + dy, mu, Rt, Rn)[0] - project_cones(y - dy, mu, Rt, Rn)[0]) / (2 * h)
+        assert np.allclose(dP[:, :, i], fd, rtol=1e-6, atol=1e-8)
+    # μ̂ = μ Rt / Rn through Rt with y held fixed
+    e = 1e-6 * Rt
+    fd = (project_cones(y, mu, Rt + e, Rn)[0] - project_cones(y, mu, Rt - e, Rn)[0]) / (2 * e[:, None])
+    assert np.allclose(dmh * (mu / Rn)[:, None], fd, rtol=1e-6, atol=1e-6)
