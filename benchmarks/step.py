@@ -7,6 +7,13 @@ rounds that run every method once, round-robin, on the same B = 16 states (stand
 contact, random velocities, nonzero torques). On a shared machine wall-clock times grow with the
 load of other processes: the JSON records the load average, the minima, the CPU time of this
 process, and a load-independent work efficiency of the worker pool.
+
+Methods: "implicit_*" is the shipped default (gaitdrake.sap_ift: the double step, then the
+implicit function theorem on SAP's optimality conditions); "batch_symmetry_*" / "pool_symmetry_*"
+the earlier AutoDiffXd batch step with symmetry-derived columns; "naive_autodiff" one fully
+seeded AutoDiffXd step per element (DESIGN.md's baseline). jacobian_step_ms is the fastest
+exact method per element in wall time (2 workers count as one method), jacobian_step_ms_1core
+the shipped method on one core.
 """
 from __future__ import annotations
 
@@ -168,7 +175,8 @@ def main(argv=None) -> int:
     T = 20 if args.quick else 200
     res: dict = {"B": B, "cores": os.cpu_count(), "load_average_start": os.getloadavg()[0],
                  "allocator": allocator, "GLIBC_TUNABLES": os.environ.get("GLIBC_TUNABLES", ""),
-                 "LD_PRELOAD": os.environ.get("LD_PRELOAD", "")}
+                 "LD_PRELOAD": os.environ.get("LD_PRELOAD", ""),
+                 "MIMALLOC_PURGE_DELAY": os.environ.get("MIMALLOC_PURGE_DELAY", "")}
     engine_args = (1.75, 75.0, 0.005, 9.81, "symmetry", 1)
     single = {a: WorkerPool(1, engine_args, a) for a in ALLOCATORS}
     with Physics(workers=0) as ph, Physics(workers=0, seeding="full") as ph_full, \

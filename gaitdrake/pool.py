@@ -35,7 +35,11 @@ _WORKER_CODE = ("import sys, json; sys.path[:0] = json.loads(sys.argv[1]); "
 #                  4.27 ms in another; with 2 workers (B = 16) 4.47 against 5.09 ms; a B = 16,
 #                  T = 100 rollout + backward with 2 workers 0.905x the wall time of glibc-tuned.
 #                  Falls back to "glibc-tuned" when the library is not installed or the
-#                  platform has no LD_PRELOAD.
+#                  platform has no LD_PRELOAD. Freed memory is kept for reuse
+#                  (MIMALLOC_PURGE_DELAY=-1, unless set): with mimalloc's default (purge after
+#                  10 ms) the implicit Jacobian's numpy temporaries page-faulted back in
+#                  whenever other work ran between two steps, 2.02 against 1.51 ms per element
+#                  in benchmarks/step.py's interleaved rounds.
 #   "glibc-tuned"  glibc with a deeper per-thread cache (MALLOC_TUNABLE; glibc keeps only 7 free
 #                  blocks per size class by default): +6 MB per worker.
 #   "glibc"        plain glibc: the environment without our MALLOC_TUNABLE or mimalloc.
@@ -84,6 +88,7 @@ def worker_environment(allocator: str = "mimalloc") -> tuple[dict, str]:
     tunables = [t for t in env.get("GLIBC_TUNABLES", "").split(":") if t and t != MALLOC_TUNABLE]
     if allocator == "mimalloc":
         preload.insert(0, library)
+        env.setdefault("MIMALLOC_PURGE_DELAY", "-1")
     if allocator == "glibc-tuned" and not any(t.startswith("glibc.malloc.tcache_count") for t in tunables):
         tunables.append(MALLOC_TUNABLE)
     for name, value in (("LD_PRELOAD", " ".join(preload)), ("GLIBC_TUNABLES", ":".join(tunables))):

@@ -122,6 +122,10 @@ class TreeDerivatives:
         self._trans_dir = np.zeros((nv, 3))  # the direction of each translational coordinate
         self._trans_dir[3:6] = np.eye(3)
         self._chains = [np.flatnonzero(moved[:, b]) for b in range(nb)]
+        self._chain_length = np.array([len(c) for c in self._chains])
+        self._chain_table = np.zeros((nb, self._chain_length.max()), dtype=int)
+        for b, c in enumerate(self._chains):
+            self._chain_table[b, :len(c)] = c
         self._rev_v = np.array([iv for _, iv, _, _, _ in self.revolute])
         self._rev_child = np.array([c for _, _, c, _, _ in self.revolute])
         self._rev_axis_B = np.array([X.rotation().matrix() @ ax for _, _, _, X, ax in self.revolute])
@@ -158,10 +162,10 @@ class TreeDerivatives:
 
     def chains(self, bodies: np.ndarray) -> np.ndarray:
         """[c, m] the chains of bodies [c], which must all have the same length m."""
-        lengths = {len(self._chains[b]) for b in bodies}
-        if len(lengths) != 1:
+        m = self._chain_length[bodies]
+        if m.size == 0 or np.any(m != m[0]):
             raise ValueError("chains of different lengths: group the bodies by chain length")
-        return np.array([self._chains[b] for b in bodies]).reshape(len(bodies), -1)
+        return self._chain_table[bodies, :m[0]]
 
     def point_motion(self, elem: np.ndarray, bodies: np.ndarray, p: np.ndarray) -> np.ndarray:
         """∂p/∂q_chain [c, 3, m] of points p [c, 3] (world) fixed on bodies[c] in batch
@@ -186,7 +190,7 @@ class TreeDerivatives:
         J[~rot] = self._trans_dir[ch[~rot]]
         # ∂u_d/∂q_k and u_d × ∂o_d/∂q_k [k, d, 3] once per (element, body) with contacts.
         keys = elem * len(self.bodies) + bodies
-        uniq, first, inv = np.unique(keys, return_index=True, return_inverse=True)
+        _, first, inv = np.unique(keys, return_index=True, return_inverse=True)
         pe, pc = elem[first][:, None], ch[first]
         a, up, o = self.a[pe, pc], self.u[pe, pc], self.o[pe, pc]          # [P, m, 3]
         k, d = pc[:, :, None], pc[:, None, :]

@@ -36,7 +36,7 @@ def test_the_demo_and_the_long_runs_train_and_score_the_same_seconds_of_gait():
         assert _seconds(c, c.train.stages[-1].length) == pytest.approx(0.5)
         assert c.loss == demo.loss and c.train.lr == demo.train.lr
         assert c.train.lr_final == demo.train.lr_final
-    assert [(c.train.batch_size, _planned(c)) for c in runs] == [(4, 1500), (8, 1600), (8, 1600)]
+    assert [(c.train.batch_size, _planned(c)) for c in runs] == [(6, 1500), (8, 1600), (8, 1600)]
 
 
 def test_finetune_config_matches_the_model_it_starts_from():
