@@ -134,26 +134,30 @@ class SapImplicitJacobian:
         kG = _material(inspector, e.ground_id, "point_contact_stiffness")
         tauG = _material(inspector, e.ground_id, "relaxation_time", 0.0)
         muG = _material(inspector, e.ground_id, "coulomb_friction").dynamic_friction()
-        self.contact = []  # per sphere: (w_S, k, τ, μ)
+        contact = []  # per sphere: (w_S, k, τ, μ)
         for s in e.foot_spheres:
             kS = _material(inspector, s.geometry_id, "point_contact_stiffness")
             tauS = _material(inspector, s.geometry_id, "relaxation_time", 0.0)
             muS = _material(inspector, s.geometry_id, "coulomb_friction").dynamic_friction()
-            self.contact.append((kS / (kS + kG), kS * kG / (kS + kG), tauS + tauG,
-                                 2 * muS * muG / (muS + muG) if muS + muG > 0 else 0.0))
-        self.contact_array = np.array(self.contact)  # [8, 4]
-        self.limits = []  # (v index, q index, lower, upper) of the 1-dof joints with limits
+            contact.append((kS / (kS + kG), kS * kG / (kS + kG), tauS + tauG,
+                            2 * muS * muG / (muS + muG) if muS + muG > 0 else 0.0))
+        self.contact_array = np.array(contact)  # [8, 4]
+        limits = []  # (v index, q index, lower, upper) of the 1-dof joints with limits
         for i in range(plant.num_joints()):
             j = plant.get_joint(JointIndex(i))
             if j.num_positions() == 1 and j.num_velocities() == 1:
                 lo, hi = j.position_lower_limits()[0], j.position_upper_limits()[0]
                 if np.isfinite(lo) or np.isfinite(hi):
-                    self.limits.append((j.velocity_start(), j.position_start(), lo, hi))
-        self.limit_arrays = tuple(np.array(c) for c in zip(*self.limits))
+                    limits.append((j.velocity_start(), j.position_start(), lo, hi))
+        self.limit_arrays = (np.array([l[0] for l in limits], dtype=int),
+                             np.array([l[1] for l in limits], dtype=int),
+                             np.array([l[2] for l in limits]), np.array([l[3] for l in limits]))
+        self.forces = MultibodyForces_[float](plant)  # zero: inverse dynamics without forces
+        self.F_u = -self.dt * self.actuation          # ∂F/∂u [21, 15]
         # Elements covered / left to AutoDiffXd, and joint-limit impulses met (for tests).
         self.stats = {"implicit": 0, "fallback": 0, "limit_impulses": 0}
 
-    # ------------------------------------------------------------------ pieces
+    # ------------------------------------------------------------------ AutoDiffXd
     def _autodiff_inverse_dynamics(self, x: np.ndarray, a: np.ndarray, out: np.ndarray):
         """out [21, 42] = ∂ID/∂[q, v] of the inverse dynamics M(q) a + C(q, v) v at x [42] and
         vdot = a [21], by AutoDiffXd (no force elements; the pelvis-position columns are 0)."""
@@ -186,7 +190,7 @@ class SapImplicitJacobian:
         for b in range(B):
             plant.SetPositionsAndVelocities(ctx, x[b])
             M[b] = plant.CalcMassMatrix(ctx)
-            bias[b] = plant.CalcInverseDynamics(ctx, self.a_g, self._forces_double())
+            bias[b] = plant.CalcInverseDynamics(ctx, self.a_g, self.forces)
             poses[b] = tree.poses(ctx)
             self._autodiff_inverse_dynamics(x[b], a[b] + self.a_g, dID[b])
         A = M + dt * np.diag(self.damping)[None]
@@ -217,8 +221,7 @@ class SapImplicitJacobian:
         self._limits(q, v0, v, A, Adiag, tau_free, dMd, Fq, H, r)
         self.last_residual = np.abs(r).max(axis=1) / scale
         ok &= self.last_residual <= RESIDUAL_RTOL  # else a constraint we do not model
-        rhs = np.concatenate([Fq, Fv0, np.broadcast_to(-dt * self.actuation, (B, nv, self.nu))],
-                             axis=2)
+        rhs = np.concatenate([Fq, Fv0, np.broadcast_to(self.F_u, (B, nv, self.nu))], axis=2)
         H[~ok] = np.eye(nv)  # keep the batched solve well posed; those columns are discarded
         dv = -np.linalg.solve(H, rhs)                              # [B, 21, 57]
         G = np.empty((B, 2 * nq, rhs.shape[2]))
@@ -228,12 +231,6 @@ class SapImplicitJacobian:
         self.stats["implicit"] += int(ok.sum())
         self.stats["fallback"] += int((~ok).sum())
         return G, ok
-
-    def _forces_double(self):
-        if not hasattr(self, "_f_double"):
-            from pydrake.multibody.tree import MultibodyForces_
-            self._f_double = MultibodyForces_[float](self.engine.plant)
-        return self._f_double
 
     def _contacts(self, elem, spheres, v, Adiag, dMd, Fq, H, r):
         """The foot-ground friction-cone constraints (contact c: sphere spheres[c] of batch
