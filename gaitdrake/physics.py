@@ -18,8 +18,11 @@ How the exact Jacobian is obtained (seeding, benchmarks/step.py for the costs):
   the flat, isotropic ground's symmetries (gaitdrake.engine.Engine._complete_jacobian; exact up
   to SAP's solver tolerance). "reduced" also derives the torque columns; "full" seeds all 57
   inputs (the naive baseline).
-- The batch is split over persistent worker processes (gaitdrake.pool.WorkerPool), one per
-  core, started with mimalloc preloaded (AutoDiffXd allocates per operation).
+- The batch is split over this process and persistent worker processes
+  (gaitdrake.pool.WorkerPool), one process per core, the workers started with mimalloc
+  preloaded (AutoDiffXd allocates per operation). This process computes its share while the
+  workers compute theirs: with the implicit Jacobian a step is cheap enough that waiting
+  idle, plus a second worker's pipe round trip, cost a rollout ~15 % of its parallel speed-up.
 
 Divergence (non-finite values, penetration > 5 cm, joint rates > 50 rad/s, pelvis speed
 > 20 m/s or pelvis angular speed > 50 rad/s) raises DivergenceError("step t, batch element b:
@@ -85,8 +88,10 @@ def _as_batch(a, width: int, name: str) -> np.ndarray:
 class Physics:
     """Drake discrete SAP plant of one subject as torch ops (float64).
 
-    subject, dt (s): the simulated body and time step. workers: None = one worker process per
-    core; 0 or 1 = in-process (no subprocesses). gravity_m_s2: magnitude of gravity along −z
+    subject, dt (s): the simulated body and time step. workers: how many processes share each
+    batch, this one and workers − 1 worker processes (None = one per core; 0 or 1 = this
+    process alone, no subprocesses); the batch is split in proportion to each process's
+    measured speed. gravity_m_s2: magnitude of gravity along −z
     (default Drake's 9.81; tests of conservation laws set 0). seeding: how the exact Jacobian is
     obtained, "implicit" (default: implicit function theorem on SAP's optimality conditions),
     "symmetry" (AutoDiffXd, pelvis x, y, yaw columns from the ground's symmetries), "reduced"
@@ -114,10 +119,15 @@ class Physics:
             raise ValueError(f"workers must be None or >= 0, got {workers}")
         check_allocator(allocator)  # also when in-process, where no pool would check it
         args = (subject.height_m, subject.mass_kg, dt, float(gravity_m_s2), seeding, int(threads))
-        self._local = Engine(*args)  # in-process: markers, and the whole step when n <= 1
-        self._pool = WorkerPool(n, args, allocator) if n > 1 else None
+        self._local = Engine(*args)  # in-process: markers, its share of the batch, or all of it
+        # n processes share a batch: this one and n - 1 workers (the caller would only wait).
+        self._pool = WorkerPool(n - 1, args, allocator) if n > 1 else None
         self.allocator = self._pool.allocator if self._pool is not None else "in-process"
         self.workers = n if n > 1 else 1
+        # Seconds per batch element of each process (this one first), smoothed: the batch is
+        # split in proportion to speed, e.g. when this process's malloc is slower than the
+        # workers' mimalloc. Results do not depend on the split.
+        self._cost = np.ones(self.workers)
         self._closed = False
 
     # ------------------------------------------------------------------ lifecycle
@@ -150,18 +160,34 @@ class Physics:
 
     def _run_engine(self, method, x, u, *args):
         """Engine.<method>(x, u, *args, offset) over the batch: in-process, or split into
-        contiguous chunks over the workers and concatenated back."""
+        contiguous chunks over this process and the workers and concatenated back."""
         if self._closed:
             raise RuntimeError("Physics is closed")
         B = x.shape[0]
         if self._pool is None or B <= 1:
             return getattr(self._local, method)(x, u, *args, 0)
-        bounds = np.linspace(0, B, min(self._pool.size, B) + 1).round().astype(int)
-        chunks = [(x[lo:hi], u[lo:hi], *args, int(lo)) for lo, hi in zip(bounds[:-1], bounds[1:])]
-        parts = self._pool.map(method, chunks)
+        bounds = np.concatenate([[0], np.cumsum(self._split(B))])
+        chunks = [(x[lo:hi], u[lo:hi], *args, int(lo)) for lo, hi in zip(bounds[:-1], bounds[1:])
+                  if hi > lo]
+        parts = self._pool.map(method, chunks[1:],
+                               local=lambda: getattr(self._local, method)(*chunks[0]))
+        sizes = np.diff(bounds)[:len(chunks)]
+        self._cost[:len(chunks)] = 0.7 * self._cost[:len(chunks)] + 0.3 * np.array(self._pool.seconds) / sizes
         if isinstance(parts[0], tuple):
             return tuple(np.concatenate([p[i] for p in parts]) for i in range(len(parts[0])))
         return np.concatenate(parts)
+
+    def _split(self, B: int) -> np.ndarray:
+        """Chunk sizes [workers] summing to B, in proportion to each process's speed, at least
+        one element each while B allows."""
+        n = min(self.workers, B)
+        share = (1.0 / self._cost[:n]) / (1.0 / self._cost[:n]).sum() * B
+        sizes = np.maximum(np.floor(share).astype(int), 1)
+        while sizes.sum() > B:
+            sizes[np.argmax(sizes)] -= 1
+        while sizes.sum() < B:
+            sizes[np.argmax(share - sizes)] += 1
+        return np.concatenate([sizes, np.zeros(self.workers - n, dtype=int)])
 
     def _tensors(self, x, u):
         x = torch.as_tensor(x, dtype=torch.float64)

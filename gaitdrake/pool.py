@@ -12,6 +12,7 @@ import gc
 import os
 import signal
 import subprocess
+import time
 import traceback
 import weakref
 
@@ -126,7 +127,9 @@ def _serve(read_fd: int, write_fd: int):
             return
         method, args = msg
         try:
-            reply = ("ok", getattr(engine, method)(*args))
+            start = time.perf_counter()
+            result = getattr(engine, method)(*args)
+            reply = ("ok", result, time.perf_counter() - start)
         except DivergenceError as e:
             reply = ("error", "DivergenceError", str(e))
         except Exception as e:
@@ -224,14 +227,20 @@ class WorkerPool:
             raise RuntimeError(f"physics worker failed: {msg[1]}: {msg[2]}")
         return msg
 
-    def map(self, method: str, chunks: list[tuple]) -> list:
-        """Run engine.method(*chunk) on worker i for chunks[i]; results in order."""
+    def map(self, method: str, chunks: list[tuple], local=None) -> list:
+        """Run engine.method(*chunk) on worker i for chunks[i]; results in order.
+
+        local: a callable run in this process while the workers compute; its result comes
+        first. self.seconds then holds the compute time (s) of local and of each worker.
+        A DivergenceError (here or in a worker) is raised after every reply has been drained,
+        so the pool stays usable; so is any other exception of `local`."""
         if not self._links:
             raise RuntimeError("the physics worker pool is closed")
         if os.getpid() != self._owner_pid:
             raise RuntimeError("this Physics's workers belong to the process that created it; "
                                "create a Physics in the forked process instead")
         links = self._links[:len(chunks)]
+        first_error = None
         try:
             for link, args in zip(links, chunks):
                 try:
@@ -239,19 +248,30 @@ class WorkerPool:
                 except OSError:  # its reading end is closed: the worker is gone
                     self.close(graceful=False)
                     raise RuntimeError("a physics worker process died unexpectedly") from None
-            results, first_error = [], None
+            results, seconds = [], []
+            if local is not None:
+                start = time.perf_counter()
+                try:
+                    results.append(local())
+                except Exception as e:  # reported once the workers' replies are drained
+                    first_error = e
+                seconds.append(time.perf_counter() - start)
             for link in links:
                 try:  # drain every reply so the pipes stay in step after an error
-                    results.append(self._recv(link)[1])
+                    msg = self._recv(link)
+                    results.append(msg[1])
+                    seconds.append(msg[2])
                 except DivergenceError as e:
                     first_error = first_error or e
             if first_error is not None:
                 raise first_error
+            self.seconds = seconds
             return results
         except DivergenceError:
             raise
-        except BaseException:  # KeyboardInterrupt, broken pipe...: replies are out of step
-            self.close(graceful=False)
+        except BaseException as e:  # KeyboardInterrupt, broken pipe...: replies are out of step
+            if not (local is not None and e is first_error):
+                self.close(graceful=False)
             raise
 
     def close(self, graceful: bool = True):

@@ -190,13 +190,15 @@ def test_contact_forces_lie_in_friction_cone(physics):
     assert np.max(ratios[0]) > 0.79  # sliding happened, so the cone bound was exercised
 
 
-def test_one_and_two_workers_identical_and_no_orphans(physics):
-    """Also across allocators: this process runs glibc's malloc, the workers mimalloc."""
+def test_one_and_three_processes_identical_and_no_orphans(physics):
+    """This process and two workers share each batch, in chunks that follow the measured
+    speeds: results equal the in-process ones bit for bit, also across allocators (this
+    process runs glibc's malloc, the workers mimalloc) and for any split."""
     x, u = perturbed_standing(physics, 5, seed=5)
     us = np.random.default_rng(6).normal(0, 10, (5, 4, 15))
-    with Physics(workers=2) as two:
+    with Physics(workers=3) as two:
         pids = two.worker_pids
-        assert len(pids) == 2
+        assert len(pids) == 2 and two.workers == 3
         assert two.allocator == "mimalloc"  # cmeel-mimalloc is a dependency on Linux
         for pid in pids:
             assert "libmimalloc" in Path(f"/proc/{pid}/maps").read_text()
@@ -214,12 +216,19 @@ def test_one_and_two_workers_identical_and_no_orphans(physics):
             ph.step(ph.step(x0, ut), ut, t=1).square().sum().backward()
             grads.append((x0.grad, ut.grad))
         assert torch.equal(grads[0][0], grads[1][0]) and torch.equal(grads[0][1], grads[1][1])
-        with pytest.raises(DivergenceError, match="batch element 3"):
-            bad = x.copy()
-            L = physics.skeleton.layout
-            bad[3, L.nq + L.v_index("knee_flexion_r")] = np.nan
-            two.step(torch.tensor(bad), torch.tensor(u), t=2)
-        two.step(torch.tensor(x), torch.tensor(u))  # still usable after a divergence
+        for cost in ([1.0, 3.0, 0.5], [5.0, 1.0, 1.0]):  # uneven splits: 1 / 1 / 3, 1 / 2 / 2
+            two._cost = np.array(cost)
+            assert two._split(5).sum() == 5 and two._split(5).min() >= 1
+            for a, b in zip(physics.step_jacobians(x, u), two.step_jacobians(x, u)):
+                assert np.array_equal(a, b)
+        L = physics.skeleton.layout
+        for b in (0, 3):  # in this process's chunk, and in a worker's
+            two._cost = np.ones(3)
+            with pytest.raises(DivergenceError, match=f"batch element {b}"):
+                bad = x.copy()
+                bad[b, L.nq + L.v_index("knee_flexion_r")] = np.nan
+                two.step(torch.tensor(bad), torch.tensor(u), t=2)
+            two.step(torch.tensor(x), torch.tensor(u))  # still usable after a divergence
     for pid in pids:
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
@@ -339,16 +348,16 @@ def test_workers_stop_on_garbage_collection_and_on_a_dead_worker():
     del ph
     gc.collect()
     assert wait_gone(pids)
-    ph = Physics(workers=2)
+    ph = Physics(workers=3)  # this process and two workers
     pids = ph.worker_pids
-    x = np.tile(ph.skeleton.standing_x(), (2, 1))
+    x = np.tile(ph.skeleton.standing_x(), (3, 1))
     os.kill(pids[0], signal.SIGKILL)
     ph._pool._procs[0].wait(timeout=10)  # dead (and reaped) before we write: the send fails
     with pytest.raises(RuntimeError, match="died unexpectedly"):
-        ph.step_jacobians(x, np.zeros((2, 15)))
+        ph.step_jacobians(x, np.zeros((3, 15)))
     assert wait_gone(pids)  # the surviving worker was shut down too
     with pytest.raises(RuntimeError, match="closed"):
-        ph.step_jacobians(x, np.zeros((2, 15)))
+        ph.step_jacobians(x, np.zeros((3, 15)))
     ph.close()
     ph.close()  # idempotent
 
@@ -358,7 +367,7 @@ def test_ctrl_c_leaves_no_worker_behind(tmp_path):
     script.write_text(textwrap.dedent("""
         import sys, numpy as np, torch
         from gaitdrake.physics import Physics
-        ph = Physics(workers=2)
+        ph = Physics(workers=3)
         print(*ph.worker_pids, flush=True)
         x = torch.tensor(np.tile(ph.skeleton.standing_x(), (4, 1)), requires_grad=True)
         while True:
@@ -400,7 +409,7 @@ def test_interpreter_exit_without_close_leaves_no_worker_behind(tmp_path):
     script = tmp_path / "leave.py"
     script.write_text(textwrap.dedent("""
         from gaitdrake.physics import Physics
-        ph = Physics(workers=2)
+        ph = Physics(workers=3)
         print(*ph.worker_pids, flush=True)
         KEEP = [ph]  # still referenced at exit: the atexit hook (or EOF on their pipes) stops them
     """))
