@@ -11,9 +11,10 @@ process, and a load-independent work efficiency of the worker pool.
 Methods: "implicit_*" is the shipped default (gaitdrake.sap_ift: the double step, then the
 implicit function theorem on SAP's optimality conditions); "batch_symmetry_*" / "pool_symmetry_*"
 the earlier AutoDiffXd batch step with symmetry-derived columns; "naive_autodiff" one fully
-seeded AutoDiffXd step per element (DESIGN.md's baseline). jacobian_step_ms is the fastest
-exact method per element in wall time (2 workers count as one method), jacobian_step_ms_1core
-the shipped method on one core.
+seeded AutoDiffXd step per element (DESIGN.md's baseline). "*_2workers" and
+rollout_backward_s_2workers use Physics(workers=2): this process and one worker process share
+the batch. jacobian_step_ms is the fastest exact method per element in wall time (2 processes
+count as one method), jacobian_step_ms_1core the shipped method on one core.
 """
 from __future__ import annotations
 
