@@ -33,6 +33,7 @@ State and torque layout: gaitdrake.skeleton (x = [q (21), v (21)], u in JOINTS o
 from __future__ import annotations
 
 import os
+import time
 
 import numpy as np
 import torch
@@ -169,10 +170,15 @@ class Physics:
         bounds = np.concatenate([[0], np.cumsum(self._split(B))])
         chunks = [(x[lo:hi], u[lo:hi], *args, int(lo)) for lo, hi in zip(bounds[:-1], bounds[1:])
                   if hi > lo]
+        start = time.perf_counter()
         parts = self._pool.map(method, chunks[1:],
                                local=lambda: getattr(self._local, method)(*chunks[0]))
+        wall = time.perf_counter() - start
+        seconds = np.array(self._pool.seconds)
+        # A worker's result also has to cross its pipe: the time after the slowest compute.
+        seconds[1:] += max(0.0, wall - seconds.max())
         sizes = np.diff(bounds)[:len(chunks)]
-        self._cost[:len(chunks)] = 0.7 * self._cost[:len(chunks)] + 0.3 * np.array(self._pool.seconds) / sizes
+        self._cost[:len(chunks)] = 0.7 * self._cost[:len(chunks)] + 0.3 * seconds / sizes
         if isinstance(parts[0], tuple):
             return tuple(np.concatenate([p[i] for p in parts]) for i in range(len(parts[0])))
         return np.concatenate(parts)
