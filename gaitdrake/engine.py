@@ -279,9 +279,13 @@ class Engine:
             x_next, G, force, point = self._implicit_columns(x, u, t, offset)
         else:
             x_next, G = self._autodiff_columns(x, u, t, offset)
-        J = np.empty((B, L.nx, L.nx + L.nu))
+        if self.seeding in ("full", "implicit"):
+            J = G  # every column computed
+        else:
+            J = np.empty((B, L.nx, L.nx + L.nu))
+            for b in range(B):
+                J[b] = self._complete_jacobian(x[b], x_next[b], G[b])
         for b in range(B):
-            J[b] = self._complete_jacobian(x[b], x_next[b], G[b])
             self.check_next(x_next[b], t, b + offset)
         out = (x_next, J[:, :, :L.nx].copy(), J[:, :, L.nx:].copy())
         if contacts:
@@ -374,8 +378,6 @@ class Engine:
         nq, nx = L.nq, L.nx
         J = np.zeros((nx, nx + L.nu))
         J[:, self.seeded] = G
-        if self.seeding in ("full", "implicit"):
-            return J
         plant, ctx = self.plant, self.kin_context
         plant.SetPositionsAndVelocities(ctx, x)
         ix, iy = L.base_xyz_q[0], L.base_xyz_q[1]

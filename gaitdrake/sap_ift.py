@@ -154,6 +154,7 @@ class SapImplicitJacobian:
                              np.array([l[2] for l in limits]), np.array([l[3] for l in limits]))
         self.forces = MultibodyForces_[float](plant)  # zero: inverse dynamics without forces
         self.F_u = -self.dt * self.actuation          # ∂F/∂u [21, 15]
+        self.eye_q = np.eye(L.nq)
         # Elements covered / left to AutoDiffXd, and joint-limit impulses met (for tests).
         self.stats = {"implicit": 0, "fallback": 0, "limit_impulses": 0}
 
@@ -197,19 +198,17 @@ class SapImplicitJacobian:
         Adiag = np.diagonal(A, axis1=1, axis2=2)
         # B u + τ_g − C v0 − D v0 (N m, N): the free-motion generalized force of v*.
         tau_free = u @ self.actuation.T - bias - self.damping * v0
-        N = np.broadcast_to(np.eye(nq), (B, nq, nq)).copy()
-        dNv = np.zeros((B, nq, nq))
-        for b in range(B):
-            N[b, :3, :3], dNv[b, :3, :3] = rpy_rate_map(q[b, self.rpy], v[b, self.w])
-        tree.update(poses, N[:, :3, :3])
+        N_rpy, dNv_rpy = rpy_rate_map(q[:, self.rpy], v[:, self.w])  # q̇ = N v: the RPY block
+        tree.update(poses, N_rpy)
         dMd = tree.mass_diagonal_derivative()
         # ∂F/∂q, ∂F/∂v0 and H before the constraints; r: the momentum residual
         # A (v − v*) − Σ Jᵀγ, which must vanish at Drake's v (checked below).
         Fq = dt * dID[:, :, :nq]
         Fv0 = dt * dID[:, :, nq:] - M
         H = A.copy()
-        r = np.einsum("bij,bj->bi", A, v - v0) - dt * tau_free
-        scale = np.abs(r + dt * tau_free).max(axis=1) + dt * np.abs(tau_free).max(axis=1) + 1e-12
+        momentum = np.einsum("bij,bj->bi", A, v - v0)
+        r = momentum - dt * tau_free
+        scale = np.abs(momentum).max(axis=1) + dt * np.abs(tau_free).max(axis=1) + 1e-12
         ok = np.array([imp is not None for imp in impulses])
         elem = np.array([b for b, imp in enumerate(impulses) if imp is not None for _ in imp], dtype=int)
         if elem.size:
@@ -219,15 +218,17 @@ class SapImplicitJacobian:
             bad = np.abs(g - ref).max(axis=1) > GAMMA_RTOL * np.maximum(1.0, np.abs(ref).max(axis=1))
             ok[elem[bad]] = False
         self._limits(q, v0, v, A, Adiag, tau_free, dMd, Fq, H, r)
-        self.last_residual = np.abs(r).max(axis=1) / scale
-        ok &= self.last_residual <= RESIDUAL_RTOL  # else a constraint we do not model
+        ok &= np.abs(r).max(axis=1) <= RESIDUAL_RTOL * scale  # else a constraint we do not model
         rhs = np.concatenate([Fq, Fv0, np.broadcast_to(self.F_u, (B, nv, self.nu))], axis=2)
         H[~ok] = np.eye(nv)  # keep the batched solve well posed; those columns are discarded
         dv = -np.linalg.solve(H, rhs)                              # [B, 21, 57]
+        # q_next = q + dt N(q) v_next, N the identity but for the RPY block.
         G = np.empty((B, 2 * nq, rhs.shape[2]))
         G[:, nq:] = dv
-        G[:, :nq] = dt * (N @ dv)
-        G[:, :nq, :nq] += np.eye(nq) + dt * dNv
+        G[:, :nq] = dt * dv
+        G[:, self.rpy] = dt * (N_rpy @ dv[:, self.w])
+        G[:, :nq, :nq] += self.eye_q
+        G[:, self.rpy[:, None], self.rpy[None, :]] += dt * dNv_rpy
         self.stats["implicit"] += int(ok.sum())
         self.stats["fallback"] += int((~ok).sum())
         return G, ok
@@ -238,8 +239,7 @@ class SapImplicitJacobian:
         spheres, world). Contacts are processed together per chain length (one group here:
         both feet hang on 12 coordinates)."""
         g = np.empty((len(elem), 3))
-        body = self.sphere_body_array[spheres]
-        lengths = np.array([len(self.tree.chain(b)) for b in body])
+        lengths = self.tree.chain_length[self.sphere_body_array[spheres]]
         for m in np.unique(lengths):
             rows = np.flatnonzero(lengths == m)
             g[rows] = self._contacts_on(elem[rows], spheres[rows], v, Adiag, dMd, Fq, H, r)
@@ -316,7 +316,8 @@ class SapImplicitJacobian:
                 if y <= 0.0:
                     continue
                 self.stats["limit_impulses"] += 1
-                dy = -(y / R) * beta_factor * (-dMd[b, jv] * w ** 2) if rigid > soft else np.zeros(self.nq)
+                # ∂y/∂q through R = β²/(4π²) w, w = 1/A_kk: ∂R/∂q = −β²/(4π²) w² ∂A_kk/∂q.
+                dy = (y / R) * beta_factor * w ** 2 * dMd[b, jv] if rigid > soft else np.zeros(self.nq)
                 dy[jq] -= sign / (2.0 * dt * R)
                 Fq[b, jv] -= sign * dy
                 H[b, jv, jv] += 1.0 / R

@@ -33,15 +33,21 @@ def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def rpy_rate_map(rpy: np.ndarray, w: np.ndarray):
     """Drake's RpyFloatingJoint kinematics, R = Rz(yaw) Ry(pitch) Rx(roll) and world angular
-    velocity ω: returns N [3, 3] (rpy rates = N ω) and ∂(N ω)/∂rpy [3, 3] at fixed ω [3]."""
-    _, p, y = rpy
+    velocity ω, for rpy, w [..., 3]: returns N [..., 3, 3] (rpy rates = N ω) and ∂(N ω)/∂rpy
+    [..., 3, 3] at fixed ω."""
+    p, y = rpy[..., 1], rpy[..., 2]
     sp, cp, sy, cy = np.sin(p), np.cos(p), np.sin(y), np.cos(y)
-    E = np.array([[cp * cy, -sy, 0.0], [cp * sy, cy, 0.0], [-sp, 0.0, 1.0]])  # ω = E rpy rates
+    zero, one = np.zeros_like(p), np.ones_like(p)
+    E = np.stack([np.stack([cp * cy, -sy, zero], -1), np.stack([cp * sy, cy, zero], -1),
+                  np.stack([-sp, zero, one], -1)], -2)                 # ω = E rpy rates
     N = np.linalg.inv(E)
-    Nw = N @ w
-    dE_dp = np.array([[-sp * cy, 0.0, 0.0], [-sp * sy, 0.0, 0.0], [-cp, 0.0, 0.0]])
-    dE_dy = np.array([[-cp * sy, -cy, 0.0], [cp * cy, -sy, 0.0], [0.0, 0.0, 0.0]])
-    dNw = np.stack([np.zeros(3), -N @ (dE_dp @ Nw), -N @ (dE_dy @ Nw)], axis=1)
+    Nw = (N @ w[..., None])[..., 0]
+    # Only E's first column depends on pitch; yaw turns its first two columns.
+    dE_dp_Nw = Nw[..., 0, None] * np.stack([-sp * cy, -sp * sy, -cp], -1)
+    dE_dy_Nw = (Nw[..., 0, None] * np.stack([-cp * sy, cp * cy, zero], -1)
+                + Nw[..., 1, None] * np.stack([-cy, -sy, zero], -1))
+    dNw = np.stack([np.zeros_like(Nw), -(N @ dE_dp_Nw[..., None])[..., 0],
+                    -(N @ dE_dy_Nw[..., None])[..., 0]], -1)
     return N, dNw
 
 
@@ -49,7 +55,7 @@ class TreeDerivatives:
     """Derivative machinery for a finalized double MultibodyPlant whose only joints are one
     RpyFloatingJoint (v = [ω_W, v_WP]) and 1-dof revolute joints.
 
-    update(context) reads the poses of the context's q; the other methods use them."""
+    update(poses, N_rpy) sets the configurations of a batch; the other methods use them."""
 
     def __init__(self, plant, base_joint_name: str):
         from pydrake.multibody.tree import BodyIndex, JointIndex
@@ -121,10 +127,10 @@ class TreeDerivatives:
         self._base_u = np.concatenate([np.eye(3), np.eye(3)])
         self._trans_dir = np.zeros((nv, 3))  # the direction of each translational coordinate
         self._trans_dir[3:6] = np.eye(3)
-        self._chains = [np.flatnonzero(moved[:, b]) for b in range(nb)]
-        self._chain_length = np.array([len(c) for c in self._chains])
-        self._chain_table = np.zeros((nb, self._chain_length.max()), dtype=int)
-        for b, c in enumerate(self._chains):
+        chains = [np.flatnonzero(moved[:, b]) for b in range(nb)]
+        self.chain_length = np.array([len(c) for c in chains])  # [nb]
+        self._chain_table = np.zeros((nb, self.chain_length.max()), dtype=int)
+        for b, c in enumerate(chains):
             self._chain_table[b, :len(c)] = c
         self._rev_v = np.array([iv for _, iv, _, _, _ in self.revolute])
         self._rev_child = np.array([c for _, _, c, _, _ in self.revolute])
@@ -158,11 +164,11 @@ class TreeDerivatives:
     def chain(self, body: int) -> np.ndarray:
         """The coordinates (q and v alike) that move body `body`, in order: every other
         coordinate leaves its points, and their Jacobian columns, alone."""
-        return self._chains[body]
+        return self._chain_table[body, :self.chain_length[body]]
 
     def chains(self, bodies: np.ndarray) -> np.ndarray:
         """[c, m] the chains of bodies [c], which must all have the same length m."""
-        m = self._chain_length[bodies]
+        m = self.chain_length[bodies]
         if m.size == 0 or np.any(m != m[0]):
             raise ValueError("chains of different lengths: group the bodies by chain length")
         return self._chain_table[bodies, :m[0]]
