@@ -14,7 +14,8 @@ the earlier AutoDiffXd batch step with symmetry-derived columns; "naive_autodiff
 seeded AutoDiffXd step per element (DESIGN.md's baseline). "*_2workers" and
 rollout_backward_s_2workers use Physics(workers=2): this process and one worker process share
 the batch. jacobian_step_ms is the fastest exact method per element in wall time (2 processes
-count as one method), jacobian_step_ms_1core the shipped method on one core.
+count as one method), jacobian_step_ms_1core the shipped method on one core. "*_blocking":
+the same two processes blocking in read() at once instead of polling first (spin_ms=0).
 """
 from __future__ import annotations
 
@@ -184,6 +185,7 @@ def main(argv=None) -> int:
             Physics(workers=0, seeding="symmetry") as ph_sym, \
             Physics(workers=0, seeding="symmetry", threads=2) as ph_threads, \
             Physics(workers=2) as ph2, Physics(workers=2, seeding="symmetry") as ph2_sym, \
+            Physics(workers=2, spin_ms=0) as ph2_block, \
             Physics(workers=0, seeding="reduced") as ph_reduced:
         eng = ph._local
         x, u = states(ph.skeleton, B)
@@ -194,7 +196,7 @@ def main(argv=None) -> int:
         vu = list(range(L.nq, L.nx + L.nu))
         per_element = {"double_step": B, "naive_autodiff": B, "fd_jacobian": nfd,
                        "implicit_1thread": B, "implicit_1thread_in_flight": B,
-                       "pool_implicit_2workers": B,
+                       "pool_implicit_2workers": B, "pool_implicit_2workers_blocking": B,
                        "batch_full_1thread": B, "batch_symmetry_1thread": B,
                        "batch_symmetry_2threads": B, "batch_reduced_1thread": B,
                        "pool_symmetry_2workers": B,
@@ -209,6 +211,7 @@ def main(argv=None) -> int:
             "implicit_1thread": lambda: ph.step_jacobians(x, u),
             "implicit_1thread_in_flight": lambda: ph.step_jacobians(x_flight, u),
             "pool_implicit_2workers": lambda: ph2.step_jacobians(x, u),
+            "pool_implicit_2workers_blocking": lambda: ph2_block.step_jacobians(x, u),
             "batch_symmetry_1thread_in_flight": lambda: ph_sym.step_jacobians(x_flight, u),
             "ad_seed_nothing": lambda: ad_eval(eng, x, u, [], True),
             "ad_seed_v_u_with_empty_q": lambda: ad_eval(eng, x, u, vu, True),
@@ -226,6 +229,7 @@ def main(argv=None) -> int:
                for a, pool in single.items()},
         }, rounds, {"pool_symmetry_2workers": ph2_sym.worker_pids,
                     "pool_implicit_2workers": ph2.worker_pids,
+                    "pool_implicit_2workers_blocking": ph2_block.worker_pids,
                     **{f"pool_symmetry_1worker_{a}": pool.pids for a, pool in single.items()}})
         ms = {k: {"median_ms": 1e3 * v[0] / per_element[k], "min_ms": 1e3 * v[1] / per_element[k],
                   "cpu_ms": 1e3 * v[2] / per_element[k]} for k, v in t.items()}
@@ -251,21 +255,26 @@ def main(argv=None) -> int:
         res["naive_vs_shipped_rel_diff"] = max(
             float(np.linalg.norm(np.concatenate([A[b], Bu[b]], 1) - naive_J[b]) / np.linalg.norm(naive_J[b]))
             for b in range(4))
-        # In A B B A order, so that a load drifting during the runs hits both alike.
-        runs = {1: [], 2: []}
-        for n in (1, 2, 2, 1):
-            runs[n].append(rollout_backward(ph if n == 1 else ph2, B, T))
+        # In A B C C B A order, so that a load drifting during the runs hits all alike.
+        # "2b": the two processes block in read() at once instead of polling first (spin_ms=0).
+        runs = {1: [], 2: [], "2b": []}
+        for n in (1, 2, "2b", "2b", 2, 1):
+            runs[n].append(rollout_backward({1: ph, 2: ph2, "2b": ph2_block}[n], B, T))
         res["rollout_backward_s_1worker"] = statistics.mean(w for w, _ in runs[1])
         res["rollout_backward_s_2workers"] = statistics.mean(w for w, _ in runs[2])
         cpu1 = statistics.mean(c for _, c in runs[1])
         cpu2 = statistics.mean(c for _, c in runs[2])
-        res["rollout_runs_s"] = {"1worker": [w for w, _ in runs[1]], "2workers": [w for w, _ in runs[2]]}
+        res["rollout_backward_s_2workers_blocking"] = statistics.mean(w for w, _ in runs["2b"])
+        res["rollout_runs_s"] = {"1worker": [w for w, _ in runs[1]], "2workers": [w for w, _ in runs[2]],
+                                 "2workers_blocking": [w for w, _ in runs["2b"]]}
     for pool in single.values():
         pool.close()
     res["T"] = T
     if args.quick:
         res["note"] = f"--quick: T = {T} instead of 200, {rounds} rounds"
     res["parallel_efficiency"] = res["rollout_backward_s_1worker"] / (2 * res["rollout_backward_s_2workers"])
+    res["parallel_efficiency_blocking"] = (res["rollout_backward_s_1worker"]
+                                           / (2 * res["rollout_backward_s_2workers_blocking"]))
     # Load-independent part of the efficiency: CPU seconds of the 1-worker run over those of the
     # 2-worker run (parent + workers); 1.0 = splitting the batch adds no work. The wall-clock
     # efficiency is at most this, times the share of the two cores that other processes leave.

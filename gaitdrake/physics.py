@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from .engine import Engine
-from .pool import WorkerPool, check_allocator
+from .pool import SPIN_S, WorkerPool, check_allocator
 from .records import Rollout
 from .skeleton import GRAVITY, MARKERS, Subject, load
 
@@ -102,7 +102,9 @@ class Physics:
     allocator: the worker processes' malloc, "mimalloc" (default; falls back to "glibc-tuned"
     when not installed), "glibc-tuned" or "glibc" (gaitdrake.pool.ALLOCATORS; `self.allocator`
     tells which is in use, "in-process" without workers: then it is the process's own).
-    Results are bit-identical whichever it is.
+    Results are bit-identical whichever it is. spin_ms: how long (ms) this process and each
+    worker poll for their next message before blocking in a read (gaitdrake.pool.SPIN_S: an
+    idle core's vCPU halts, and waking it slowed a 2-process step ~10 %); 0 blocks at once.
     `skeleton` is the double-precision skeleton (gaitdrake.skeleton.load(subject, dt)); it always
     has standard gravity.
     Use as a context manager or call close(); workers also stop at garbage collection and exit.
@@ -112,7 +114,7 @@ class Physics:
 
     def __init__(self, subject: Subject = Subject(), dt: float = 0.005, workers: int | None = None,
                  *, gravity_m_s2: float = GRAVITY, seeding: str = "implicit", threads: int = 1,
-                 allocator: str = "mimalloc"):
+                 allocator: str = "mimalloc", spin_ms: float = 1e3 * SPIN_S):
         self.skeleton = load(subject, dt)
         self.subject, self.dt = subject, dt
         n = (os.cpu_count() or 1) if workers is None else int(workers)
@@ -122,7 +124,7 @@ class Physics:
         args = (subject.height_m, subject.mass_kg, dt, float(gravity_m_s2), seeding, int(threads))
         self._local = Engine(*args)  # in-process: markers, its share of the batch, or all of it
         # n processes share a batch: this one and n - 1 workers (the caller would only wait).
-        self._pool = WorkerPool(n - 1, args, allocator) if n > 1 else None
+        self._pool = WorkerPool(n - 1, args, allocator, 1e-3 * spin_ms) if n > 1 else None
         self.allocator = self._pool.allocator if self._pool is not None else "in-process"
         self.workers = n if n > 1 else 1
         # Seconds per batch element of each process (this one first), smoothed: the batch is

@@ -100,6 +100,45 @@ def worker_environment(allocator: str = "mimalloc") -> tuple[dict, str]:
     return env, allocator
 
 
+# A reply (a chunk's Jacobians, ~150 KB for 8 elements) larger than the pipe (64 KB by default)
+# blocks the worker until the parent reads: a ping-pong of wake-ups once the parent is done with
+# its own share. A pipe as large as Linux allows unprivileged (1 MB) takes it in one write.
+PIPE_BYTES = 1 << 20
+
+
+def _widen_pipe(fd: int) -> None:
+    """Grow pipe fd's buffer to PIPE_BYTES where the platform allows it (else leave it)."""
+    import fcntl
+
+    try:
+        fcntl.fcntl(fd, getattr(fcntl, "F_SETPIPE_SZ", 1031), PIPE_BYTES)
+    except (OSError, ValueError):  # not Linux, or over /proc/sys/fs/pipe-max-size
+        pass
+
+
+# Blocking in read() lets an idle core halt; under a hypervisor (KVM here) waking the halted
+# vCPU, and computing on its cooled caches, cost a 2-process step ~10 %: in lock-step B = 16
+# Jacobian calls (0.5 ms apart) the reply arrived 14.5-15.2 ms after the request with blocking
+# reads and 12.7-13.4 ms with polling first, three alternating runs each. So each side polls
+# for its next message for up to SPIN_S before it blocks: between the steps of a rollout the
+# worker waits well under 1 ms; in longer pauses (a backward pass, an optimizer step) it then
+# blocks, after SPIN_S of spent CPU. Polling yields the core to any other runnable process.
+SPIN_S = 0.005
+
+
+def _poll_then_wait(fd: int, seconds: float) -> None:
+    """Return once fd is readable or `seconds` (s) have passed, polling without sleeping."""
+    if seconds <= 0:
+        return
+    import select
+
+    poller = select.poll()
+    poller.register(fd, select.POLLIN)
+    deadline = time.perf_counter() + seconds
+    while not poller.poll(0) and time.perf_counter() < deadline:
+        os.sched_yield()
+
+
 def _serve(read_fd: int, write_fd: int):
     """Worker process main loop: build an Engine, then answer (method, args) until told to stop
     (None) or until the parent is gone (end of file on the pipe)."""
@@ -111,7 +150,7 @@ def _serve(read_fd: int, write_fd: int):
     try:
         from .engine import Engine
 
-        engine_args = inbox.recv()
+        engine_args, spin_s = inbox.recv()
         engine = Engine(*engine_args)
         gc.freeze()  # the plant and imports are permanent: keep them out of every collection
         outbox.send(("ready", os.getpid()))
@@ -120,6 +159,7 @@ def _serve(read_fd: int, write_fd: int):
         return
     while True:
         try:
+            _poll_then_wait(read_fd, spin_s)
             msg = inbox.recv()
         except (EOFError, OSError):  # parent gone
             return
@@ -182,11 +222,15 @@ class WorkerPool:
     its parent disappears.
     """
 
-    def __init__(self, n: int, engine_args: tuple, allocator: str = "mimalloc"):
+    def __init__(self, n: int, engine_args: tuple, allocator: str = "mimalloc",
+                 spin_s: float = SPIN_S):
         import json
         import sys
         from multiprocessing.connection import Connection
 
+        if not spin_s >= 0:
+            raise ValueError(f"spin_s must be >= 0 (s), got {spin_s}")
+        self.spin_s = float(spin_s)
         self._procs, self._links = [], []
         # Runs on close(), on garbage collection and at interpreter exit, whichever is first.
         self._owner_pid = os.getpid()
@@ -196,6 +240,7 @@ class WorkerPool:
         for _ in range(n):
             to_child_r, to_child_w = os.pipe()
             from_child_r, from_child_w = os.pipe()
+            _widen_pipe(from_child_w)
             try:
                 p = subprocess.Popen([sys.executable, "-c", _WORKER_CODE, paths,
                                       str(to_child_r), str(from_child_w)],
@@ -207,7 +252,7 @@ class WorkerPool:
             self._procs.append(p)
             self._links.append((Connection(to_child_w, readable=False),
                                 Connection(from_child_r, writable=False)))
-            self._links[-1][0].send(engine_args)
+            self._links[-1][0].send((engine_args, self.spin_s))
         self.pids = [self._recv(link)[1] for link in self._links]
 
     @property
@@ -216,6 +261,7 @@ class WorkerPool:
 
     def _recv(self, link):
         try:
+            _poll_then_wait(link[1].fileno(), self.spin_s)
             msg = link[1].recv()
         except (EOFError, OSError):
             self.close(graceful=False)

@@ -234,6 +234,27 @@ def test_one_and_three_processes_identical_and_no_orphans(physics):
             os.kill(pid, 0)
 
 
+def test_idle_workers_stop_polling(physics):
+    """Workers poll for their next message for spin_ms, then block: an idle pool burns no CPU,
+    and polling or not, the results are the same."""
+    x, u = perturbed_standing(physics, 3, seed=3)
+    with Physics(workers=2, spin_ms=20.0) as ph, Physics(workers=2, spin_ms=0.0) as blocking:
+        for a, b in zip(ph.step_jacobians(x, u), blocking.step_jacobians(x, u)):
+            assert np.array_equal(a, b)
+        stat = Path(f"/proc/{ph.worker_pids[0]}/stat")
+        tick = os.sysconf("SC_CLK_TCK")
+
+        def cpu_s():
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / tick  # utime + stime
+
+        before = cpu_s()
+        time.sleep(1.0)
+        assert cpu_s() - before < 0.2  # 20 ms of polling, then asleep (clock ticks of 10 ms)
+    with pytest.raises(ValueError, match="spin_s must be >= 0"):
+        Physics(workers=2, spin_ms=-1.0)
+
+
 def test_glibc_workers_equal_mimalloc_workers(physics):
     x, u = perturbed_standing(physics, 4, seed=11)
     with Physics(workers=2, allocator="glibc") as plain, Physics(workers=2) as mim:
