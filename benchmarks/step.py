@@ -264,6 +264,7 @@ def main(argv=None) -> int:
         res["rollout_backward_s_2workers"] = statistics.mean(w for w, _ in runs[2])
         cpu1 = statistics.mean(c for _, c in runs[1])
         cpu2 = statistics.mean(c for _, c in runs[2])
+        cpu2b = statistics.mean(c for _, c in runs["2b"])
         res["rollout_backward_s_2workers_blocking"] = statistics.mean(w for w, _ in runs["2b"])
         res["rollout_runs_s"] = {"1worker": [w for w, _ in runs[1]], "2workers": [w for w, _ in runs[2]],
                                  "2workers_blocking": [w for w, _ in runs["2b"]]}
@@ -278,8 +279,10 @@ def main(argv=None) -> int:
     # Load-independent part of the efficiency: CPU seconds of the 1-worker run over those of the
     # 2-worker run (parent + workers); 1.0 = splitting the batch adds no work. The wall-clock
     # efficiency is at most this, times the share of the two cores that other processes leave.
+    # Taken from the blocking pool: the polling pool's CPU time also counts its polling.
     res["rollout_cpu_s_1worker"], res["rollout_cpu_s_2workers"] = cpu1, cpu2
-    res["parallel_work_efficiency"] = cpu1 / cpu2
+    res["rollout_cpu_s_2workers_blocking"] = cpu2b
+    res["parallel_work_efficiency"] = cpu1 / cpu2b
     res["per_step_ms"] = ms
     best = min(variants, key=lambda k: variants[k]["median_ms"])
     res["jacobian_step_ms"] = variants[best]["median_ms"]
