@@ -104,7 +104,8 @@ class Physics:
     tells which is in use, "in-process" without workers: then it is the process's own).
     Results are bit-identical whichever it is. spin_ms: how long (ms) this process and each
     worker poll for their next message before blocking in a read (gaitdrake.pool.SPIN_S: an
-    idle core's vCPU halts, and waking it slowed a 2-process step ~10 %); 0 blocks at once.
+    idle core's vCPU halts, and waking it slowed a 2-process step by up to ~10 %); 0 blocks at
+    once.
     `skeleton` is the double-precision skeleton (gaitdrake.skeleton.load(subject, dt)); it always
     has standard gravity.
     Use as a context manager or call close(); workers also stop at garbage collection and exit.

@@ -117,9 +117,11 @@ def _widen_pipe(fd: int) -> None:
 
 
 # Blocking in read() lets an idle core halt; under a hypervisor (KVM here) waking the halted
-# vCPU, and computing on its cooled caches, cost a 2-process step ~10 %: in lock-step B = 16
-# Jacobian calls (0.5 ms apart) the reply arrived 14.5-15.2 ms after the request with blocking
-# reads and 12.7-13.4 ms with polling first, three alternating runs each. So each side polls
+# vCPU, and computing on its cooled caches, cost a 2-process step up to ~10 %: in lock-step
+# B = 16 Jacobian calls (0.5 ms apart) the reply arrived 14.5-15.2 ms after the request with
+# blocking reads and 12.7-13.4 ms with polling first, three alternating runs each; rollouts
+# gained less on this noisy machine (B = 16 + backward: 3.07 against 3.14 s over eight T = 200
+# runs, 0.89 against 0.96 s over 20 alternating T = 50 runs). So each side polls
 # for its next message for up to SPIN_S before it blocks: between the steps of a rollout the
 # worker waits well under 1 ms; in longer pauses (a backward pass, an optimizer step) it then
 # blocks, after SPIN_S of spent CPU. Polling yields the core to any other runnable process.
