@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import gc
 import os
+import select
 import signal
 import subprocess
 import time
@@ -101,8 +102,10 @@ def worker_environment(allocator: str = "mimalloc") -> tuple[dict, str]:
 
 
 # A reply (a chunk's Jacobians, ~150 KB for 8 elements) larger than the pipe (64 KB by default)
-# blocks the worker until the parent reads: a ping-pong of wake-ups once the parent is done with
-# its own share. A pipe as large as Linux allows unprivileged (1 MB) takes it in one write.
+# would hold the worker in its write until the parent, still computing its own share, reads.
+# A pipe as large as Linux allows unprivileged (1 MB) takes it in one write: measured, the
+# worker's send then returns 0.2 ms after its compute, the parent has the reply 0.4-0.5 ms
+# after it (pickling 0.12 ms, the write 0.08 ms, the read and unpickling).
 PIPE_BYTES = 1 << 20
 
 
@@ -128,14 +131,18 @@ def _widen_pipe(fd: int) -> None:
 SPIN_S = 0.005
 
 
-def _poll_then_wait(fd: int, seconds: float) -> None:
-    """Return once fd is readable or `seconds` (s) have passed, polling without sleeping."""
-    if seconds <= 0:
-        return
-    import select
-
+def _poller(fd: int):
+    """A poll object watching fd for input (made once per pipe, used by _poll_then_wait)."""
     poller = select.poll()
     poller.register(fd, select.POLLIN)
+    return poller
+
+
+def _poll_then_wait(poller, seconds: float) -> None:
+    """Return once poller's pipe is readable (or closed) or `seconds` (s) have passed, polling
+    without sleeping."""
+    if seconds <= 0:
+        return
     deadline = time.perf_counter() + seconds
     while not poller.poll(0) and time.perf_counter() < deadline:
         os.sched_yield()
@@ -159,9 +166,10 @@ def _serve(read_fd: int, write_fd: int):
     except BaseException as e:  # report construction failures instead of dying silently
         outbox.send(("error", type(e).__name__, f"{e}\n{traceback.format_exc()}"))
         return
+    poller = _poller(read_fd)
     while True:
         try:
-            _poll_then_wait(read_fd, spin_s)
+            _poll_then_wait(poller, spin_s)
             msg = inbox.recv()
         except (EOFError, OSError):  # parent gone
             return
@@ -189,7 +197,7 @@ def _shutdown(owner_pid: int, procs, links, graceful: bool = True):
     if os.getpid() != owner_pid:
         return
     if graceful:
-        for send, _ in links:
+        for send, *_ in links:
             try:
                 send.send(None)
             except (OSError, ValueError):
@@ -207,7 +215,7 @@ def _shutdown(owner_pid: int, procs, links, graceful: bool = True):
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
-    for send, recv in links:
+    for send, recv, *_ in links:
         send.close()
         recv.close()
     procs.clear()
@@ -252,8 +260,9 @@ class WorkerPool:
                 os.close(to_child_r)
                 os.close(from_child_w)
             self._procs.append(p)
+            # (to the worker, from the worker, a poller of the latter)
             self._links.append((Connection(to_child_w, readable=False),
-                                Connection(from_child_r, writable=False)))
+                                Connection(from_child_r, writable=False), _poller(from_child_r)))
             self._links[-1][0].send((engine_args, self.spin_s))
         self.pids = [self._recv(link)[1] for link in self._links]
 
@@ -263,7 +272,7 @@ class WorkerPool:
 
     def _recv(self, link):
         try:
-            _poll_then_wait(link[1].fileno(), self.spin_s)
+            _poll_then_wait(link[2], self.spin_s)
             msg = link[1].recv()
         except (EOFError, OSError):
             self.close(graceful=False)
