@@ -255,10 +255,11 @@ def main(argv=None) -> int:
         res["naive_vs_shipped_rel_diff"] = max(
             float(np.linalg.norm(np.concatenate([A[b], Bu[b]], 1) - naive_J[b]) / np.linalg.norm(naive_J[b]))
             for b in range(4))
-        # In A B C C B A order, so that a load drifting during the runs hits all alike.
+        # In A B C C B A order, twice (once with --quick), so that a load drifting during the
+        # runs hits all alike; a single run's time moves ±10 % with the machine.
         # "2b": the two processes block in read() at once instead of polling first (spin_ms=0).
         runs = {1: [], 2: [], "2b": []}
-        for n in (1, 2, "2b", "2b", 2, 1):
+        for n in (1, 2, "2b", "2b", 2, 1) * (1 if args.quick else 2):
             runs[n].append(rollout_backward({1: ph, 2: ph2, "2b": ph2_block}[n], B, T))
         res["rollout_backward_s_1worker"] = statistics.mean(w for w, _ in runs[1])
         res["rollout_backward_s_2workers"] = statistics.mean(w for w, _ in runs[2])
