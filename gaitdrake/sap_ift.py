@@ -41,7 +41,7 @@ import math
 import numpy as np
 
 from .skeleton import BASE_JOINT
-from .tree_derivatives import TreeDerivatives, rpy_rate_map
+from .tree_derivatives import TreeDerivatives, rpy_angular_map, rpy_rate_map
 
 SIGMA = 1.0e-3            # SapDriver: tangential regularisation, Rt = σ w
 SOFT_NORM_EPS = 1.0e-7    # SapFrictionConeConstraint's soft norm ‖y_t‖ₛ = √(‖y_t‖² + ε²)
@@ -199,7 +199,7 @@ class SapImplicitJacobian:
         # B u + τ_g − C v0 − D v0 (N m, N): the free-motion generalized force of v*.
         tau_free = u @ self.actuation.T - bias - self.damping * v0
         N_rpy, dNv_rpy = rpy_rate_map(q[:, self.rpy], v[:, self.w])  # q̇ = N v: the RPY block
-        tree.update(poses, N_rpy)
+        tree.update(poses, rpy_angular_map(q[:, self.rpy]))
         dMd = tree.mass_diagonal_derivative()
         # ∂F/∂q, ∂F/∂v0 and H before the constraints; r: the momentum residual
         # A (v − v*) − Σ Jᵀγ, which must vanish at Drake's v (checked below).

@@ -31,23 +31,36 @@ def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
-def rpy_rate_map(rpy: np.ndarray, w: np.ndarray):
-    """Drake's RpyFloatingJoint kinematics, R = Rz(yaw) Ry(pitch) Rx(roll) and world angular
-    velocity ω, for rpy, w [..., 3]: returns N [..., 3, 3] (rpy rates = N ω) and ∂(N ω)/∂rpy
-    [..., 3, 3] at fixed ω."""
+def rpy_angular_map(rpy: np.ndarray) -> np.ndarray:
+    """E [..., 3, 3] of Drake's RpyFloatingJoint (R = Rz(yaw) Ry(pitch) Rx(roll)) for rpy
+    [..., 3]: the world angular velocity ω = E rpy rates."""
     p, y = rpy[..., 1], rpy[..., 2]
     sp, cp, sy, cy = np.sin(p), np.cos(p), np.sin(y), np.cos(y)
-    zero, one = np.zeros_like(p), np.ones_like(p)
-    E = np.stack([np.stack([cp * cy, -sy, zero], -1), np.stack([cp * sy, cy, zero], -1),
-                  np.stack([-sp, zero, one], -1)], -2)                 # ω = E rpy rates
-    N = np.linalg.inv(E)
-    Nw = (N @ w[..., None])[..., 0]
-    # Only E's first column depends on pitch; yaw turns its first two columns.
-    dE_dp_Nw = Nw[..., 0, None] * np.stack([-sp * cy, -sp * sy, -cp], -1)
-    dE_dy_Nw = (Nw[..., 0, None] * np.stack([-cp * sy, cp * cy, zero], -1)
-                + Nw[..., 1, None] * np.stack([-cy, -sy, zero], -1))
-    dNw = np.stack([np.zeros_like(Nw), -(N @ dE_dp_Nw[..., None])[..., 0],
-                    -(N @ dE_dy_Nw[..., None])[..., 0]], -1)
+    E = np.zeros(rpy.shape[:-1] + (3, 3))
+    E[..., 0, 0], E[..., 0, 1] = cp * cy, -sy
+    E[..., 1, 0], E[..., 1, 1] = cp * sy, cy
+    E[..., 2, 0], E[..., 2, 2] = -sp, 1.0
+    return E
+
+
+def rpy_rate_map(rpy: np.ndarray, w: np.ndarray):
+    """Drake's RpyFloatingJoint kinematics, R = Rz(yaw) Ry(pitch) Rx(roll) and world angular
+    velocity ω, for rpy, w [..., 3]: returns N = E⁻¹ [..., 3, 3] (rpy rates = N ω) and
+    ∂(N ω)/∂rpy [..., 3, 3] at fixed ω, in closed form (det E = cos pitch)."""
+    p, y = rpy[..., 1], rpy[..., 2]
+    sp, cp, sy, cy = np.sin(p), np.cos(p), np.sin(y), np.cos(y)
+    tp = sp / cp
+    N = np.zeros(rpy.shape[:-1] + (3, 3))
+    N[..., 0, 0], N[..., 0, 1] = cy / cp, sy / cp
+    N[..., 1, 0], N[..., 1, 1] = -sy, cy
+    N[..., 2, 0], N[..., 2, 1], N[..., 2, 2] = cy * tp, sy * tp, 1.0
+    # N ω = (c / cp, s, tp c + ω_z), c = cy ω_x + sy ω_y and s = −sy ω_x + cy ω_y = ∂c/∂yaw.
+    c = cy * w[..., 0] + sy * w[..., 1]
+    s = -sy * w[..., 0] + cy * w[..., 1]
+    dNw = np.zeros(rpy.shape[:-1] + (3, 3))  # roll: no dependence
+    dNw[..., 0, 1], dNw[..., 0, 2] = c * tp / cp, s / cp
+    dNw[..., 1, 2] = -c
+    dNw[..., 2, 1], dNw[..., 2, 2] = c / cp ** 2, tp * s
     return N, dNw
 
 
@@ -143,9 +156,10 @@ class TreeDerivatives:
         return np.array([self.plant.EvalBodyPoseInWorld(context, b).GetAsMatrix34()
                          for b in self.bodies])
 
-    def update(self, X: np.ndarray, N_rpy: np.ndarray):
-        """Set the configurations of a batch: X [B, nb, 3, 4] body poses (self.poses), N_rpy
-        [B, 3, 3] the RPY block of N(q) (rpy rates = N ω)."""
+    def update(self, X: np.ndarray, E_rpy: np.ndarray):
+        """Set the configurations of a batch: X [B, nb, 3, 4] body poses (self.poses), E_rpy
+        [B, 3, 3] the RPY joint's map from rpy rates to world angular velocity
+        (rpy_angular_map)."""
         B, n = X.shape[0], self.n
         self.R, self.p = X[..., :3], X[..., 3]                 # [B, nb, 3, 3], [B, nb, 3]
         u = np.empty((B, n, 3))  # velocity coordinates: axis (rotation) or direction (translation)
@@ -156,7 +170,7 @@ class TreeDerivatives:
         u[:, self._rev_v] = np.einsum("bjik,jk->bji", Rc, self._rev_axis_B)
         o[:, self._rev_v] = np.einsum("bjik,jk->bji", Rc, self._rev_p_B) + self.p[:, self._rev_child]
         a = u.copy()             # q coordinates: the same, but rpy rates turn about E's columns
-        a[:, 0:3] = np.transpose(np.linalg.inv(N_rpy), (0, 2, 1))
+        a[:, 0:3] = np.transpose(E_rpy, (0, 2, 1))
         self.u, self.o, self.a = u, o, a
         self.c = np.einsum("bnij,nj->bni", self.R, self.com_B) + self.p  # centres of mass
         self.X = self.R @ self.I_com_B[None] @ np.transpose(self.R, (0, 1, 3, 2))

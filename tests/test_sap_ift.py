@@ -6,7 +6,7 @@ import pytest
 
 from gaitdrake.engine import Engine
 from gaitdrake.skeleton import BASE_JOINT, Subject
-from gaitdrake.tree_derivatives import TreeDerivatives, rpy_rate_map
+from gaitdrake.tree_derivatives import TreeDerivatives, rpy_angular_map, rpy_rate_map
 
 S = Subject()
 
@@ -48,12 +48,12 @@ def test_tree_derivatives_equal_autodiff(engines):
     tree = TreeDerivatives(plant, BASE_JOINT)
     x, _ = states(e.skeleton, 3, seed=0, q_sd=0.3)
     nq = e.layout.nq
-    poses, N = [], []
+    poses, E = [], []
     for b in range(3):
         plant.SetPositionsAndVelocities(ctx, x[b])
         poses.append(tree.poses(ctx))
-        N.append(plant.MakeVelocityToQDotMap(ctx).toarray()[:3, :3])
-    tree.update(np.array(poses), np.array(N))
+        E.append(plant.MakeQDotToVelocityMap(ctx).toarray()[:3, :3])
+    tree.update(np.array(poses), np.array(E))
     dMd = tree.mass_diagonal_derivative()
     for b in range(3):
         cad = autodiff(e, x[b, :nq])
@@ -104,6 +104,8 @@ def test_rpy_rate_map_equals_drake(engines):
         e.plant.SetPositionsAndVelocities(e.kin_context, x[b])
         N, dNw = rpy_rate_map(q[L.base_rpy_q], v[L.base_w_v])
         assert np.allclose(N, e.plant.MakeVelocityToQDotMap(e.kin_context).toarray()[:3, :3], atol=1e-14)
+        E = rpy_angular_map(q[L.base_rpy_q])
+        assert np.allclose(E, e.plant.MakeQDotToVelocityMap(e.kin_context).toarray()[:3, :3], atol=1e-14)
         cad = autodiff(e, q)
         qdot = e.plant_ad.MapVelocityToQDot(cad, InitializeAutoDiff(v[:, None], np.zeros((L.nv, 0)))[:, 0])
         assert np.allclose(dNw, ExtractGradient(qdot)[:3, :3], atol=1e-13)
