@@ -28,7 +28,7 @@ What this module replicates of Drake 1.51's model, and checks on every step:
 Every derivative of these, R's through w(q) included, enters ∂F/∂q. AutoDiffXd is used only
 for the inverse dynamics M(q) a + C(q, v) v (seeded on the 18 q it depends on and the 21 v);
 the contact Jacobians' and diag(M)'s q-derivatives are closed-form (gaitdrake.tree_derivatives),
-N(q)'s too (tree_derivatives.rpy_rate_map). All Drake calls are per element; the rest is numpy
+N(q)'s too (tree_derivatives.rpy_maps). All Drake calls are per element; the rest is numpy
 batched over the elements (a call has ~1.3 ms of fixed cost, so larger batches pay less).
 
 Tested against Drake's fully seeded AutoDiffXd step (tests/test_sap_ift.py: equal to 1e-9 in
@@ -41,7 +41,7 @@ import math
 import numpy as np
 
 from .skeleton import BASE_JOINT
-from .tree_derivatives import TreeDerivatives, rpy_angular_map, rpy_rate_map
+from .tree_derivatives import TreeDerivatives, rpy_maps
 
 SIGMA = 1.0e-3            # SapDriver: tangential regularisation, Rt = σ w
 SOFT_NORM_EPS = 1.0e-7    # SapFrictionConeConstraint's soft norm ‖y_t‖ₛ = √(‖y_t‖² + ε²)
@@ -198,8 +198,8 @@ class SapImplicitJacobian:
         Adiag = np.diagonal(A, axis1=1, axis2=2)
         # B u + τ_g − C v0 − D v0 (N m, N): the free-motion generalized force of v*.
         tau_free = u @ self.actuation.T - bias - self.damping * v0
-        N_rpy, dNv_rpy = rpy_rate_map(q[:, self.rpy], v[:, self.w])  # q̇ = N v: the RPY block
-        tree.update(poses, rpy_angular_map(q[:, self.rpy]))
+        E_rpy, N_rpy, dNv_rpy = rpy_maps(q[:, self.rpy], v[:, self.w])  # q̇ = N v: the RPY block
+        tree.update(poses, E_rpy)
         dMd = tree.mass_diagonal_derivative()
         # ∂F/∂q, ∂F/∂v0 and H before the constraints; r: the momentum residual
         # A (v − v*) − Σ Jᵀγ, which must vanish at Drake's v (checked below).

@@ -31,25 +31,18 @@ def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
-def rpy_angular_map(rpy: np.ndarray) -> np.ndarray:
-    """E [..., 3, 3] of Drake's RpyFloatingJoint (R = Rz(yaw) Ry(pitch) Rx(roll)) for rpy
-    [..., 3]: the world angular velocity ω = E rpy rates."""
+def rpy_maps(rpy: np.ndarray, w: np.ndarray):
+    """Drake's RpyFloatingJoint kinematics, R = Rz(yaw) Ry(pitch) Rx(roll) and world angular
+    velocity ω, for rpy, w [..., 3], in closed form (det E = cos pitch). Returns
+    E [..., 3, 3] (ω = E rpy rates), N = E⁻¹ [..., 3, 3] (rpy rates = N ω) and ∂(N ω)/∂rpy
+    [..., 3, 3] at fixed ω."""
     p, y = rpy[..., 1], rpy[..., 2]
     sp, cp, sy, cy = np.sin(p), np.cos(p), np.sin(y), np.cos(y)
+    tp = sp / cp
     E = np.zeros(rpy.shape[:-1] + (3, 3))
     E[..., 0, 0], E[..., 0, 1] = cp * cy, -sy
     E[..., 1, 0], E[..., 1, 1] = cp * sy, cy
     E[..., 2, 0], E[..., 2, 2] = -sp, 1.0
-    return E
-
-
-def rpy_rate_map(rpy: np.ndarray, w: np.ndarray):
-    """Drake's RpyFloatingJoint kinematics, R = Rz(yaw) Ry(pitch) Rx(roll) and world angular
-    velocity ω, for rpy, w [..., 3]: returns N = E⁻¹ [..., 3, 3] (rpy rates = N ω) and
-    ∂(N ω)/∂rpy [..., 3, 3] at fixed ω, in closed form (det E = cos pitch)."""
-    p, y = rpy[..., 1], rpy[..., 2]
-    sp, cp, sy, cy = np.sin(p), np.cos(p), np.sin(y), np.cos(y)
-    tp = sp / cp
     N = np.zeros(rpy.shape[:-1] + (3, 3))
     N[..., 0, 0], N[..., 0, 1] = cy / cp, sy / cp
     N[..., 1, 0], N[..., 1, 1] = -sy, cy
@@ -61,7 +54,7 @@ def rpy_rate_map(rpy: np.ndarray, w: np.ndarray):
     dNw[..., 0, 1], dNw[..., 0, 2] = c * tp / cp, s / cp
     dNw[..., 1, 2] = -c
     dNw[..., 2, 1], dNw[..., 2, 2] = c / cp ** 2, tp * s
-    return N, dNw
+    return E, N, dNw
 
 
 class TreeDerivatives:
@@ -159,7 +152,7 @@ class TreeDerivatives:
     def update(self, X: np.ndarray, E_rpy: np.ndarray):
         """Set the configurations of a batch: X [B, nb, 3, 4] body poses (self.poses), E_rpy
         [B, 3, 3] the RPY joint's map from rpy rates to world angular velocity
-        (rpy_angular_map)."""
+        (rpy_maps)."""
         B, n = X.shape[0], self.n
         self.R, self.p = X[..., :3], X[..., 3]                 # [B, nb, 3, 3], [B, nb, 3]
         u = np.empty((B, n, 3))  # velocity coordinates: axis (rotation) or direction (translation)

@@ -6,7 +6,7 @@ import pytest
 
 from gaitdrake.engine import Engine
 from gaitdrake.skeleton import BASE_JOINT, Subject
-from gaitdrake.tree_derivatives import TreeDerivatives, rpy_angular_map, rpy_rate_map
+from gaitdrake.tree_derivatives import TreeDerivatives, rpy_maps
 
 S = Subject()
 
@@ -93,7 +93,7 @@ def test_tree_derivatives_equal_autodiff(engines):
             assert np.allclose(dJ.transposed(g), np.einsum("ciak,ci->cak", dense, g), atol=1e-12)
 
 
-def test_rpy_rate_map_equals_drake(engines):
+def test_rpy_maps_equal_drake(engines):
     from pydrake.autodiffutils import ExtractGradient, InitializeAutoDiff
 
     e = engines[("full", 0.005)]
@@ -102,9 +102,8 @@ def test_rpy_rate_map_equals_drake(engines):
     for b in range(4):
         q, v = x[b, :L.nq], x[b, L.nq:]
         e.plant.SetPositionsAndVelocities(e.kin_context, x[b])
-        N, dNw = rpy_rate_map(q[L.base_rpy_q], v[L.base_w_v])
+        E, N, dNw = rpy_maps(q[L.base_rpy_q], v[L.base_w_v])
         assert np.allclose(N, e.plant.MakeVelocityToQDotMap(e.kin_context).toarray()[:3, :3], atol=1e-14)
-        E = rpy_angular_map(q[L.base_rpy_q])
         assert np.allclose(E, e.plant.MakeQDotToVelocityMap(e.kin_context).toarray()[:3, :3], atol=1e-14)
         cad = autodiff(e, q)
         qdot = e.plant_ad.MapVelocityToQDot(cad, InitializeAutoDiff(v[:, None], np.zeros((L.nv, 0)))[:, 0])
