@@ -171,8 +171,7 @@ class Physics:
         if self._pool is None or B <= 1:
             return getattr(self._local, method)(x, u, *args, 0)
         bounds = np.concatenate([[0], np.cumsum(self._split(B))])
-        chunks = [(x[lo:hi], u[lo:hi], *args, int(lo)) for lo, hi in zip(bounds[:-1], bounds[1:])
-                  if hi > lo]
+        chunks = [(x[lo:hi], u[lo:hi], *args, int(lo)) for lo, hi in zip(bounds[:-1], bounds[1:])]
         start = time.perf_counter()
         parts = self._pool.map(method, chunks[1:],
                                local=lambda: getattr(self._local, method)(*chunks[0]))
@@ -180,15 +179,15 @@ class Physics:
         seconds = np.array(self._pool.seconds)
         # A worker's result also has to cross its pipe: the time after the slowest compute.
         seconds[1:] += max(0.0, wall - seconds.max())
-        sizes = np.diff(bounds)[:len(chunks)]
-        self._cost[:len(chunks)] = 0.7 * self._cost[:len(chunks)] + 0.3 * seconds / sizes
+        n = len(chunks)
+        self._cost[:n] = 0.7 * self._cost[:n] + 0.3 * seconds / np.diff(bounds)
         if isinstance(parts[0], tuple):
             return tuple(np.concatenate([p[i] for p in parts]) for i in range(len(parts[0])))
         return np.concatenate(parts)
 
     def _split(self, B: int) -> np.ndarray:
-        """Chunk sizes [workers] summing to B, in proportion to each process's speed, at least
-        one element each while B allows."""
+        """Chunk sizes [min(workers, B)] summing to B, in proportion to each process's speed
+        (this one first), at least one element each."""
         n = min(self.workers, B)
         share = (1.0 / self._cost[:n]) / (1.0 / self._cost[:n]).sum() * B
         sizes = np.maximum(np.floor(share).astype(int), 1)
@@ -196,7 +195,7 @@ class Physics:
             sizes[np.argmax(sizes)] -= 1
         while sizes.sum() < B:
             sizes[np.argmax(share - sizes)] += 1
-        return np.concatenate([sizes, np.zeros(self.workers - n, dtype=int)])
+        return sizes
 
     def _tensors(self, x, u):
         x = torch.as_tensor(x, dtype=torch.float64)

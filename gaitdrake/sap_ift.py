@@ -61,6 +61,9 @@ def _material(inspector, gid, name: str, default=None):
     return default
 
 
+_EYE2, _EYE3 = np.eye(2), np.eye(3)
+
+
 def project_cones(y: np.ndarray, mu: np.ndarray, Rt: np.ndarray, Rn: np.ndarray):
     """SAP's projection of y [c, 3] (tangential, tangential, normal) onto c friction cones in
     the R norm (R = diag(Rt, Rt, Rn)): returns γ [c, 3], ∂γ/∂y [c, 3, 3] and ∂γ/∂μ̂ [c, 3] with
@@ -74,10 +77,11 @@ def project_cones(y: np.ndarray, mu: np.ndarray, Rt: np.ndarray, Rn: np.ndarray)
     t = yt / yr[:, None]
     f = 1.0 / (1.0 + mu * mu_hat)
     gn = (yn + mu_hat * yr) * f
-    dir_ = np.concatenate([mu[:, None] * t, np.ones((len(mu), 1))], axis=1)
+    dir_ = np.empty((len(mu), 3))
+    dir_[:, :2], dir_[:, 2] = mu[:, None] * t, 1.0
     P = t[:, :, None] * t[:, None, :]
     dP = np.zeros((len(mu), 3, 3))
-    dP[:, :2, :2] = mu[:, None, None] * ((gn / yr)[:, None, None] * (np.eye(2) - P)
+    dP[:, :2, :2] = mu[:, None, None] * ((gn / yr)[:, None, None] * (_EYE2 - P)
                                          + (mu_hat * f)[:, None, None] * P)
     dP[:, :2, 2] = (mu * f)[:, None] * t
     dP[:, 2, :2] = (mu_hat * f)[:, None] * t
@@ -85,7 +89,7 @@ def project_cones(y: np.ndarray, mu: np.ndarray, Rt: np.ndarray, Rn: np.ndarray)
     g = np.where(slide[:, None], gn[:, None] * dir_, 0.0)
     g[stick] = y[stick]
     dP[~slide] = 0.0
-    dP[stick] = np.eye(3)
+    dP[stick] = _EYE3
     dmuhat = np.where(slide[:, None], dir_ * (f * (yr - mu * gn))[:, None], 0.0)
     return g, dP, dmuhat
 
@@ -154,7 +158,8 @@ class SapImplicitJacobian:
                              np.array([l[2] for l in limits]), np.array([l[3] for l in limits]))
         self.forces = MultibodyForces_[float](plant)  # zero: inverse dynamics without forces
         self.F_u = -self.dt * self.actuation          # ∂F/∂u [21, 15]
-        self.eye_q = np.eye(L.nq)
+        self.eye_q, self.eye_v = np.eye(L.nq), np.eye(L.nv)
+        self.no_seed = np.zeros((L.nv, 0))  # vdot carries no derivatives
         # Elements covered / left to AutoDiffXd, and joint-limit impulses met (for tests).
         self.stats = {"implicit": 0, "fallback": 0, "limit_impulses": 0}
 
@@ -166,7 +171,7 @@ class SapImplicitJacobian:
 
         pad, cad = self.pad, self.cad
         pad.SetPositionsAndVelocities(cad, InitializeAutoDiff(x[:, None], self.seed)[:, 0])
-        a_ad = InitializeAutoDiff(a[:, None], np.zeros((self.nv, 0)))[:, 0]
+        a_ad = InitializeAutoDiff(a[:, None], self.no_seed)[:, 0]
         G = ExtractGradient(pad.CalcInverseDynamics(cad, a_ad, self.forces_ad))
         nq = len(self.nq_seeded)
         out[:, self.nq_seeded] = G[:, :nq]
@@ -220,7 +225,7 @@ class SapImplicitJacobian:
         self._limits(q, v0, v, A, Adiag, tau_free, dMd, Fq, H, r)
         ok &= np.abs(r).max(axis=1) <= RESIDUAL_RTOL * scale  # else a constraint we do not model
         rhs = np.concatenate([Fq, Fv0, np.broadcast_to(self.F_u, (B, nv, self.nu))], axis=2)
-        H[~ok] = np.eye(nv)  # keep the batched solve well posed; those columns are discarded
+        H[~ok] = self.eye_v  # keep the batched solve well posed; those columns are discarded
         dv = -np.linalg.solve(H, rhs)                              # [B, 21, 57]
         # q_next = q + dt N(q) v_next, N the identity but for the RPY block.
         G = np.empty((B, 2 * nq, rhs.shape[2]))

@@ -142,6 +142,12 @@ class TreeDerivatives:
         self._rev_child = np.array([c for _, _, c, _, _ in self.revolute])
         self._rev_axis_B = np.array([X.rotation().matrix() @ ax for _, _, _, X, ax in self.revolute])
         self._rev_p_B = np.array([X.translation() for _, _, _, X, _ in self.revolute])
+        # Per-call constants of contact_jacobians and mass_diagonal_derivative: q_k turns the
+        # axis of d (k rotational and carrying d's axis); which bodies each coordinate moves,
+        # and the mass it moves.
+        self._axis_turns = self.axis_moves & self.is_rot_v[:, None]
+        self._moved_f = moved.astype(float)
+        self._subtree_mass = self._moved_f @ self.mass
 
     # ------------------------------------------------------------------ per q
     def poses(self, context) -> np.ndarray:
@@ -208,7 +214,7 @@ class TreeDerivatives:
         a, up, o = self.a[pe, pc], self.u[pe, pc], self.o[pe, pc]          # [P, m, 3]
         k, d = pc[:, :, None], pc[:, None, :]
         du = cross(a[:, :, None, :], up[:, None, :, :])
-        du *= (self.axis_moves[k, d] & self.is_rot_v[k])[..., None]
+        du *= self._axis_turns[k, d][..., None]
         do = cross(a[:, :, None, :], o[:, None, :, :] - o[:, :, None, :])
         trans = ~self.is_rot_v[pc]                                         # [P, m]
         do[trans] = self._trans_dir[pc[trans]][:, None, :]
@@ -228,8 +234,7 @@ class TreeDerivatives:
         r = c_b − o_d, s = a_k × (c_b − o_k) = a_k × c_b − σ, summed in closed form."""
         u, a, o, c = self.u, self.a, self.o, self.c
         B, n, nb = u.shape[0], self.n, len(self.mass)
-        W = self.moved.astype(float)                               # [k, b]
-        m = W @ self.mass                                          # [k]
+        W, m = self._moved_f, self._subtree_mass                   # [k, b], [k]
         mc = self.mass[None, :, None] * c                          # [B, b, 3]
         h = W @ mc                                                 # [B, k, 3]
         K = (W @ (mc[..., :, None] * c[..., None, :]).reshape(B, nb, 9)).reshape(B, n, 3, 3)
