@@ -11,11 +11,15 @@ process, and a load-independent work efficiency of the worker pool.
 Methods: "implicit_*" is the shipped default (gaitdrake.sap_ift: the double step, then the
 implicit function theorem on SAP's optimality conditions); "batch_symmetry_*" / "pool_symmetry_*"
 the earlier AutoDiffXd batch step with symmetry-derived columns; "naive_autodiff" one fully
-seeded AutoDiffXd step per element (DESIGN.md's baseline). "*_2workers" and
-rollout_backward_s_2workers use Physics(workers=2): this process and one worker process share
-the batch. jacobian_step_ms is the fastest exact method per element in wall time (2 processes
-count as one method), jacobian_step_ms_1core the shipped method on one core. "*_blocking":
-the same two processes blocking in read() at once instead of polling first (spin_ms=0).
+seeded AutoDiffXd step per element (DESIGN.md's baseline). "*_2workers" use
+Physics(workers=2), this process and one worker process: per step (step_jacobians) they share
+each batch; in the rollouts (rollout_backward_s_2workers, parallel_efficiency) the Jacobians
+are pipelined (gaitdrake.pipeline: this process takes the double steps, the worker computes the
+Jacobians meanwhile, both finish them in the backward pass), and "*_lockstep" is the same
+rollout with every step split over the two processes instead (pipeline=False).
+jacobian_step_ms is the fastest exact method per element in wall time (2 processes count as one
+method), jacobian_step_ms_1core the shipped method on one core. "*_blocking": the same two
+processes blocking in read() at once instead of polling first (spin_ms=0).
 """
 from __future__ import annotations
 
@@ -185,7 +189,7 @@ def main(argv=None) -> int:
             Physics(workers=0, seeding="symmetry") as ph_sym, \
             Physics(workers=0, seeding="symmetry", threads=2) as ph_threads, \
             Physics(workers=2) as ph2, Physics(workers=2, seeding="symmetry") as ph2_sym, \
-            Physics(workers=2, spin_ms=0) as ph2_block, \
+            Physics(workers=2, spin_ms=0) as ph2_block, Physics(workers=2, pipeline=False) as ph2_lockstep, \
             Physics(workers=0, seeding="reduced") as ph_reduced:
         eng = ph._local
         x, u = states(ph.skeleton, B)
@@ -255,20 +259,30 @@ def main(argv=None) -> int:
         res["naive_vs_shipped_rel_diff"] = max(
             float(np.linalg.norm(np.concatenate([A[b], Bu[b]], 1) - naive_J[b]) / np.linalg.norm(naive_J[b]))
             for b in range(4))
-        # In A B C C B A order, twice (once with --quick), so that a load drifting during the
-        # runs hits all alike; a single run's time moves ±10 % with the machine.
-        # "2b": the two processes block in read() at once instead of polling first (spin_ms=0).
-        runs = {1: [], 2: [], "2b": []}
-        for n in (1, 2, "2b", "2b", 2, 1) * (1 if args.quick else 2):
-            runs[n].append(rollout_backward({1: ph, 2: ph2, "2b": ph2_block}[n], B, T))
-        res["rollout_backward_s_1worker"] = statistics.mean(w for w, _ in runs[1])
-        res["rollout_backward_s_2workers"] = statistics.mean(w for w, _ in runs[2])
-        cpu1 = statistics.mean(c for _, c in runs[1])
-        cpu2 = statistics.mean(c for _, c in runs[2])
-        cpu2b = statistics.mean(c for _, c in runs["2b"])
-        res["rollout_backward_s_2workers_blocking"] = statistics.mean(w for w, _ in runs["2b"])
+        # In A B C D D C B A order, twice (once with --quick), so that a load drifting during
+        # the runs hits all alike; a single run's time moves ±10 % with the machine.
+        # 2: the default, Jacobians pipelined (gaitdrake.pipeline); "2b": the same with both
+        # processes blocking in read() at once instead of polling first (spin_ms=0); "2l":
+        # every step split over the two processes in lock-step (pipeline=False).
+        configs = {1: ph, 2: ph2, "2b": ph2_block, "2l": ph2_lockstep}
+        runs = {n: [] for n in configs}
+        local0, workers0 = ph2._pipeline.stats["local"], ph2._pipeline.stats["workers"]
+        for n in (1, 2, "2b", "2l", "2l", "2b", 2, 1) * (1 if args.quick else 2):
+            runs[n].append(rollout_backward(configs[n], B, T))
+        wall = {n: statistics.mean(w for w, _ in r) for n, r in runs.items()}
+        cpu = {n: statistics.mean(c for _, c in r) for n, r in runs.items()}
+        res["rollout_backward_s_1worker"] = wall[1]
+        res["rollout_backward_s_2workers"] = wall[2]
+        res["rollout_backward_s_2workers_blocking"] = wall["2b"]
+        res["rollout_backward_s_2workers_lockstep"] = wall["2l"]
         res["rollout_runs_s"] = {"1worker": [w for w, _ in runs[1]], "2workers": [w for w, _ in runs[2]],
-                                 "2workers_blocking": [w for w, _ in runs["2b"]]}
+                                 "2workers_blocking": [w for w, _ in runs["2b"]],
+                                 "2workers_lockstep": [w for w, _ in runs["2l"]]}
+        # Share of the pipelined rollouts' Jacobian elements computed by this process.
+        done_here = ph2._pipeline.stats["local"] - local0
+        res["pipelined_share_here"] = done_here / (done_here + ph2._pipeline.stats["workers"] - workers0)
+        res["rollout_ms_per_element_step_2workers"] = 1e3 * wall[2] / (B * T)
+        cpu1, cpu2, cpu2b = cpu[1], cpu[2], cpu["2b"]
     for pool in single.values():
         pool.close()
     res["T"] = T
@@ -277,6 +291,8 @@ def main(argv=None) -> int:
     res["parallel_efficiency"] = res["rollout_backward_s_1worker"] / (2 * res["rollout_backward_s_2workers"])
     res["parallel_efficiency_blocking"] = (res["rollout_backward_s_1worker"]
                                            / (2 * res["rollout_backward_s_2workers_blocking"]))
+    res["parallel_efficiency_lockstep"] = (res["rollout_backward_s_1worker"]
+                                           / (2 * res["rollout_backward_s_2workers_lockstep"]))
     # Load-independent part of the efficiency: CPU seconds of the 1-worker run over those of the
     # 2-worker run (parent + workers); 1.0 = splitting the batch adds no work. The wall-clock
     # efficiency is at most this, times the share of the two cores that other processes leave.

@@ -271,22 +271,23 @@ class Engine:
                   offset: int = 0):
         """x [B, 42], u [B, 15] -> x_next [B, 42], A = ∂x_next/∂x [B, 42, 42],
         Bu = ∂x_next/∂u [B, 42, 15] (+ contact force/point [B, 8, 3] when `contacts`)."""
-        self.check_inputs(x, u, t, offset)
         L = self.layout
         B = x.shape[0]
         force = point = None
         if self.implicit is not None:
-            x_next, G, force, point = self._implicit_columns(x, u, t, offset)
+            x_next, force, point, ground_only = self.forward(x, u, t, offset)
+            J = self.implicit_jacobians(x, u, x_next, force, point, ground_only, t, offset)
         else:
+            self.check_inputs(x, u, t, offset)
             x_next, G = self._autodiff_columns(x, u, t, offset)
-        if self.seeding in ("full", "implicit"):
-            J = G  # every column computed
-        else:
-            J = np.empty((B, L.nx, L.nx + L.nu))
+            if self.seeding == "full":
+                J = G  # every column computed
+            else:
+                J = np.empty((B, L.nx, L.nx + L.nu))
+                for b in range(B):
+                    J[b] = self._complete_jacobian(x[b], x_next[b], G[b])
             for b in range(B):
-                J[b] = self._complete_jacobian(x[b], x_next[b], G[b])
-        for b in range(B):
-            self.check_next(x_next[b], t, b + offset)
+                self.check_next(x_next[b], t, b + offset)
         out = (x_next, J[:, :, :L.nx].copy(), J[:, :, L.nx:].copy())
         if contacts:
             if force is None:
@@ -294,30 +295,51 @@ class Engine:
             out = out + (force, point)
         return out
 
-    def _implicit_columns(self, x, u, t, offset):
-        """The double step of every element, then its Jacobian columns by the implicit function
-        theorem (gaitdrake.sap_ift); elements it does not cover go to AutoDiffXd."""
+    def forward(self, x: np.ndarray, u: np.ndarray, t: int = 0, offset: int = 0):
+        """The double steps that the implicit Jacobian starts from: x [B, 42], u [B, 15] ->
+        x_next [B, 42], force [B, 8, 3] (N), point [B, 8, 3] (m, NaN off the ground) and
+        ground_only [B] (bool: every contact of the element was a foot sphere on the ground).
+        Raises DivergenceError like `step`."""
+        self.check_inputs(x, u, t, offset)
         B = x.shape[0]
         x_next = np.empty_like(x)
         force = np.zeros((B, len(self.radius), 3))
         point = np.full((B, len(self.radius), 3), np.nan)
-        impulses = []
+        ground_only = np.empty(B, dtype=bool)
+        for b in range(B):
+            x_next[b] = self._double_update(x[b], u[b], t, b + offset)
+            force[b], point[b], ground_only[b] = self.contacts(report_others=True)
+            self.check_next(x_next[b], t, b + offset)
+        return x_next, force, point, ground_only
+
+    def implicit_jacobians(self, x: np.ndarray, u: np.ndarray, x_next: np.ndarray,
+                           force: np.ndarray, point: np.ndarray, ground_only: np.ndarray,
+                           t=0, offset=0) -> np.ndarray:
+        """∂x_next/∂[x, u] [B, 42, 57] of steps that `forward` took (x, u, and its x_next,
+        force, point, ground_only), by the implicit function theorem (gaitdrake.sap_ift);
+        elements it does not model go to AutoDiffXd, one by one. Needs seeding "implicit".
+        t: the step, offset: the first element's batch index (for error messages); or [B]
+        arrays, each element's own step and batch index (gaitdrake.pipeline batches several
+        steps)."""
+        if self.implicit is None:
+            raise ValueError(f"implicit_jacobians needs seeding 'implicit', not {self.seeding!r}")
+        B = x.shape[0]
+        steps = np.broadcast_to(t, (B,))
+        where = offset + np.arange(B) if np.ndim(offset) == 0 else offset
+        touching = ~np.isnan(point[:, :, 0])
+        impulses = [{s: force[b, s] * self.dt for s in np.flatnonzero(touching[b])}
+                    if ground_only[b] else None for b in range(B)]
         gc_was_enabled = gc.isenabled()
         gc.disable()  # as in _autodiff_columns: the AutoDiffXd objects form no cycles
         try:
-            for b in range(B):
-                x_next[b] = self._double_update(x[b], u[b], t, b + offset)
-                force[b], point[b], ground_only = self.contacts(report_others=True)
-                touching = np.flatnonzero(~np.isnan(point[b, :, 0]))
-                impulses.append({s: force[b, s] * self.dt for s in touching} if ground_only else None)
             G, ok = self.implicit.columns(x, u, x_next, impulses)
         finally:
             if gc_was_enabled:
                 gc.enable()
-        todo = np.flatnonzero(~ok)
-        if todo.size:
-            _, G[todo] = self._autodiff_columns(x[todo], u[todo], t, offset)
-        return x_next, G, force, point
+        for b in np.flatnonzero(~ok):
+            _, G[b:b + 1] = self._autodiff_columns(x[b:b + 1], u[b:b + 1], int(steps[b]),
+                                                   int(where[b]))
+        return G
 
     def _autodiff_columns(self, x, u, t, offset):
         """x [B, 42], u [B, 15] -> x_next [B, 42], seeded columns G [B, 42, k] from one

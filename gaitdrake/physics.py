@@ -18,11 +18,13 @@ How the exact Jacobian is obtained (seeding, benchmarks/step.py for the costs):
   the flat, isotropic ground's symmetries (gaitdrake.engine.Engine._complete_jacobian; exact up
   to SAP's solver tolerance). "reduced" also derives the torque columns; "full" seeds all 57
   inputs (the naive baseline).
-- The batch is split over this process and persistent worker processes
+- The work is shared by this process and persistent worker processes
   (gaitdrake.pool.WorkerPool), one process per core, the workers started with mimalloc
-  preloaded (AutoDiffXd allocates per operation). This process computes its share while the
-  workers compute theirs: with the implicit Jacobian a step is cheap enough that waiting
-  idle, plus a second worker's pipe round trip, cost a rollout ~15 % of its parallel speed-up.
+  preloaded (AutoDiffXd allocates per operation). Differentiable steps are pipelined
+  (gaitdrake.pipeline): this process takes the double steps and the workers compute their
+  Jacobians meanwhile, which the backward pass collects. Other calls split the batch, this
+  process computing its share while the workers compute theirs (waiting idle instead, plus a
+  second worker's pipe round trip, cost a rollout ~15 % of its parallel speed-up).
 
 Divergence (non-finite values, penetration > 5 cm, joint rates > 50 rad/s, pelvis speed
 > 20 m/s or pelvis angular speed > 50 rad/s) raises DivergenceError("step t, batch element b:
@@ -39,6 +41,7 @@ import numpy as np
 import torch
 
 from .engine import Engine
+from .pipeline import JacobianPipeline
 from .pool import SPIN_S, WorkerPool, check_allocator
 from .records import Rollout
 from .skeleton import GRAVITY, MARKERS, Subject, load
@@ -58,10 +61,29 @@ class _LinearizedStep(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, g):
-        g = g.detach().numpy()
-        gx = torch.from_numpy(np.einsum("bi,bij->bj", g, ctx.A)) if ctx.needs_input_grad[0] else None
-        gu = torch.from_numpy(np.einsum("bi,bij->bj", g, ctx.Bu)) if ctx.needs_input_grad[1] else None
-        return gx, gu, None, None, None
+        return (*_vjp(ctx, g, ctx.A, ctx.Bu), None, None, None)
+
+
+class _PipelinedStep(torch.autograd.Function):
+    """(x [B, 42], u [B, 15]) -> x_next [B, 42] from the engine's double step; A and Bu come
+    from a gaitdrake.pipeline.Ticket, computed meanwhile, and are collected in backward."""
+
+    @staticmethod
+    def forward(ctx, x, u, x_next, ticket):
+        ctx.ticket = ticket
+        return torch.from_numpy(x_next)
+
+    @staticmethod
+    def backward(ctx, g):
+        return (*_vjp(ctx, g, *ctx.ticket.jacobians()), None, None)
+
+
+def _vjp(ctx, g, A, Bu):
+    """(gᵀA, gᵀBu) for the inputs that need them (None for the others)."""
+    g = g.detach().numpy()
+    gx = torch.from_numpy(np.einsum("bi,bij->bj", g, A)) if ctx.needs_input_grad[0] else None
+    gu = torch.from_numpy(np.einsum("bi,bij->bj", g, Bu)) if ctx.needs_input_grad[1] else None
+    return gx, gu
 
 
 class _MarkerFunction(torch.autograd.Function):
@@ -105,7 +127,10 @@ class Physics:
     Results are bit-identical whichever it is. spin_ms: how long (ms) this process and each
     worker poll for their next message before blocking in a read (gaitdrake.pool.SPIN_S: an
     idle core's vCPU halts, and waking it slowed a 2-process step by up to ~10 %); 0 blocks at
-    once.
+    once. pipeline: with workers and seeding "implicit", differentiable steps return after the
+    double step and their Jacobians are computed meanwhile by the workers (gaitdrake.pipeline),
+    collected in backward (True, default); False splits each step over the processes and waits.
+    A worker's failure in a pipelined Jacobian is then raised by the backward pass.
     `skeleton` is the double-precision skeleton (gaitdrake.skeleton.load(subject, dt)); it always
     has standard gravity.
     Use as a context manager or call close(); workers also stop at garbage collection and exit.
@@ -115,7 +140,8 @@ class Physics:
 
     def __init__(self, subject: Subject = Subject(), dt: float = 0.005, workers: int | None = None,
                  *, gravity_m_s2: float = GRAVITY, seeding: str = "implicit", threads: int = 1,
-                 allocator: str = "mimalloc", spin_ms: float = 1e3 * SPIN_S):
+                 allocator: str = "mimalloc", spin_ms: float = 1e3 * SPIN_S,
+                 pipeline: bool = True):
         self.skeleton = load(subject, dt)
         self.subject, self.dt = subject, dt
         n = (os.cpu_count() or 1) if workers is None else int(workers)
@@ -132,6 +158,8 @@ class Physics:
         # split in proportion to speed, e.g. when this process's malloc is slower than the
         # workers' mimalloc. Results do not depend on the split.
         self._cost = np.ones(self.workers)
+        self._pipeline = (JacobianPipeline(self._pool, self._local)
+                          if pipeline and self._pool is not None and seeding == "implicit" else None)
         self._closed = False
 
     # ------------------------------------------------------------------ lifecycle
@@ -145,6 +173,7 @@ class Physics:
         if self._pool is not None:
             self._pool.close()
             self._pool = None
+        self._pipeline = None
         self._closed = True
 
     def __enter__(self):
@@ -170,6 +199,8 @@ class Physics:
         B = x.shape[0]
         if self._pool is None or B <= 1:
             return getattr(self._local, method)(x, u, *args, 0)
+        if self._pipeline is not None:
+            self._pipeline.drain()  # the pipes must be free of pipelined replies
         bounds = np.concatenate([[0], np.cumsum(self._split(B))])
         chunks = [(x[lo:hi], u[lo:hi], *args, int(lo)) for lo, hi in zip(bounds[:-1], bounds[1:])]
         start = time.perf_counter()
@@ -228,7 +259,15 @@ class Physics:
         x, u = self._tensors(x, u)
         xn = np.ascontiguousarray(x.detach().numpy())
         un = np.ascontiguousarray(u.detach().numpy())
-        if torch.is_grad_enabled() and (x.requires_grad or u.requires_grad):
+        if torch.is_grad_enabled() and (x.requires_grad or u.requires_grad) and self._pipeline:
+            # Copies: the job keeps its inputs until its Jacobian is computed.
+            xn, un = xn.copy(), un.copy()
+            x_next, force, point, ground_only = self._local.forward(xn, un, t, 0)
+            ticket = self._pipeline.submit(xn, un, x_next.copy(), force.copy(), point.copy(),
+                                           ground_only, t)
+            x_next = _PipelinedStep.apply(x, u, x_next, ticket)
+            rest = (force, point)
+        elif torch.is_grad_enabled() and (x.requires_grad or u.requires_grad):
             out = self._run_engine("jacobians", xn, un, t, contacts)
             x_next = _LinearizedStep.apply(x, u, *out[:3])
             rest = out[3:]

@@ -190,12 +190,14 @@ def _serve(read_fd: int, write_fd: int):
             return
 
 
-def _shutdown(owner_pid: int, procs, links, graceful: bool = True):
+def _shutdown(owner_pid: int, procs, links, in_flight, graceful: bool = True):
     """Stop the workers: ask politely (graceful) or terminate at once (a worker may be busy
-    or blocked writing a reply nobody will read), then make sure every process is reaped.
-    In a forked child (e.g. a DataLoader worker) the pool is a copy: leave the workers alone."""
+    or blocked writing a reply nobody will read, as when requests are still in flight), then
+    make sure every process is reaped. In a forked child (e.g. a DataLoader worker) the pool
+    is a copy: leave the workers alone."""
     if os.getpid() != owner_pid:
         return
+    graceful = graceful and not any(in_flight)
     if graceful:
         for send, *_ in links:
             try:
@@ -244,7 +246,9 @@ class WorkerPool:
         self._procs, self._links = [], []
         # Runs on close(), on garbage collection and at interpreter exit, whichever is first.
         self._owner_pid = os.getpid()
-        self._finalizer = weakref.finalize(self, _shutdown, self._owner_pid, self._procs, self._links)
+        self.in_flight = [0] * n  # requests sent with send() whose replies are not read yet
+        self._finalizer = weakref.finalize(self, _shutdown, self._owner_pid, self._procs,
+                                           self._links, self.in_flight)
         paths = json.dumps([p for p in sys.path if p])
         env, self.allocator = worker_environment(allocator)
         for _ in range(n):
@@ -270,6 +274,47 @@ class WorkerPool:
     def size(self) -> int:
         return len(self._links)
 
+    # ------------------------------------------------------------ one worker at a time
+    def send(self, i: int, method: str, args: tuple) -> None:
+        """Ask worker i for engine.method(*args) without waiting; the replies come back in
+        order through receive(i). Several requests may be in flight."""
+        self.check_usable()
+        try:
+            self._links[i][0].send((method, args))
+        except OSError:  # its reading end is closed: the worker is gone
+            self.close(graceful=False)
+            raise RuntimeError("a physics worker process died unexpectedly") from None
+        self.in_flight[i] += 1
+
+    def ready(self, i: int) -> bool:
+        """Whether worker i's next reply can be read without waiting."""
+        self.check_usable()
+        return bool(self._links[i][2].poll(0))
+
+    def receive(self, i: int):
+        """The result of the oldest request sent to worker i with send(), waiting for it.
+        A DivergenceError in the worker is raised here and leaves the pool usable; any other
+        failure, or an interrupt while waiting, closes the pool."""
+        self.check_usable()
+        if self.in_flight[i] <= 0:
+            raise RuntimeError(f"no request of worker {i} is in flight")
+        self.in_flight[i] -= 1
+        try:
+            return self._recv(self._links[i])[1]
+        except DivergenceError:
+            raise
+        except BaseException:
+            self.close(graceful=False)
+            raise
+
+    def check_usable(self):
+        """Raise RuntimeError if the pool is closed or belongs to another process."""
+        if not self._links:
+            raise RuntimeError("the physics worker pool is closed")
+        if os.getpid() != self._owner_pid:
+            raise RuntimeError("this Physics's workers belong to the process that created it; "
+                               "create a Physics in the forked process instead")
+
     def _recv(self, link):
         try:
             _poll_then_wait(link[2], self.spin_s)
@@ -291,11 +336,9 @@ class WorkerPool:
         first. self.seconds then holds the compute time (s) of local and of each worker.
         A DivergenceError (here or in a worker) is raised after every reply has been drained,
         so the pool stays usable; so is any other exception of `local`."""
-        if not self._links:
-            raise RuntimeError("the physics worker pool is closed")
-        if os.getpid() != self._owner_pid:
-            raise RuntimeError("this Physics's workers belong to the process that created it; "
-                               "create a Physics in the forked process instead")
+        self.check_usable()
+        if any(self.in_flight):
+            raise RuntimeError("map() with replies of send() still unread: receive them first")
         links = self._links[:len(chunks)]
         first_error = None
         try:
@@ -334,5 +377,5 @@ class WorkerPool:
     def close(self, graceful: bool = True):
         """Stop and reap the workers (idempotent)."""
         if self._finalizer.alive:
-            _, _, (owner, procs, links), _ = self._finalizer.detach()
-            _shutdown(owner, procs, links, graceful)
+            _, _, (owner, procs, links, in_flight), _ = self._finalizer.detach()
+            _shutdown(owner, procs, links, in_flight, graceful)
