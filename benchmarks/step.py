@@ -16,7 +16,9 @@ Physics(workers=2), this process and one worker process: per step (step_jacobian
 each batch; in the rollouts (rollout_backward_s_2workers, parallel_efficiency) the Jacobians
 are pipelined (gaitdrake.pipeline: this process takes the double steps, the worker computes the
 Jacobians meanwhile, both finish them in the backward pass), and "*_lockstep" is the same
-rollout with every step split over the two processes instead (pipeline=False).
+rollout with every step split over the two processes instead (pipeline=False). The 1-process
+rollout (rollout_backward_s_1worker) defers its Jacobians to the backward pass too, two steps
+per call; "*_1worker_eager" computes each in its step's forward pass.
 jacobian_step_ms is the fastest exact method per element in wall time (2 processes count as one
 method), jacobian_step_ms_1core the shipped method on one core. "*_blocking": the same two
 processes blocking in read() at once instead of polling first (spin_ms=0).
@@ -190,7 +192,8 @@ def main(argv=None) -> int:
             Physics(workers=0, seeding="symmetry", threads=2) as ph_threads, \
             Physics(workers=2) as ph2, Physics(workers=2, seeding="symmetry") as ph2_sym, \
             Physics(workers=2, spin_ms=0) as ph2_block, Physics(workers=2, pipeline=False) as ph2_lockstep, \
-            Physics(workers=0, seeding="reduced") as ph_reduced:
+            Physics(workers=0, seeding="reduced") as ph_reduced, \
+            Physics(workers=0, pipeline=False) as ph_eager:
         eng = ph._local
         x, u = states(ph.skeleton, B)
         nfd = 2
@@ -264,20 +267,23 @@ def main(argv=None) -> int:
         # 2: the default, Jacobians pipelined (gaitdrake.pipeline); "2b": the same with both
         # processes blocking in read() at once instead of polling first (spin_ms=0); "2l":
         # every step split over the two processes in lock-step (pipeline=False).
-        configs = {1: ph, 2: ph2, "2b": ph2_block, "2l": ph2_lockstep}
+        # "1e": one process computing each step's Jacobian in its forward pass (pipeline=False).
+        configs = {1: ph, "1e": ph_eager, 2: ph2, "2b": ph2_block, "2l": ph2_lockstep}
         runs = {n: [] for n in configs}
         local0, workers0 = ph2._pipeline.stats["local"], ph2._pipeline.stats["workers"]
-        for n in (1, 2, "2b", "2l", "2l", "2b", 2, 1) * (1 if args.quick else 2):
+        for n in (1, "1e", 2, "2b", "2l", "2l", "2b", 2, "1e", 1) * (1 if args.quick else 2):
             runs[n].append(rollout_backward(configs[n], B, T))
         wall = {n: statistics.mean(w for w, _ in r) for n, r in runs.items()}
         cpu = {n: statistics.mean(c for _, c in r) for n, r in runs.items()}
         res["rollout_backward_s_1worker"] = wall[1]
+        res["rollout_backward_s_1worker_eager"] = wall["1e"]
         res["rollout_backward_s_2workers"] = wall[2]
         res["rollout_backward_s_2workers_blocking"] = wall["2b"]
         res["rollout_backward_s_2workers_lockstep"] = wall["2l"]
         res["rollout_runs_s"] = {"1worker": [w for w, _ in runs[1]], "2workers": [w for w, _ in runs[2]],
                                  "2workers_blocking": [w for w, _ in runs["2b"]],
-                                 "2workers_lockstep": [w for w, _ in runs["2l"]]}
+                                 "2workers_lockstep": [w for w, _ in runs["2l"]],
+                                 "1worker_eager": [w for w, _ in runs["1e"]]}
         # Share of the pipelined rollouts' Jacobian elements computed by this process.
         done_here = ph2._pipeline.stats["local"] - local0
         res["pipelined_share_here"] = done_here / (done_here + ph2._pipeline.stats["workers"] - workers0)

@@ -2,8 +2,9 @@
 
 `Physics.step(x [B, 42], u [B, 15]) -> x_next [B, 42]` is one time step of Drake's discrete
 MultibodyPlant (SAP, point contact, dt = 5 ms by default) in float64. Its backward is the exact
-vector-Jacobian product gᵀ[A, Bu] with A = ∂x_next/∂x, Bu = ∂x_next/∂u, computed in the forward
-pass only when a gradient is needed (otherwise the cheaper double path runs).
+vector-Jacobian product gᵀ[A, Bu] with A = ∂x_next/∂x, Bu = ∂x_next/∂u, computed only when a
+gradient is needed (otherwise the cheaper double path runs), and by default after the step has
+returned (pipelined, below).
 
 How the exact Jacobian is obtained (seeding, benchmarks/step.py for the costs):
 - "implicit" (default, gaitdrake.sap_ift): Drake takes the step in double; the Jacobian then
@@ -22,7 +23,8 @@ How the exact Jacobian is obtained (seeding, benchmarks/step.py for the costs):
   (gaitdrake.pool.WorkerPool), one process per core, the workers started with mimalloc
   preloaded (AutoDiffXd allocates per operation). Differentiable steps are pipelined
   (gaitdrake.pipeline): this process takes the double steps and the workers compute their
-  Jacobians meanwhile, which the backward pass collects. Other calls split the batch, this
+  Jacobians meanwhile, which the backward pass collects (alone, this process computes them in
+  the backward pass, several steps per call). Other calls split the batch, this
   process computing its share while the workers compute theirs (waiting idle instead, plus a
   second worker's pipe round trip, cost a rollout ~15 % of its parallel speed-up).
 
@@ -127,10 +129,12 @@ class Physics:
     Results are bit-identical whichever it is. spin_ms: how long (ms) this process and each
     worker poll for their next message before blocking in a read (gaitdrake.pool.SPIN_S: an
     idle core's vCPU halts, and waking it slowed a 2-process step by up to ~10 %); 0 blocks at
-    once. pipeline: with workers and seeding "implicit", differentiable steps return after the
-    double step and their Jacobians are computed meanwhile by the workers (gaitdrake.pipeline),
-    collected in backward (True, default); False splits each step over the processes and waits.
-    A worker's failure in a pipelined Jacobian is then raised by the backward pass.
+    once. pipeline: with seeding "implicit", differentiable steps return after the double step
+    and their Jacobians are computed later (gaitdrake.pipeline; True, default): by the workers
+    meanwhile and by this process in the backward pass, or by this process alone in the
+    backward pass, several steps per call. False computes each step's Jacobian in its forward
+    pass, split over the processes. A failure while computing a pipelined Jacobian (e.g. a
+    dead worker) is then raised by the backward pass.
     `skeleton` is the double-precision skeleton (gaitdrake.skeleton.load(subject, dt)); it always
     has standard gravity.
     Use as a context manager or call close(); workers also stop at garbage collection and exit.
@@ -158,8 +162,7 @@ class Physics:
         # split in proportion to speed, e.g. when this process's malloc is slower than the
         # workers' mimalloc. Results do not depend on the split.
         self._cost = np.ones(self.workers)
-        self._pipeline = (JacobianPipeline(self._pool, self._local)
-                          if pipeline and self._pool is not None and seeding == "implicit" else None)
+        self._pipeline = JacobianPipeline(self._pool, self._local) if pipeline and seeding == "implicit" else None
         self._closed = False
 
     # ------------------------------------------------------------------ lifecycle

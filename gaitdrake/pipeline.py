@@ -27,11 +27,12 @@ import numpy as np
 
 from .errors import DivergenceError
 
-# Elements per batch sent to a worker (2 steps of a B = 16 rollout) and computed here at once
-# in the backward pass (one step of B = 16): larger batches spread the ~1.2 ms per call, smaller
-# ones let this process service the workers sooner.
+# Elements per batch, sent to a worker or computed here in the backward pass (2 steps of a
+# B = 16 rollout): larger batches spread the ~1.2 ms per call; smaller ones let this process
+# service the workers sooner. In one process a B = 16, T = 200 rollout + backward took 4.60 /
+# 4.45 s with batches of 16 / 32 elements against 4.81 s computing each step's Jacobian in
+# its forward pass (three alternating runs each).
 BATCH_ELEMENTS = 32
-LOCAL_ELEMENTS = 16
 DEPTH = 2  # batches in flight per worker: one computing, one waiting in its pipe
 
 
@@ -57,15 +58,17 @@ class Ticket:
 
 
 class JacobianPipeline:
-    """Queues steps' Jacobian jobs over `pool` (a gaitdrake.pool.WorkerPool) and `engine` (this
-    process's gaitdrake.engine.Engine, seeding "implicit")."""
+    """Queues steps' Jacobian jobs over `pool` (a gaitdrake.pool.WorkerPool, or None: this
+    process alone, which then computes them in the backward pass, several steps per call) and
+    `engine` (this process's gaitdrake.engine.Engine, seeding "implicit")."""
 
     def __init__(self, pool, engine, batch_elements: int = BATCH_ELEMENTS,
-                 local_elements: int = LOCAL_ELEMENTS, depth: int = DEPTH):
+                 local_elements: int = BATCH_ELEMENTS, depth: int = DEPTH):
         self._pool, self._engine = pool, engine
+        self._workers = pool.size if pool is not None else 0
         self.batch_elements, self.local_elements, self.depth = batch_elements, local_elements, depth
         self._queued: dict[int, tuple] = {}                  # job id -> inputs, oldest first
-        self._sent = [deque() for _ in range(pool.size)]     # per worker: [(id, B)] per batch
+        self._sent = [deque() for _ in range(self._workers)]  # per worker: [(id, B)] per batch
         self._done: dict[int, object] = {}                   # job id -> J [B, 42, 57] or error
         self._dropped: set[int] = set()                      # in flight, reply to discard
         self._discards: list[int] = []                       # from Ticket.__del__, reaped later
@@ -77,7 +80,8 @@ class JacobianPipeline:
     def submit(self, x, u, x_next, force, point, ground_only, t: int) -> Ticket:
         """Queue the Jacobian of a step `Engine.forward` took (arrays are kept, not copied:
         pass arrays nobody else writes to) and keep the workers busy."""
-        self._pool.check_usable()  # a closed pool (a dead worker, Ctrl-C) takes no more steps
+        if self._pool is not None:
+            self._pool.check_usable()  # a closed pool (a dead worker, Ctrl-C) takes no more steps
         job_id = self._next_id
         self._next_id += 1
         self._queued[job_id] = (x, u, x_next, force, point, ground_only, t)
@@ -88,7 +92,7 @@ class JacobianPipeline:
         """Read the replies that have arrived and top every worker up to `depth` batches."""
         self._reap()
         pool = self._pool
-        for i in range(pool.size):
+        for i in range(self._workers):
             while self._sent[i] and pool.ready(i):
                 self._collect(i)
             while len(self._sent[i]) < self.depth and self._queued:
@@ -117,7 +121,7 @@ class JacobianPipeline:
         """Wait for every reply in flight (the pool's pipes are then free for map()); queued
         jobs stay queued."""
         self._reap()
-        for i in range(self._pool.size):
+        for i in range(self._workers):
             while self._sent[i]:
                 self._collect(i)
 
@@ -148,7 +152,7 @@ class JacobianPipeline:
     def _send_batch(self, i: int) -> None:
         # The oldest queued jobs, up to batch_elements (at least one). Near the end of the queue
         # one job per batch, so that the two ends meet with little left in flight.
-        one = len(self._queued) <= 2 * (self._pool.size + 1)
+        one = len(self._queued) <= 2 * (self._workers + 1)
         ids, n = [], 0
         for job_id, job in self._queued.items():
             if ids and (one or n + job[0].shape[0] > self.batch_elements):

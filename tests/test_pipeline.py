@@ -14,7 +14,9 @@ from gaitdrake.physics import Physics
 
 @pytest.fixture(scope="module")
 def eager():
-    with Physics(workers=0) as ph:
+    """Every step's Jacobian computed in its forward pass, in this process."""
+    with Physics(workers=0, pipeline=False) as ph:
+        assert ph._pipeline is None
         yield ph
 
 
@@ -47,6 +49,10 @@ def assert_same(a, b):
 def test_pipelined_rollout_equals_eager_whoever_computes(eager):
     reference = rollout(eager)
     assert reference[1].abs().sum() > 0  # in contact
+    with Physics(workers=0) as alone:  # deferred to the backward pass, several steps a call
+        assert alone._pipeline is not None
+        assert_same(reference, rollout(alone))
+        assert alone._pipeline.stats["local"] == 10 * 5 and alone._pipeline.pending == 0
     with Physics(workers=2) as ph, Physics(workers=2, pipeline=False) as lockstep:
         assert ph._pipeline is not None and lockstep._pipeline is None
         assert_same(reference, rollout(lockstep))
