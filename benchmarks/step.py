@@ -191,7 +191,8 @@ def main(argv=None) -> int:
             Physics(workers=0, seeding="symmetry") as ph_sym, \
             Physics(workers=0, seeding="symmetry", threads=2) as ph_threads, \
             Physics(workers=2) as ph2, Physics(workers=2, seeding="symmetry") as ph2_sym, \
-            Physics(workers=2, spin_ms=0) as ph2_block, Physics(workers=2, pipeline=False) as ph2_lockstep, \
+            Physics(workers=2, spin_ms=0) as ph2_block, \
+            Physics(workers=2, pipeline=False) as ph2_lockstep, \
             Physics(workers=0, seeding="reduced") as ph_reduced, \
             Physics(workers=0, pipeline=False) as ph_eager:
         eng = ph._local

@@ -49,6 +49,14 @@ from .records import Rollout
 from .skeleton import GRAVITY, MARKERS, Subject, load
 
 
+# Pipelined, this process takes every double step (~0.4 of the ~1.2 ms an element's step and
+# Jacobian cost on one core), so a rollout takes at least B x 0.4 ms a step whatever the number
+# of workers; split in lock-step, ~1.2 ms x B / n + 1.3 ms / n + a reply. Up to 3 processes
+# the pipeline is ahead (measured on 2: 2.4-2.5 s against 3.0-3.6 s for a B = 16, T = 200
+# rollout); from 4 on, by this estimate, lock-step is.
+PIPELINE_MAX_PROCESSES = 3
+
+
 class _LinearizedStep(torch.autograd.Function):
     """(x [B, 42], u [B, 15]) -> x_next [B, 42], already computed by the engine together with
     its Jacobians A [B, 42, 42] and Bu [B, 42, 15]: backward is gᵀA, gᵀBu.
@@ -130,11 +138,11 @@ class Physics:
     worker poll for their next message before blocking in a read (gaitdrake.pool.SPIN_S: an
     idle core's vCPU halts, and waking it slowed a 2-process step by up to ~10 %); 0 blocks at
     once. pipeline: with seeding "implicit", differentiable steps return after the double step
-    and their Jacobians are computed later (gaitdrake.pipeline; True, default): by the workers
-    meanwhile and by this process in the backward pass, or by this process alone in the
-    backward pass, several steps per call. False computes each step's Jacobian in its forward
-    pass, split over the processes. A failure while computing a pipelined Jacobian (e.g. a
-    dead worker) is then raised by the backward pass.
+    and their Jacobians are computed later (gaitdrake.pipeline; True): by the workers meanwhile
+    and by this process in the backward pass, or by this process alone in the backward pass,
+    several steps per call. False computes each step's Jacobian in its forward pass, split
+    over the processes. None (default): True up to PIPELINE_MAX_PROCESSES processes. A failure
+    while computing a pipelined Jacobian (e.g. a dead worker) is raised by the backward pass.
     `skeleton` is the double-precision skeleton (gaitdrake.skeleton.load(subject, dt)); it always
     has standard gravity.
     Use as a context manager or call close(); workers also stop at garbage collection and exit.
@@ -145,7 +153,7 @@ class Physics:
     def __init__(self, subject: Subject = Subject(), dt: float = 0.005, workers: int | None = None,
                  *, gravity_m_s2: float = GRAVITY, seeding: str = "implicit", threads: int = 1,
                  allocator: str = "mimalloc", spin_ms: float = 1e3 * SPIN_S,
-                 pipeline: bool = True):
+                 pipeline: bool | None = None):
         self.skeleton = load(subject, dt)
         self.subject, self.dt = subject, dt
         n = (os.cpu_count() or 1) if workers is None else int(workers)
@@ -162,7 +170,10 @@ class Physics:
         # split in proportion to speed, e.g. when this process's malloc is slower than the
         # workers' mimalloc. Results do not depend on the split.
         self._cost = np.ones(self.workers)
-        self._pipeline = JacobianPipeline(self._pool, self._local) if pipeline and seeding == "implicit" else None
+        if pipeline is None:
+            pipeline = self.workers <= PIPELINE_MAX_PROCESSES
+        self._pipeline = (JacobianPipeline(self._pool, self._local)
+                          if pipeline and seeding == "implicit" else None)
         self._closed = False
 
     # ------------------------------------------------------------------ lifecycle

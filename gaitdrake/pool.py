@@ -228,7 +228,9 @@ class WorkerPool:
     """`n` persistent worker processes, each with its own Engine (built once), started with
     `allocator` (see ALLOCATORS; `self.allocator` is the one in use after any fallback).
 
-    `map(method, chunks)` sends one argument tuple per worker and gathers the results in order.
+    `map(method, chunks)` sends one argument tuple per worker and gathers the results in order;
+    `send(i, method, args)` and `receive(i)` keep several requests in flight on worker i
+    (gaitdrake.pipeline), `in_flight[i]` counting them (map() needs them all received).
     Shut down by close(), garbage collection, interpreter exit, or any exception (including
     KeyboardInterrupt) raised while waiting for workers; a worker also exits by itself when
     its parent disappears.

@@ -78,6 +78,14 @@ def test_pipelined_rollout_equals_eager_whoever_computes(eager):
         assert_same(reference, rollout(ph))
 
 
+def test_pipeline_by_default_up_to_three_processes():
+    with Physics(workers=0) as alone, Physics(workers=3) as three, Physics(workers=4) as four, \
+            Physics(workers=2, seeding="symmetry") as autodiff:
+        assert alone._pipeline is not None and three._pipeline is not None
+        assert four._pipeline is None  # the caller's double steps would bound the rollout
+        assert autodiff._pipeline is None  # its Jacobian comes with its own AutoDiffXd step
+
+
 def test_unused_jobs_are_dropped_and_synchronous_calls_still_work(eager):
     with Physics(workers=2) as ph:
         sk = ph.skeleton
