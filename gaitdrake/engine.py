@@ -324,8 +324,6 @@ class Engine:
         if self.implicit is None:
             raise ValueError(f"implicit_jacobians needs seeding 'implicit', not {self.seeding!r}")
         B = x.shape[0]
-        steps = np.broadcast_to(t, (B,))
-        where = offset + np.arange(B) if np.ndim(offset) == 0 else offset
         touching = ~np.isnan(point[:, :, 0])
         impulses = [{s: force[b, s] * self.dt for s in np.flatnonzero(touching[b])}
                     if ground_only[b] else None for b in range(B)]
@@ -336,9 +334,13 @@ class Engine:
         finally:
             if gc_was_enabled:
                 gc.enable()
-        for b in np.flatnonzero(~ok):
-            _, G[b:b + 1] = self._autodiff_columns(x[b:b + 1], u[b:b + 1], int(steps[b]),
-                                                   int(where[b]))
+        todo = np.flatnonzero(~ok)
+        if todo.size:
+            steps = np.broadcast_to(t, (B,))
+            where = offset + np.arange(B) if np.ndim(offset) == 0 else offset
+            for b in todo:
+                _, G[b:b + 1] = self._autodiff_columns(x[b:b + 1], u[b:b + 1], int(steps[b]),
+                                                       int(where[b]))
         return G
 
     def _autodiff_columns(self, x, u, t, offset):

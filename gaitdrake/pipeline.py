@@ -3,10 +3,11 @@ compute the exact Jacobians of the steps already taken; the backward pass collec
 
 Why: a differentiable step's value needs only Drake's double step (~0.4 ms per element); its
 Jacobian (the implicit function theorem on SAP's optimality conditions, ~0.8 ms per element
-plus ~1.2 ms per call) is needed only by the backward pass. Split step by step over processes
+plus ~1.3 ms per call) is needed only by the backward pass. Split step by step over processes
 (gaitdrake.physics.Physics(pipeline=False)), every step waits for the slower of the processes
-and then for a reply, and on this noisy 2-core VM that cost rollouts 10-25 % of their
-parallel speed-up. Pipelined, nobody waits for anybody until the backward pass:
+and then for a reply: on this noisy 2-core VM such rollouts took 1.17-1.5x as long as
+pipelined ones, side by side (benchmarks/step.py). Pipelined, nobody waits for anybody until
+the backward pass:
   - this process takes every double step (the rollout's critical path) and queues a job per
     step: its x, u and what the double step found (x_next, contact forces and points);
   - each worker is kept `depth` batches ahead, the oldest queued jobs first, several steps per
@@ -182,11 +183,12 @@ class JacobianPipeline:
     def _compute_here(self, job_id: int) -> None:
         # job_id and the queued jobs just older than it, up to local_elements (at least one):
         # in a backward pass, the next ones it will ask for.
-        older = [j for j in self._queued if j < job_id]
-        ids, n = [job_id], self._queued[job_id][0].shape[0]
-        for j in reversed(older):
+        ids, n = [], 0
+        for j in reversed(self._queued):  # newest first
+            if j > job_id:
+                continue
             m = self._queued[j][0].shape[0]
-            if n + m > self.local_elements:
+            if ids and n + m > self.local_elements:
                 break
             ids.append(j)
             n += m
