@@ -75,8 +75,8 @@ class TrainConfig:
     """Optimisation. batch_size is the global batch (split across torch.distributed ranks).
 
     batches_per_epoch: 0 = a full pass over the training windows, else a cap.
-    workers: processes sharing each physics batch, this one and workers - 1 worker processes
-        (None = one per core, 0 or 1 = this process alone).
+    workers: processes sharing the physics, this one and workers - 1 worker processes
+        (None = one per core, 0 or 1 = this process alone; gaitdrake.physics.Physics).
     budget_seconds: stop after the epoch in which this wall time is exceeded (0 = no limit).
     val_windows / test_windows: cap on windows scored per validation / final test (0 = all).
     record_every: every this many epochs, write recordings/epoch_NNN.rrd (Rerun) of the first

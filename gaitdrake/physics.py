@@ -121,10 +121,10 @@ def _as_batch(a, width: int, name: str) -> np.ndarray:
 class Physics:
     """Drake discrete SAP plant of one subject as torch ops (float64).
 
-    subject, dt (s): the simulated body and time step. workers: how many processes share each
-    batch, this one and workers − 1 worker processes (None = one per core; 0 or 1 = this
-    process alone, no subprocesses); the batch is split in proportion to each process's
-    measured speed. gravity_m_s2: magnitude of gravity along −z
+    subject, dt (s): the simulated body and time step. workers: how many processes share the
+    work, this one and workers − 1 worker processes (None = one per core; 0 or 1 = this
+    process alone, no subprocesses); a batch that is split goes in proportion to each
+    process's measured speed (see pipeline for differentiable steps). gravity_m_s2: magnitude of gravity along −z
     (default Drake's 9.81; tests of conservation laws set 0). seeding: how the exact Jacobian is
     obtained, "implicit" (default: implicit function theorem on SAP's optimality conditions),
     "symmetry" (AutoDiffXd, pelvis x, y, yaw columns from the ground's symmetries), "reduced"
