@@ -209,11 +209,11 @@ class Engine:
         except RuntimeError as e:
             raise DivergenceError(f"step {t}, batch element {b}: Drake step failed ({e})") from None
 
-    def contacts(self, report_others: bool = False):
+    def contacts(self):
         """Contact results of the step last evaluated: force [8, 3] (N, on each sphere from the
-        ground, world) and point [8, 3] (m, NaN when not touching the ground). A contact between
-        the two feet is no ground reaction and is left out of both; report_others: also return
-        whether every contact was a sphere on the ground."""
+        ground, world), point [8, 3] (m, NaN when not touching the ground) and whether every
+        contact was a sphere on the ground. A contact between the two feet is no ground
+        reaction and is left out of force and point."""
         force = np.zeros((len(self.radius), 3))
         point = np.full((len(self.radius), 3), np.nan)
         results = self.plant.get_contact_results_output_port().Eval(self.plant_context)
@@ -231,25 +231,21 @@ class Engine:
                 continue
             force[s] += sign * info.contact_force()
             point[s] = info.contact_point()
-        return (force, point, ground_only) if report_others else (force, point)
+        return force, point, ground_only
 
     def step(self, x: np.ndarray, u: np.ndarray, t: int = 0, contacts: bool = False,
              offset: int = 0):
         """x [B, 42], u [B, 15] -> x_next [B, 42] (+ force [B, 8, 3] N, point [B, 8, 3] m).
 
         offset: index of x[0] in the caller's whole batch (for error messages)."""
-        self.check_inputs(x, u, t, offset)
-        B = x.shape[0]
-        out = np.empty_like(x)
         if contacts:
-            force = np.zeros((B, len(self.radius), 3))
-            point = np.full((B, len(self.radius), 3), np.nan)
-        for b in range(B):
+            return self.forward(x, u, t, offset)[:3]
+        self.check_inputs(x, u, t, offset)
+        out = np.empty_like(x)
+        for b in range(x.shape[0]):
             out[b] = self._double_update(x[b], u[b], t, b + offset)
-            if contacts:
-                force[b], point[b] = self.contacts()
             self.check_next(out[b], t, b + offset)
-        return (out, force, point) if contacts else out
+        return out
 
     def simulate(self, x0: np.ndarray, u: np.ndarray, offset: int = 0):
         """x0 [B, 42], u [B, T, 15] -> x [B, T+1, 42], force/point [B, T, 8, 3], markers
@@ -296,7 +292,8 @@ class Engine:
         return out
 
     def forward(self, x: np.ndarray, u: np.ndarray, t: int = 0, offset: int = 0):
-        """The double steps that the implicit Jacobian starts from: x [B, 42], u [B, 15] ->
+        """The double steps with their contacts (`step` with contacts; what the implicit
+        Jacobian starts from): x [B, 42], u [B, 15] ->
         x_next [B, 42], force [B, 8, 3] (N), point [B, 8, 3] (m, NaN off the ground) and
         ground_only [B] (bool: every contact of the element was a foot sphere on the ground).
         Raises DivergenceError like `step`."""
@@ -308,7 +305,7 @@ class Engine:
         ground_only = np.empty(B, dtype=bool)
         for b in range(B):
             x_next[b] = self._double_update(x[b], u[b], t, b + offset)
-            force[b], point[b], ground_only[b] = self.contacts(report_others=True)
+            force[b], point[b], ground_only[b] = self.contacts()
             self.check_next(x_next[b], t, b + offset)
         return x_next, force, point, ground_only
 

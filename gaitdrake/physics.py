@@ -124,8 +124,8 @@ class Physics:
     subject, dt (s): the simulated body and time step. workers: how many processes share the
     work, this one and workers − 1 worker processes (None = one per core; 0 or 1 = this
     process alone, no subprocesses); a batch that is split goes in proportion to each
-    process's measured speed (see pipeline for differentiable steps). gravity_m_s2: magnitude of gravity along −z
-    (default Drake's 9.81; tests of conservation laws set 0). seeding: how the exact Jacobian is
+    process's measured speed (see pipeline for differentiable steps). gravity_m_s2: magnitude
+    of gravity along −z (default Drake's 9.81; tests of conservation laws set 0). seeding: how the exact Jacobian is
     obtained, "implicit" (default: implicit function theorem on SAP's optimality conditions),
     "symmetry" (AutoDiffXd, pelvis x, y, yaw columns from the ground's symmetries), "reduced"
     (also the torque columns derived) or "full" (AutoDiffXd seeded on all 57 inputs, the naive
@@ -273,7 +273,8 @@ class Physics:
         x, u = self._tensors(x, u)
         xn = np.ascontiguousarray(x.detach().numpy())
         un = np.ascontiguousarray(u.detach().numpy())
-        if torch.is_grad_enabled() and (x.requires_grad or u.requires_grad) and self._pipeline:
+        grad = torch.is_grad_enabled() and (x.requires_grad or u.requires_grad)
+        if grad and self._pipeline is not None:
             # Copies: the job keeps its inputs until its Jacobian is computed.
             xn, un = xn.copy(), un.copy()
             x_next, force, point, ground_only = self._local.forward(xn, un, t, 0)
@@ -281,7 +282,7 @@ class Physics:
                                            ground_only, t)
             x_next = _PipelinedStep.apply(x, u, x_next, ticket)
             rest = (force, point)
-        elif torch.is_grad_enabled() and (x.requires_grad or u.requires_grad):
+        elif grad:
             out = self._run_engine("jacobians", xn, un, t, contacts)
             x_next = _LinearizedStep.apply(x, u, *out[:3])
             rest = out[3:]

@@ -297,12 +297,17 @@ class WorkerPool:
         """The result of the oldest request sent to worker i with send(), waiting for it.
         A DivergenceError in the worker is raised here and leaves the pool usable; any other
         failure, or an interrupt while waiting, closes the pool."""
+        return self._receive(i)[0]
+
+    def _receive(self, i: int):
+        """receive(i) and the worker's compute time (s) for it."""
         self.check_usable()
         if self.in_flight[i] <= 0:
             raise RuntimeError(f"no request of worker {i} is in flight")
         self.in_flight[i] -= 1
         try:
-            return self._recv(self._links[i])[1]
+            _, result, compute_s = self._recv(self._links[i])
+            return result, compute_s
         except DivergenceError:
             raise
         except BaseException:
@@ -341,15 +346,10 @@ class WorkerPool:
         self.check_usable()
         if any(self.in_flight):
             raise RuntimeError("map() with replies of send() still unread: receive them first")
-        links = self._links[:len(chunks)]
         first_error = None
         try:
-            for link, args in zip(links, chunks):
-                try:
-                    link[0].send((method, args))
-                except OSError:  # its reading end is closed: the worker is gone
-                    self.close(graceful=False)
-                    raise RuntimeError("a physics worker process died unexpectedly") from None
+            for i, args in enumerate(chunks):
+                self.send(i, method, args)
             results, seconds = [], []
             if local is not None:
                 start = time.perf_counter()
@@ -358,11 +358,11 @@ class WorkerPool:
                 except Exception as e:  # reported once the workers' replies are drained
                     first_error = e
                 seconds.append(time.perf_counter() - start)
-            for link in links:
+            for i in range(len(chunks)):
                 try:  # drain every reply so the pipes stay in step after an error
-                    msg = self._recv(link)
-                    results.append(msg[1])
-                    seconds.append(msg[2])
+                    result, compute_s = self._receive(i)
+                    results.append(result)
+                    seconds.append(compute_s)
                 except DivergenceError as e:
                     first_error = first_error or e
             if first_error is not None:
@@ -372,7 +372,7 @@ class WorkerPool:
         except DivergenceError:
             raise
         except BaseException as e:  # KeyboardInterrupt, broken pipe...: replies are out of step
-            if not (local is not None and e is first_error):
+            if e is not first_error:
                 self.close(graceful=False)
             raise
 
