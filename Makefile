@@ -17,7 +17,7 @@ $(STAMP): $(PY) pyproject.toml constraints.txt
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m gaitdrake.demo --out runs/demo
+	$(PY) -m gaitdrake.cli.demo --out runs/demo
 
 test: $(STAMP)
 	$(PY) -m pytest -q tests

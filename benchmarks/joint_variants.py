@@ -20,7 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
 def build_revolute():
-    from gaitdrake.skeleton import load
+    from gaitdrake.body.skeleton import load
 
     sk = load()
     return sk.diagram, sk.plant
@@ -40,7 +40,7 @@ def build_multidof():
                                         RpyFloatingJoint, UniversalJoint)
     from pydrake.systems.framework import DiagramBuilder
 
-    from gaitdrake.skeleton import load
+    from gaitdrake.body.skeleton import load
 
     ref = load().plant
     ctx = ref.CreateDefaultContext()
@@ -107,7 +107,7 @@ def build_multidof():
 
 
 def _standing_x(plant):
-    from gaitdrake.skeleton import load
+    from gaitdrake.body.skeleton import load
 
     sk = load()
     x = np.zeros(plant.num_positions() + plant.num_velocities())

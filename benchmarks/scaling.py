@@ -84,7 +84,7 @@ def lsq_small(H, b, lb, ub):
 
 
 def run_regime(name, bounds, repeats):
-    from gaitdrake import scaling as S
+    from gaitdrake.body import scaling as S
 
     p, fb, x, mask = make_batch(0)
     lb, ub = bounds.arrays()
@@ -144,7 +144,7 @@ def main(argv=None) -> int:
 
     import torch
 
-    from gaitdrake import scaling as S
+    from gaitdrake.body import scaling as S
 
     torch.set_num_threads(1)
     out = {

@@ -8,13 +8,13 @@ contact, random velocities, nonzero torques). On a shared machine wall-clock tim
 load of other processes: the JSON records the load average, the minima, the CPU time of this
 process, and a load-independent work efficiency of the worker pool.
 
-Methods: "implicit_*" is the shipped default (gaitdrake.sap_ift: the double step, then the
+Methods: "implicit_*" is the shipped default (gaitdrake.physics.sap_ift: the double step, then the
 implicit function theorem on SAP's optimality conditions); "batch_symmetry_*" / "pool_symmetry_*"
 the earlier AutoDiffXd batch step with symmetry-derived columns; "naive_autodiff" one fully
 seeded AutoDiffXd step per element (DESIGN.md's baseline). "*_2workers" use
 Physics(workers=2), this process and one worker process: per step (step_jacobians) they share
 each batch; in the rollouts (rollout_backward_s_2workers, parallel_efficiency) the Jacobians
-are pipelined (gaitdrake.pipeline: this process takes the double steps, the worker computes the
+are pipelined (gaitdrake.physics.pipeline: this process takes the double steps, the worker computes the
 Jacobians meanwhile, both finish them in the backward pass), and "*_lockstep" is the same
 rollout with every step split over the two processes instead (pipeline=False). The 1-process
 rollout (rollout_backward_s_1worker) defers its Jacobians to the backward pass too, two steps
@@ -158,14 +158,14 @@ def rollout_backward(physics, B: int, T: int, seed: int = 1) -> tuple[float, flo
 
 
 def main(argv=None) -> int:
-    from gaitdrake.pool import ALLOCATORS, WorkerPool, worker_environment  # no torch, no pydrake
+    from gaitdrake.physics.pool import ALLOCATORS, WorkerPool, worker_environment  # no torch, no pydrake
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer repetitions, T = 20")
     parser.add_argument("--json", type=Path, required=True)
     parser.add_argument("--allocator", choices=ALLOCATORS,
                         default="mimalloc", help="this process's and the workers' malloc "
-                        "(gaitdrake.pool.ALLOCATORS); the 1-worker pools compare all three")
+                        "(gaitdrake.physics.pool.ALLOCATORS); the 1-worker pools compare all three")
     args = parser.parse_args(argv)
 
     # Re-run this script in the workers' environment, so that the in-process figures (naive
@@ -176,7 +176,7 @@ def main(argv=None) -> int:
         rest = sys.argv[1:] if argv is None else list(argv)
         os.execve(sys.executable, [sys.executable, str(Path(__file__).resolve()), *rest],
                   {**env, "GAITDRAKE_BENCH_ALLOCATOR": allocator})
-    from gaitdrake.physics import Physics
+    from gaitdrake.physics.bridge import Physics
 
     rounds = 3 if args.quick else 9
     B = 16
@@ -265,7 +265,7 @@ def main(argv=None) -> int:
             for b in range(4))
         # In A B C D D C B A order, twice (once with --quick), so that a load drifting during
         # the runs hits all alike; a single run's time moves ±10 % with the machine.
-        # 2: the default, Jacobians pipelined (gaitdrake.pipeline); "2b": the same with both
+        # 2: the default, Jacobians pipelined (gaitdrake.physics.pipeline); "2b": the same with both
         # processes blocking in read() at once instead of polling first (spin_ms=0); "2l":
         # every step split over the two processes in lock-step (pipeline=False).
         # "1e": one process computing each step's Jacobian in its forward pass (pipeline=False).

@@ -2,7 +2,7 @@
 
 1. short: 20 steps of our own simulator (PD-driven motion from standing, tests/test_track.py's
    truth) tracked from a perturbed start; an exact fit exists, so the RMSE measures the optimizer.
-2. cycle: one full gait cycle of a synthetic walk (gaitdrake.synth; 1.75 m, 75 kg, 1.2 m/s at
+2. cycle: one full gait cycle of a synthetic walk (gaitdrake.data.synth; 1.75 m, 75 kg, 1.2 m/s at
    the natural cadence), tracked from its IK; acceptance target ≤ 1.0 cm marker RMSE.
    --trials K adds other synthetic bodies and speeds, --corpus-trials K the first trials of
    the first K subjects of the built-in corpus (with their style offsets and asymmetry).
@@ -15,7 +15,7 @@ suffix "-rawloss" optimises the raw markers and fits the scaling afterwards
 (TrackConfig.scaling_in_loss = False); suffix "-staged" does that with 80 refinement
 iterations, then polishes with 30 more with the scaling in the loss (polish_iterations);
 suffix "-ownbody" applies the first start of the own-body preset of `gaitdrake track`
-(gaitdrake.track_presets); method "own-body-best" runs all its starts and keeps the best fit.
+(gaitdrake.track.presets); method "own-body-best" runs all its starts and keeps the best fit.
 The cycle runs gauss-newton-windows and gauss-newton by default: the refinement's effect, side
 by side.
 """
@@ -56,15 +56,15 @@ def method_config(name: str, base):
 
 
 def preset(name: str):
-    """The first start of a preset (gaitdrake.track_presets)."""
-    from gaitdrake.track_presets import preset_starts
+    """The first start of a preset (gaitdrake.track.presets)."""
+    from gaitdrake.track.presets import preset_starts
 
     return preset_starts(name)[0]
 
 
 def parse_settings(items) -> dict:
     """["w_torque=0.01", ...] -> {"w_torque": 0.01}, typed as the TrackConfig field's default."""
-    from gaitdrake.track import TrackConfig
+    from gaitdrake.track.shooting import TrackConfig
 
     defaults = dataclasses.asdict(TrackConfig())
     out = {}
@@ -78,8 +78,8 @@ def parse_settings(items) -> dict:
 
 
 def short_problem(physics, methods, iterations: int) -> dict:
-    from gaitdrake import track as TR
-    from gaitdrake.skeleton import MARKERS
+    from gaitdrake.track import shooting as TR
+    from gaitdrake.body.skeleton import MARKERS
     from test_track import pd_motion, perturbed_guess
 
     truth = pd_motion(physics, 20)
@@ -107,17 +107,17 @@ TRIALS = (("bench", 1.75, 75.0, 1.2, 0), ("small", 1.60, 58.0, 1.0, 1), ("tall",
 
 
 def corpus_specs(k: int) -> list:
-    """The first trial of each of the first k subjects of the built-in corpus (gaitdrake.synth
+    """The first trial of each of the first k subjects of the built-in corpus (gaitdrake.data.synth
     corpus_plan: per-subject style offsets, asymmetry and trunk lean, which TRIALS lack)."""
-    from gaitdrake import synth
+    from gaitdrake.data import synth
 
-    plan = synth.corpus_plan(8, 2, 0)  # the built-in corpus (gaitdrake.synth.default_corpus)
+    plan = synth.corpus_plan(8, 2, 0)  # the built-in corpus (gaitdrake.data.synth.default_corpus)
     return [("corpus", it) for it in plan[::2][:k]]
 
 
 def cycle_problem(physics, methods, config_changes: dict, save_dir=None, spec=TRIALS[0]) -> dict:
-    from gaitdrake import synth
-    from gaitdrake import track as TR
+    from gaitdrake.data import synth
+    from gaitdrake.track import shooting as TR
 
     if spec[0] == "corpus":  # a corpus_plan item, generated as the corpus does (3 s, 100 Hz)
         it = spec[1]
@@ -134,7 +134,7 @@ def cycle_problem(physics, methods, config_changes: dict, save_dir=None, spec=TR
     for m in methods:
         t = time.perf_counter()
         if m == "own-body-best":  # every start of the own-body preset, the best fit kept
-            from gaitdrake.track_presets import preset_starts, track_best
+            from gaitdrake.track.presets import preset_starts, track_best
 
             configs = [dataclasses.replace(c, **config_changes) for c in preset_starts("own-body")]
             res = track_best(trial, configs, physics=physics(subject), cycles=1)
@@ -191,7 +191,7 @@ def main(argv=None) -> int:
     ap.add_argument("--corpus-trials", type=int, default=0, metavar="K",
                     help="also track the first trial of the first K built-in corpus subjects")
     args = ap.parse_args(argv)
-    from gaitdrake.physics import Physics
+    from gaitdrake.physics.bridge import Physics
 
     physics = Physics(workers=args.workers)
     result = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
@@ -207,7 +207,7 @@ def main(argv=None) -> int:
         bodies = {}
 
         def physics_for(subject):  # one Physics per body; the reference reuses the short one's
-            from gaitdrake.skeleton import Subject
+            from gaitdrake.body.skeleton import Subject
 
             key = (subject.height_m, subject.mass_kg)
             if key == (physics.subject.height_m, physics.subject.mass_kg):

@@ -324,6 +324,9 @@ def build() -> str:
 
 
 if __name__ == "__main__":
-    path = Path(__file__).with_name("skeleton.sdf")
-    path.write_text(build())
-    print(f"wrote {path}")
+    text = build()
+    # The original beside this script, and the copy shipped inside the package (the wheel's).
+    for path in (Path(__file__).with_name("skeleton.sdf"),
+                 Path(__file__).resolve().parent.parent / "gaitdrake" / "resources" / "skeleton.sdf"):
+        path.write_text(text)
+        print(f"wrote {path}")

@@ -1,7 +1,7 @@
 """Physics audit study: physics-VAE samples vs kinematic-baseline samples vs the data, one table.
 
 Every gait goes through the same marker route (IK on the subject-scaled skeleton, then the
-friction-cone contact QP, `gaitdrake.audit.audit_trial`), so the three are compared on equal terms;
+friction-cone contact QP, `gaitdrake.audit.core.audit_trial`), so the three are compared on equal terms;
 the physics samples are also audited with their simulator's own contact forces
 (`audit_rollout`), whose residual is ~0 by construction (a check of the pipeline).
 
@@ -30,7 +30,7 @@ COLUMNS = ("residual_force_peak_n", "residual_force_rms_n", "residual_moment_pea
 
 def crop(trial, frames: int):
     """The first `frames` frames of a Trial (force plates cut to the same duration)."""
-    from gaitdrake.records import ForcePlates
+    from gaitdrake.io.records import ForcePlates
 
     plates = trial.force_plates
     if plates is not None:
@@ -45,8 +45,8 @@ def crop(trial, frames: int):
 
 def marker_trial(p_WM: np.ndarray, rate_hz: float, height_m: float, mass_kg: float, name: str):
     """A Trial of model markers p_WM [T, 20, 3] (m)."""
-    from gaitdrake.records import Trial
-    from gaitdrake.skeleton import MARKERS
+    from gaitdrake.io.records import Trial
+    from gaitdrake.body.skeleton import MARKERS
 
     mask = np.isfinite(p_WM).all(axis=-1)
     return Trial(marker_names=MARKERS, p_WM=np.where(mask[..., None], p_WM, np.nan), mask=mask,
@@ -61,8 +61,8 @@ def default_condition(cfg) -> dict | None:
 
 
 def physics_samples(run, n, frames, seed, out):
-    from gaitdrake.evaluate import synthesize
-    from gaitdrake.records import Rollout
+    from gaitdrake.vae.evaluate import synthesize
+    from gaitdrake.io.records import Rollout
 
     paths = synthesize(run, n, out, frames=frames, seed=seed,
                        condition=default_condition(_cfg(run)))
@@ -73,7 +73,7 @@ def baseline_samples(run, n, frames, seed):
     """n prior samples of the kinematic baseline: [n, frames, 20, 3] (m), dt (s), cfg."""
     import torch
 
-    from gaitdrake.train import load_model
+    from gaitdrake.vae.train import load_model
 
     model, cfg, _ = load_model(run)
     if cfg.model.kind != "kinematic":
@@ -85,18 +85,18 @@ def baseline_samples(run, n, frames, seed):
 
 
 def _cfg(run):
-    from gaitdrake.train import load_model
+    from gaitdrake.vae.train import load_model
 
     return load_model(run)[1]
 
 
 def data_trials(files, physics_run, n, frames):
     if files:
-        from gaitdrake.mocap import read_trial
+        from gaitdrake.io.mocap import read_trial
 
         trials = [read_trial(f) for f in files]
     else:
-        from gaitdrake.train import load_data
+        from gaitdrake.vae.train import load_data
 
         trials = [p.trial for p in load_data(_cfg(physics_run))[2]]
     return [crop(t, frames) for t in trials[:n]]
@@ -140,7 +140,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=Path("runs/physics_audit"))
     args = ap.parse_args(argv)
 
-    from gaitdrake.audit import audit_rollout, audit_trial, write_report
+    from gaitdrake.audit.core import audit_rollout, audit_trial
+    from gaitdrake.audit.report import write_report
 
     args.out.mkdir(parents=True, exist_ok=True)
     rolls = physics_samples(args.physics, args.n, args.frames, args.seed, args.out / "physics_samples")

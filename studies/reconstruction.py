@@ -4,13 +4,13 @@ all trained by the same code on the same budget.
 
     python studies/reconstruction.py --config studies/configs/reconstruction.toml --out runs/reconstruction
 
-The config is a run config (gaitdrake.config tables) plus [[study.variants]], each with a `name`
+The config is a run config (gaitdrake.vae.config tables) plus [[study.variants]], each with a `name`
 and table overrides (e.g. model = {kind = "kinematic"}). Writes OUT/<variant>/ (a full run
 folder each), OUT/results.md (the table, with the training budget) and OUT/reconstruction.png.
 With --track-windows K, the first K test windows are also fitted by trajectory optimisation
-(gaitdrake.track), the lower bound of the physics VAE's error: the amortisation gap goes into
+(gaitdrake.track.shooting), the lower bound of the physics VAE's error: the amortisation gap goes into
 results.md and OUT/amortisation_gap.json. With --warm-start K, each physics variant is also
-trained warm-started (gaitdrake.warmstart: K training windows tracked, their torques imitated),
+trained warm-started (gaitdrake.vae.warmstart: K training windows tracked, their torques imitated),
 and results.md compares the two: seconds (tracking and imitation included) and iterations to
 reach the cold run's best validation RMSE, and OUT/warm_start.png plots validation RMSE against
 wall time.
@@ -39,7 +39,7 @@ def merge(base: dict, over: dict) -> dict:
 def variants(path: Path) -> list[tuple[str, object]]:
     """[(name, RunConfig)] of a study config file. `[study] base = "FILE.toml"` (relative to
     the study config) starts every variant from that run config, the file's own tables over it."""
-    from gaitdrake import config
+    from gaitdrake.vae import config
     from gaitdrake.errors import ConfigError
 
     d = tomllib.loads(path.read_text())
@@ -95,12 +95,12 @@ def warm_start_lines(out: Path, rows) -> list[str]:
     """results.md lines comparing each warm-started run with its cold twin, and the plot."""
     import matplotlib.pyplot as plt
 
-    from gaitdrake.records import read_metrics
+    from gaitdrake.io.records import read_metrics
 
     pairs = [(c, w) for c in rows for w in rows if w[0].startswith(c[0] + ", warm start")]
     if not pairs:
         return []
-    lines = ["", "## Warm start by imitating tracked torques (gaitdrake.warmstart)", "",
+    lines = ["", "## Warm start by imitating tracked torques (gaitdrake.vae.warmstart)", "",
              "| run | warm start s (tracking + imitation) | tracked RMSE (cm) | val RMSE after "
              "imitation (cm) | val RMSE after epoch 1 (cm) | best val RMSE (cm) | test RMSE (cm) | "
              "s to reach the cold best | iterations to reach it |",
@@ -139,14 +139,14 @@ def slug(name: str) -> str:
 
 def amortisation_gap(run_dir: Path, k: int) -> dict:
     """RMSE (cm) of the trained VAE (posterior mean) and of trajectory optimisation
-    (gaitdrake.track.track_markers) on the same first k test windows of the run's data."""
+    (gaitdrake.track.shooting.track_markers) on the same first k test windows of the run's data."""
     import torch
     from torch.utils.data import Subset
 
-    from gaitdrake.evaluate import evaluate_windows
-    from gaitdrake.skeleton import MARKERS
-    from gaitdrake.track import track_markers
-    from gaitdrake.train import Dist, load_data, load_model, make_physics, windows
+    from gaitdrake.vae.evaluate import evaluate_windows
+    from gaitdrake.body.skeleton import MARKERS
+    from gaitdrake.track.shooting import track_markers
+    from gaitdrake.vae.train import Dist, load_data, load_model, make_physics, windows
 
     model, cfg, _ = load_model(run_dir)
     test = load_data(cfg)[2]
@@ -173,17 +173,17 @@ def main(argv=None) -> int:
     p.add_argument("--only", nargs="*", help="run only these variants (names)")
     p.add_argument("--track-windows", type=int, default=0, metavar="K",
                    help="also track the first K test windows by trajectory optimisation "
-                        "(gaitdrake.track; minutes per window) and report the amortisation gap")
+                        "(gaitdrake.track.shooting; minutes per window) and report the amortisation gap")
     p.add_argument("--warm-start", type=int, default=0, metavar="K",
                    help="also train each physics variant warm-started from K tracked training "
-                        "windows (gaitdrake.warmstart) and compare training time")
+                        "windows (gaitdrake.vae.warmstart) and compare training time")
     args = p.parse_args(argv)
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from gaitdrake.train import train
+    from gaitdrake.vae.train import train
 
     args.out.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -219,7 +219,7 @@ def main(argv=None) -> int:
     physics_rows = [(name, cfg) for name, cfg, _ in rows if cfg.model.kind == "physics"]
     if args.track_windows > 0 and physics_rows:
         name, _ = physics_rows[0]
-        from gaitdrake.track import TrackConfig
+        from gaitdrake.track.shooting import TrackConfig
 
         gap_path = args.out / "amortisation_gap.json"
         gap = json.loads(gap_path.read_text()) if gap_path.exists() else None
@@ -232,7 +232,7 @@ def main(argv=None) -> int:
         lines += ["", f"Amortisation gap ({name}, first {len(gap['vae_rmse_cm'])} test windows): "
                   f"VAE {np.mean(gap['vae_rmse_cm']):.2f} cm vs per-window trajectory "
                   f"optimisation {np.mean(gap['track_rmse_cm']):.2f} cm "
-                  f"({np.mean(gap['track_seconds']):.0f} s per window; gaitdrake.track defaults)."]
+                  f"({np.mean(gap['track_seconds']):.0f} s per window; gaitdrake.track.shooting defaults)."]
     lines += warm_start_lines(args.out, rows)
     (args.out / "results.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

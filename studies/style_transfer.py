@@ -70,8 +70,8 @@ def main(argv=None) -> int:
     import matplotlib.pyplot as plt
     import torch
 
-    from gaitdrake import config
-    from gaitdrake.train import Dist, collate, load_data, load_model, make_physics, train, windows
+    from gaitdrake.vae import config
+    from gaitdrake.vae.train import Dist, collate, load_data, load_model, make_physics, train, windows
 
     d = tomllib.loads(args.config.read_text())
     study = d.pop("study", {})

@@ -3,6 +3,6 @@ import pytest
 
 @pytest.fixture(scope="session")
 def skeleton():
-    from gaitdrake.skeleton import load
+    from gaitdrake.body.skeleton import load
 
     return load()

@@ -3,7 +3,7 @@ from pathlib import Path
 
 import pytest
 
-from gaitdrake import config as C
+from gaitdrake.vae import config as C
 
 CONFIGS = Path(__file__).resolve().parent.parent / "studies" / "configs"
 

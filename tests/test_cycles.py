@@ -5,10 +5,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from gaitdrake import cycles as C
+from gaitdrake.data import cycles as C
 from gaitdrake.errors import DataError
-from gaitdrake.records import GaitEvent, Trial
-from gaitdrake.skeleton import MARKERS
+from gaitdrake.io.records import GaitEvent, Trial
+from gaitdrake.body.skeleton import MARKERS
 
 
 def analytic_trial(*, f_stride=0.9, speed=1.2, rate=100.0, seconds=5.0, amp=0.3, seed=0,

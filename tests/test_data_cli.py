@@ -9,9 +9,13 @@ import types
 import numpy as np
 import pytest
 
-from gaitdrake import cli, mocap
-from gaitdrake.records import ForcePlates
-from gaitdrake.skeleton import MARKERS
+from gaitdrake.cli import main as cli
+
+from gaitdrake.io import mocap
+from gaitdrake.io.c3d import write_c3d
+from gaitdrake.io.trc import write_trc
+from gaitdrake.io.records import ForcePlates
+from gaitdrake.body.skeleton import MARKERS
 from test_mocap import compass_walk, make_trial, raw_c3d
 
 
@@ -30,7 +34,7 @@ def good_c3d(tmp_path, walk):
     cop = np.tile([0.6, 0.1, 0.0], (Ta, 1))
     plates = ForcePlates(grf=grf[None], cop=cop[None], free_moment=np.zeros((1, Ta)), rate_hz=1000.0)
     tr = make_trial(p, events, mask, height_m=1.8, mass_kg=80.0, subject="Sam", force_plates=plates)
-    return mocap.write_c3d(tmp_path / "good.c3d", tr, subject_prefix="Sam")
+    return write_c3d(tmp_path / "good.c3d", tr, subject_prefix="Sam")
 
 
 def run(capsys, *argv):
@@ -90,7 +94,7 @@ def _analog_rate_patched(path, old: float, new: float):
 
 def _bad_inputs(tmp_path, walk):
     p, _ = walk
-    good = mocap.write_c3d(tmp_path / "g.c3d", make_trial(p))
+    good = write_c3d(tmp_path / "g.c3d", make_trial(p))
     data = good.read_bytes()
     trunc = tmp_path / "truncated.c3d"
     trunc.write_bytes(data[: len(data) // 2 + 100])
@@ -99,7 +103,7 @@ def _bad_inputs(tmp_path, walk):
     wrong = tmp_path / "trial.txt"
     wrong.write_text("1 2 3\n")
     zero = tmp_path / "zero.trc"
-    lines = mocap.write_trc(tmp_path / "z.trc", make_trial(p[:3])).read_text().splitlines()[:6]
+    lines = write_trc(tmp_path / "z.trc", make_trial(p[:3])).read_text().splitlines()[:6]
     zero.write_text("\n".join(lines) + "\n")
     nomap = raw_c3d(tmp_path / "nomap.c3d", [f"M{i}" for i in range(5)], p[:, :5] * 1000.0)
     Ta = p.shape[0] * 10
@@ -111,7 +115,7 @@ def _bad_inputs(tmp_path, walk):
                           ("FORCE_PLATFORM", "ORIGIN", np.zeros((3, 1))),
                           ("FORCE_PLATFORM", "CHANNEL", np.arange(1.0, 7.0)[:, None])])
     _analog_rate_patched(ana, 1000.0, 1234.0)
-    trc = mocap.write_trc(tmp_path / "rate.trc", make_trial(p[:30]))
+    trc = write_trc(tmp_path / "rate.trc", make_trial(p[:30]))
     t = trc.read_text().splitlines()
     t[2] = t[2].replace("100\t100", "60\t60", 1)
     trc.write_text("\n".join(t) + "\n")
@@ -141,7 +145,7 @@ def test_all_gap_marker_reported_not_fatal(capsys, tmp_path, walk):
     p, _ = walk
     mask = np.ones(p.shape[:2], bool)
     mask[:, MARKERS.index("STRN")] = False
-    f = mocap.write_c3d(tmp_path / "strn.c3d", make_trial(p, mask=mask))
+    f = write_c3d(tmp_path / "strn.c3d", make_trial(p, mask=mask))
     rc, out, _ = run(capsys, "data", "inspect", str(f), "--json")
     d = json.loads(out)
     assert rc == 0 and d["all_gap_markers"] == ["STRN"] and d["gaps"]["STRN"] == 1.0
@@ -155,7 +159,7 @@ def test_synth_calls_generate_corpus(capsys, tmp_path, monkeypatch):
         calls.append((str(out_dir), subjects, trials, seed))
         return [tmp_path / f"t{i}.c3d" for i in range(subjects * trials)]
 
-    monkeypatch.setitem(sys.modules, "gaitdrake.synth",
+    monkeypatch.setitem(sys.modules, "gaitdrake.data.synth",
                         types.SimpleNamespace(generate_corpus=generate_corpus))
     rc, out, _ = run(capsys, "data", "synth", "--out", str(tmp_path), "--subjects", "3",
                      "--trials", "2", "--seed", "9")
@@ -182,9 +186,9 @@ def test_inspect_lencioni_file_lists_its_walking_trials(capsys, tmp_path, walk):
 
 def test_inspect_directory_reports_bad_files_and_fails(capsys, tmp_path, walk):
     p, _ = walk
-    mocap.write_c3d(tmp_path / "a.c3d", make_trial(p))
+    write_c3d(tmp_path / "a.c3d", make_trial(p))
     (tmp_path / "b.c3d").write_bytes(b"junk" * 100)
-    mocap.write_trc(tmp_path / "c.trc", make_trial(p))
+    write_trc(tmp_path / "c.trc", make_trial(p))
     rc, out, err = run(capsys, "data", "inspect", str(tmp_path), "--json")
     d = json.loads(out)
     assert rc == 2 and [t["path"].rsplit("/", 1)[1] for t in d["trials"]] == ["a.c3d", "c.trc"]

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import torch
 
-from gaitdrake import dataset as D
+from gaitdrake.data import dataset as D
 from gaitdrake.errors import DataError
-from gaitdrake.skeleton import MARKERS
+from gaitdrake.body.skeleton import MARKERS
 
 from test_cycles import analytic_trial
 

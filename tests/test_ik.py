@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from gaitdrake.errors import DataError
-from gaitdrake.ik import solve_ik, trial_ik
-from gaitdrake.records import Trial
-from gaitdrake.skeleton import MARKERS, MarkerKinematics
+from gaitdrake.body.ik import solve_ik, trial_ik
+from gaitdrake.io.records import Trial
+from gaitdrake.body.skeleton import MARKERS, MarkerKinematics
 
 
 def motion(sk, T=30, rate=100.0, seed=0):

@@ -1,4 +1,4 @@
-"""Readers, writers, frames, mapping and treadmill conversion (gaitdrake.mocap, .c3d, .trc, .lencioni).
+"""Readers, writers, frames, mapping and treadmill conversion (gaitdrake.io.mocap, .c3d, .trc, .lencioni).
 
 Reference trials are a compass-like gait made with the skeleton's own marker FK: the stance
 ankle is held fixed in the world, so the stance foot really is stationary (what the treadmill
@@ -9,10 +9,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gaitdrake import mocap
+from gaitdrake.io import mocap
+from gaitdrake.io.c3d import write_c3d
+from gaitdrake.io.trc import write_trc
+from gaitdrake.data.inspect import inspect
 from gaitdrake.errors import DataError
-from gaitdrake.records import ForcePlates, GaitEvent, Trial
-from gaitdrake.skeleton import MARKERS, MarkerKinematics
+from gaitdrake.io.records import ForcePlates, GaitEvent, Trial
+from gaitdrake.body.skeleton import MARKERS, MarkerKinematics
 
 STEP_S = 0.55
 RATE = 100.0
@@ -68,7 +71,7 @@ def test_c3d_round_trip_mm_prefix_gaps_events(tmp_path, walk):
     mask[40:55, MARKERS.index("RPSI")] = False
     mask[200:, MARKERS.index("LTOE")] = False
     tr = make_trial(p, events, mask, height_m=1.68, mass_kg=61.5, subject="Ann")
-    f = mocap.write_c3d(tmp_path / "a.c3d", tr, subject_prefix="Ann", first_frame=251)
+    f = write_c3d(tmp_path / "a.c3d", tr, subject_prefix="Ann", first_frame=251)
 
     import ezc3d  # what is in the file: mm, prefixed labels, zeros + residual -1 at gaps
     c = ezc3d.c3d(str(f))
@@ -95,8 +98,8 @@ def test_c3d_round_trip_mm_prefix_gaps_events(tmp_path, walk):
 def test_c3d_metres_file_reads_identically(tmp_path, walk):
     p, _ = walk
     tr = make_trial(p)
-    a = mocap.read_trial(mocap.write_c3d(tmp_path / "mm.c3d", tr, units="mm"))
-    b = mocap.read_trial(mocap.write_c3d(tmp_path / "m.c3d", tr, units="m"))
+    a = mocap.read_trial(write_c3d(tmp_path / "mm.c3d", tr, units="mm"))
+    b = mocap.read_trial(write_c3d(tmp_path / "m.c3d", tr, units="m"))
     np.testing.assert_allclose(a.p_WM, b.p_WM, atol=1e-6)
     np.testing.assert_allclose(b.p_WM, p, atol=1e-6)
     assert any("units: m in the file, no conversion" in n for n in b.notes)
@@ -181,7 +184,7 @@ def test_force_plate_writer_round_trip(tmp_path, walk):
     free[:30] = 0.0
     plates = ForcePlates(grf=grf[None], cop=cop[None], free_moment=free[None], rate_hz=1000.0)
     tr = make_trial(p, force_plates=plates)
-    f = mocap.write_c3d(tmp_path / "w.c3d", tr)
+    f = write_c3d(tmp_path / "w.c3d", tr)
     back = mocap.read_trial(f).force_plates
     import ezc3d  # ezc3d's own type-2 computation is an independent reference for the file
     ref = ezc3d.c3d(str(f), extract_forceplat_data=True)["data"]["platform"][0]
@@ -205,7 +208,7 @@ Y_UP_WALK_MINUS_Z = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, 0.0, 0.0
 def test_axes_detected_in_y_up_lab(tmp_path, walk):
     p, _ = walk
     assert np.isclose(np.linalg.det(Y_UP_WALK_MINUS_Z), 1.0)
-    f = mocap.write_trc(tmp_path / "yup.trc", lab_trial(p, Y_UP_WALK_MINUS_Z))
+    f = write_trc(tmp_path / "yup.trc", lab_trial(p, Y_UP_WALK_MINUS_Z))
     tr = mocap.read_trial(f)
     np.testing.assert_allclose(tr.p_WM, p, atol=2e-6)
     assert any("vertical axis: lab +Y (detected)" in n for n in tr.notes)
@@ -221,7 +224,7 @@ def test_diagonal_walkway_is_not_snapped(tmp_path, walk):
     p, _ = walk
     a = np.radians(30.0)
     Rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1.0]])
-    tr = mocap.read_trial(mocap.write_c3d(tmp_path / "d.c3d", lab_trial(p, Rz)))
+    tr = mocap.read_trial(write_c3d(tmp_path / "d.c3d", lab_trial(p, Rz)))
     np.testing.assert_allclose(tr.p_WM, p, atol=1e-5)
 
 
@@ -232,9 +235,9 @@ def test_treadmill_conversion(tmp_path, walk, R_LM):
     t = np.arange(p.shape[0]) / RATE
     on_belt = p.copy()
     on_belt[..., 0] -= belt * t[:, None]  # what a lab sees when the ground moves backwards
-    f = mocap.write_c3d(tmp_path / "tm.c3d", lab_trial(on_belt, R_LM, events))
+    f = write_c3d(tmp_path / "tm.c3d", lab_trial(on_belt, R_LM, events))
     est = mocap.read_trial(f)
-    info = mocap.inspect(f)
+    info = inspect(f)
     assert info["treadmill"]["detected"] and info["treadmill"]["belt_speed_source"] == "estimated"
     assert info["treadmill"]["belt_speed_m_s"] == pytest.approx(belt, abs=2e-3)
     np.testing.assert_allclose(est.p_WM[..., 1:], p[..., 1:], atol=1e-5)
@@ -254,7 +257,7 @@ def test_treadmill_belt_speed_estimate_with_marker_noise(tmp_path, skeleton):
     t = np.arange(p.shape[0]) / RATE
     lab = p - belt * t[:, None, None] * np.array([1.0, 0.0, 0.0])
     lab = lab + np.random.default_rng(7).normal(0.0, 1e-3, lab.shape)  # 1 mm marker noise
-    info = mocap.inspect(mocap.write_c3d(tmp_path / "n.c3d", make_trial(lab)))
+    info = inspect(write_c3d(tmp_path / "n.c3d", make_trial(lab)))
     assert info["treadmill"]["detected"] and info["axes"]["forward"] == "+X"
     assert info["treadmill"]["belt_speed_m_s"] == pytest.approx(belt, rel=0.01)
 
@@ -262,7 +265,7 @@ def test_treadmill_belt_speed_estimate_with_marker_noise(tmp_path, skeleton):
 def test_static_trial_is_not_a_treadmill(tmp_path, skeleton):
     p0 = MarkerKinematics(skeleton).positions(skeleton.standing_q())
     p = np.repeat(p0[None], 100, axis=0) + np.random.default_rng(0).normal(0, 5e-4, (100, 20, 3))
-    info = mocap.inspect(mocap.write_c3d(tmp_path / "static.c3d", make_trial(p)))
+    info = inspect(write_c3d(tmp_path / "static.c3d", make_trial(p)))
     assert info["treadmill"] == {"detected": False, "belt_speed_m_s": None, "belt_speed_source": None}
     assert any("static trial" in n for n in info["notes"])
 
@@ -277,7 +280,7 @@ def test_non_marker_channels_excluded_and_counted(tmp_path, walk):
                 params=[("POINT", "ANGLES", ["Ann:LKneeAngles"]), ("POINT", "FORCES", ["Ann:LGRF"])])
     tr = mocap.read_trial(f)
     assert tr.marker_names == MARKERS
-    info = mocap.inspect(f)
+    info = inspect(f)
     assert info["excluded_channels"] == {"angles": 1, "moments": 1, "virtual": 2, "unlabelled": 1,
                                          "forces": 1}
     assert info["extra_markers"] == ["Ann:LMED"]
@@ -307,8 +310,8 @@ def test_all_gap_marker_is_masked_and_reported(tmp_path, walk):
     p, _ = walk
     mask = np.ones(p.shape[:2], bool)
     mask[:, MARKERS.index("T10")] = False
-    f = mocap.write_c3d(tmp_path / "g.c3d", make_trial(p, mask=mask))
-    info = mocap.inspect(f)
+    f = write_c3d(tmp_path / "g.c3d", make_trial(p, mask=mask))
+    info = inspect(f)
     assert info["all_gap_markers"] == ["T10"] and info["gaps"]["T10"] == 1.0
     assert "T10" in info["markers"]
     with pytest.raises(DataError, match=r"g\.c3d: required marker\(s\) missing: T10.*never measured"):
@@ -322,7 +325,7 @@ def test_trc_round_trip_and_gaps(tmp_path, walk):
     mask[-3:, -1] = False  # trailing blank fields at the end of a row
     tr = make_trial(p, mask=mask)
     for units in ("mm", "m"):
-        f = mocap.write_trc(tmp_path / f"a_{units}.trc", tr, units=units)
+        f = write_trc(tmp_path / f"a_{units}.trc", tr, units=units)
         back = mocap.read_trial(f)
         np.testing.assert_array_equal(back.mask, mask)
         np.testing.assert_allclose(back.p_WM[mask], p[mask], atol=1e-8)
@@ -336,7 +339,7 @@ def test_trc_round_trip_and_gaps(tmp_path, walk):
 
 def test_trc_rate_inconsistent_with_time(tmp_path, walk):
     p, _ = walk
-    f = mocap.write_trc(tmp_path / "r.trc", make_trial(p[:20]))
+    f = write_trc(tmp_path / "r.trc", make_trial(p[:20]))
     lines = f.read_text().splitlines()
     lines[2] = lines[2].replace("100\t100", "120\t120", 1)
     f.write_text("\n".join(lines) + "\n")
@@ -420,8 +423,8 @@ def test_lencioni_tolerant_case_and_explicit_errors(tmp_path, walk):
 def test_read_trials_directory_sorted(tmp_path, walk):
     p, _ = walk
     tr = make_trial(p[:50])
-    mocap.write_trc(tmp_path / "b.trc", tr)
-    mocap.write_c3d(tmp_path / "a.c3d", tr)
+    write_trc(tmp_path / "b.trc", tr)
+    write_c3d(tmp_path / "a.c3d", tr)
     (tmp_path / "readme.txt").write_text("not data")
     got = mocap.read_trials(tmp_path)
     assert [t.source.rsplit("/", 1)[1] for t in got] == ["a.c3d", "b.trc"]

@@ -1,4 +1,4 @@
-"""gaitdrake.model and gaitdrake.loss: shapes and masks, a valid initializer for any z, bounded
+"""gaitdrake.vae.model and gaitdrake.vae.loss: shapes and masks, a valid initializer for any z, bounded
 torques, the lowest-foot-point gradient against finite differences, the likelihood and KL
 against scipy / torch.distributions."""
 import math
@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from gaitdrake.loss import gaussian_nll, kl_normal, rmse_cm
-from gaitdrake.model import GaitVAE, ModelConfig, _LowestFootPoint
-from gaitdrake.records import Trial
-from gaitdrake.skeleton import MARKERS, MarkerKinematics
+from gaitdrake.vae.loss import gaussian_nll, kl_normal, rmse_cm
+from gaitdrake.vae.model import GaitVAE, ModelConfig, _LowestFootPoint
+from gaitdrake.io.records import Trial
+from gaitdrake.body.skeleton import MARKERS, MarkerKinematics
 
 TINY = dict(z_dim=4, d_model=16, n_heads=2, n_layers=1, d_ff=32, hidden=16, depth=1)
 
@@ -160,7 +160,7 @@ def test_pd_controller_holds_standing_at_init(skeleton):
 def test_gait_clock_runs_at_the_requested_cadence():
     """clock = "cadence": f = cadence / 120 Hz whatever z; the harmonics are those of
     φ₀ + 2π f t; the latent clock starts at clock_cadence and stays within its ±35 % band."""
-    from gaitdrake.model import GaitClock
+    from gaitdrake.vae.model import GaitClock
 
     cfg = ModelConfig(clock="cadence", condition=("cadence",), condition_mean=(110.0,),
                       condition_scale=(10.0,), clock_harmonics=2, **TINY)
@@ -182,7 +182,7 @@ def test_gait_clock_runs_at_the_requested_cadence():
 
 
 def test_clock_config_is_validated():
-    from gaitdrake import config as C
+    from gaitdrake.vae import config as C
 
     base = {"model": {"kind": "physics", **TINY}, "train": {"stages": [{"length": 8, "epochs": 1}]}}
     with pytest.raises(C.ConfigError, match="model.clock"):
@@ -207,7 +207,7 @@ def test_gaussian_nll_and_kl_against_references():
 
 
 def test_physics_decode_shapes(skeleton):
-    from gaitdrake.physics import Physics
+    from gaitdrake.physics.bridge import Physics
 
     torch.manual_seed(0)
     model = GaitVAE(ModelConfig(kind="physics", **TINY), skeleton)
@@ -224,9 +224,9 @@ def test_physics_decode_shapes(skeleton):
 def test_vgrf_regulariser_is_the_squared_excess_over_the_threshold(skeleton):
     """A centre of mass on a parabola of vertical acceleration a has F_z = m (g + a); the
     penalty is relu(1 + a/g − vgrf_max)², zero below the threshold, and its gradient flows."""
-    from gaitdrake.loss import regularisers
-    from gaitdrake.model import Decoded
-    from gaitdrake.skeleton import GRAVITY
+    from gaitdrake.vae.loss import regularisers
+    from gaitdrake.vae.model import Decoded
+    from gaitdrake.body.skeleton import GRAVITY
 
     dt, T = skeleton.dt, 12
     t = torch.arange(T, dtype=torch.float64) * dt
@@ -246,9 +246,9 @@ def test_vgrf_regulariser_is_the_squared_excess_over_the_threshold(skeleton):
 def test_learned_noise_converges_to_the_residual_scale(skeleton):
     """learn_sigma: minimising the loss over log σ alone gives σ² = mean squared residual of the
     valid entries (the Gaussian maximum-likelihood estimate), for x and ẋ separately."""
-    from gaitdrake.config import LossConfig
-    from gaitdrake.loss import LearnedNoise, elbo_loss
-    from gaitdrake.model import Decoded
+    from gaitdrake.vae.config import LossConfig
+    from gaitdrake.vae.loss import LearnedNoise, elbo_loss
+    from gaitdrake.vae.model import Decoded
 
     b = random_batch(B=3, T=8, seed=4, drop=0.3)
     g = torch.Generator().manual_seed(9)

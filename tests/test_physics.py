@@ -14,8 +14,8 @@ import pytest
 import torch
 
 from gaitdrake.errors import DivergenceError
-from gaitdrake.physics import Physics
-from gaitdrake.skeleton import GRAVITY, MarkerKinematics
+from gaitdrake.physics.bridge import Physics
+from gaitdrake.body.skeleton import GRAVITY, MarkerKinematics
 
 MU = 0.8
 
@@ -302,7 +302,7 @@ def test_markers_equal_marker_kinematics_and_gradcheck(physics):
 
 
 def test_centre_of_mass_equals_drake_and_gradcheck(physics):
-    from gaitdrake.skeleton import center_of_mass
+    from gaitdrake.body.skeleton import center_of_mass
 
     sk = physics.skeleton
     rng = np.random.default_rng(8)
@@ -318,7 +318,7 @@ def test_centre_of_mass_equals_drake_and_gradcheck(physics):
 def test_vertical_grf_from_the_centre_of_mass_equals_contact_forces(physics):
     """A 3 cm drop onto both feet with damped joints: the landing's peak is several body
     weights; the loss's COM estimate must follow the simulator's summed normal forces."""
-    from gaitdrake.loss import vgrf_bw
+    from gaitdrake.vae.loss import vgrf_bw
 
     sk = physics.skeleton
     L = sk.layout
@@ -387,7 +387,7 @@ def test_ctrl_c_leaves_no_worker_behind(tmp_path):
     script = tmp_path / "run.py"
     script.write_text(textwrap.dedent("""
         import sys, numpy as np, torch
-        from gaitdrake.physics import Physics
+        from gaitdrake.physics.bridge import Physics
         ph = Physics(workers=3)
         print(*ph.worker_pids, flush=True)
         x = torch.tensor(np.tile(ph.skeleton.standing_x(), (4, 1)), requires_grad=True)
@@ -429,7 +429,7 @@ def test_gradient_and_double_paths_agree_and_float32_is_cast(physics):
 def test_interpreter_exit_without_close_leaves_no_worker_behind(tmp_path):
     script = tmp_path / "leave.py"
     script.write_text(textwrap.dedent("""
-        from gaitdrake.physics import Physics
+        from gaitdrake.physics.bridge import Physics
         ph = Physics(workers=3)
         print(*ph.worker_pids, flush=True)
         KEEP = [ph]  # still referenced at exit: the atexit hook (or EOF on their pipes) stops them

@@ -1,4 +1,4 @@
-"""Pipelined step Jacobians (gaitdrake.pipeline): a rollout's values and gradients equal the
+"""Pipelined step Jacobians (gaitdrake.physics.pipeline): a rollout's values and gradients equal the
 in-process eager ones bit for bit, whoever computes each Jacobian; unused jobs are dropped;
 failures reach the caller."""
 import gc
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from gaitdrake.physics import Physics
+from gaitdrake.physics.bridge import Physics
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from gaitdrake.errors import DataError
-from gaitdrake.records import ForcePlates, GaitEvent, Rollout, Trial
+from gaitdrake.io.records import ForcePlates, GaitEvent, Rollout, Trial
 
 N_STEPS = 40
 
@@ -43,7 +43,7 @@ def _simulate(skeleton, n_steps: int, kp: float = 3000.0):
 
 @pytest.fixture(scope="module")
 def standing(skeleton):
-    from gaitdrake.skeleton import MARKERS, MarkerKinematics
+    from gaitdrake.body.skeleton import MARKERS, MarkerKinematics
 
     x, u, f, p = _simulate(skeleton, N_STEPS)
     mk = MarkerKinematics(skeleton)
@@ -58,7 +58,7 @@ def standing(skeleton):
 @pytest.fixture(scope="module")
 def flight(skeleton):
     """Thrown upward: no sphere touches the ground in any step."""
-    from gaitdrake.skeleton import MARKERS, MarkerKinematics
+    from gaitdrake.body.skeleton import MARKERS, MarkerKinematics
 
     T = 12
     x = np.repeat(skeleton.standing_x()[None], T + 1, axis=0)
@@ -72,7 +72,7 @@ def flight(skeleton):
 
 @pytest.fixture(scope="module")
 def recorded(standing, flight, tmp_path_factory):
-    from gaitdrake.recording import read_recording, record_rollouts
+    from gaitdrake.viz.recording import read_recording, record_rollouts
 
     path = tmp_path_factory.mktemp("rec") / "two.rrd"
     losses = {"elbo": np.array([5.0, 4.0, 3.5, np.nan, 3.0]), "kl": np.arange(5.0),
@@ -128,7 +128,7 @@ def test_entities_timeline_and_blueprint(recorded, standing, skeleton):
 
 
 def test_rerun_cli_verifies_the_recordings(recorded, tmp_path):
-    from gaitdrake.recording import record_trial
+    from gaitdrake.viz.recording import record_trial
 
     trial_path = record_trial(tmp_path / "trial.rrd", _trial())
     for path in (recorded[0], trial_path):
@@ -246,7 +246,7 @@ def test_joint_series_and_losses(recorded, standing, skeleton):
     angles = np.array(ents["plots/stand/joint_angles/ankle_dorsiflexion_l"].columns["Scalars:scalars"])
     np.testing.assert_allclose(angles.ravel(), np.degrees(standing.x[:, j]), rtol=1e-9)
     tau = np.array(ents["plots/stand/joint_torques/knee_flexion_r"].columns["Scalars:scalars"])
-    from gaitdrake.skeleton import JOINTS
+    from gaitdrake.body.skeleton import JOINTS
     np.testing.assert_allclose(tau.ravel(), standing.u[:, JOINTS.index("knee_flexion_r")], rtol=1e-9)
     elbo = ents["training/elbo"]
     np.testing.assert_array_equal(elbo.times["iteration"], np.arange(5))
@@ -279,7 +279,7 @@ def _trial():
 
 
 def test_trial_recording(tmp_path):
-    from gaitdrake.recording import INTERPOLATED_RGB, read_recording, record_trial
+    from gaitdrake.viz.recording import INTERPOLATED_RGB, read_recording, record_trial
 
     trial = _trial()
     ents = read_recording(record_trial(tmp_path / "t.rrd", trial, name="walk 1"))
@@ -305,7 +305,7 @@ def test_trial_recording(tmp_path):
 
 
 def test_bad_paths_and_inputs_give_clear_errors(tmp_path, standing):
-    from gaitdrake.recording import read_recording, record_rollouts
+    from gaitdrake.viz.recording import read_recording, record_rollouts
 
     with pytest.raises(DataError, match="does not exist"):
         record_rollouts(tmp_path / "nowhere" / "x.rrd", [standing])
@@ -335,8 +335,8 @@ def test_bad_paths_and_inputs_give_clear_errors(tmp_path, standing):
 def test_view_cli_rollout_and_run_folder(tmp_path, standing, flight, capsys):
     import os
 
-    from gaitdrake.cli import main
-    from gaitdrake.recording import read_recording
+    from gaitdrake.cli.main import main
+    from gaitdrake.viz.recording import read_recording
 
     npz = standing.save(tmp_path / "stand.npz")
     assert main(["view", str(npz)]) == 0
@@ -372,10 +372,10 @@ def test_view_cli_rollout_and_run_folder(tmp_path, standing, flight, capsys):
 
 
 def test_view_cli_trc_trial(tmp_path, standing):
-    from gaitdrake.cli import main
-    from gaitdrake.mocap import read_trial
-    from gaitdrake.recording import read_recording
-    from gaitdrake.trc import write_trc
+    from gaitdrake.cli.main import main
+    from gaitdrake.io.mocap import read_trial
+    from gaitdrake.viz.recording import read_recording
+    from gaitdrake.io.trc import write_trc
 
     p = standing.markers.copy()
     p[..., 0] += 1.2 * standing.times()[:, None]  # walking pace, so the reader finds +X
@@ -406,7 +406,7 @@ def test_view_cli_trc_trial(tmp_path, standing):
     (["view", "{tmp}/stand.npz", "--out", "{tmp}/no/dir/x.rrd"], "does not exist"),
 ])
 def test_view_cli_bad_paths_exit_2(tmp_path, standing, capsys, args, message):
-    from gaitdrake.cli import main
+    from gaitdrake.cli.main import main
 
     import os
 
@@ -421,7 +421,7 @@ def test_view_cli_bad_paths_exit_2(tmp_path, standing, capsys, args, message):
 
 
 def test_view_cli_process_exits_2_without_traceback(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "gaitdrake.cli", "view", str(tmp_path / "gone.c3d")],
+    proc = subprocess.run([sys.executable, "-m", "gaitdrake.cli.main", "view", str(tmp_path / "gone.c3d")],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
     assert "gone.c3d: no such file" in proc.stderr and "Traceback" not in proc.stderr
@@ -430,7 +430,7 @@ def test_view_cli_process_exits_2_without_traceback(tmp_path):
 def test_stick_figure_png(tmp_path, standing, skeleton):
     import matplotlib.image as mpimg
 
-    from gaitdrake.stickfigure import stick_figure_png
+    from gaitdrake.viz.stickfigure import stick_figure_png
 
     x = standing.x.copy()  # swing the left leg forward so it does not hide behind the right
     x[:, skeleton.layout.q_index("hip_flexion_l")] = 0.5

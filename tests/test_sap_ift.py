@@ -1,12 +1,12 @@
-"""The implicit-function Jacobian of a SAP step (gaitdrake.sap_ift, gaitdrake.tree_derivatives)
+"""The implicit-function Jacobian of a SAP step (gaitdrake.physics.sap_ift, gaitdrake.physics.tree_derivatives)
 against Drake's AutoDiffXd: its rigid-body pieces one by one, and the whole Jacobian in contact,
 near joint limits, in flight, at 5 and 20 ms, and where it must fall back."""
 import numpy as np
 import pytest
 
-from gaitdrake.engine import Engine
-from gaitdrake.skeleton import BASE_JOINT, Subject
-from gaitdrake.tree_derivatives import TreeDerivatives, rpy_maps
+from gaitdrake.physics.engine import Engine
+from gaitdrake.body.skeleton import BASE_JOINT, Subject
+from gaitdrake.physics.tree_derivatives import TreeDerivatives, rpy_maps
 
 S = Subject()
 
@@ -185,7 +185,7 @@ def test_foot_on_foot_contact_falls_back_to_autodiff(engines):
 def test_cone_projection_derivatives_equal_central_differences():
     """project_cones in each region (stiction, sliding, separation): γ against the closed form
     of the R-norm projection, ∂γ/∂y and ∂γ/∂μ̂ against central differences."""
-    from gaitdrake.sap_ift import project_cones
+    from gaitdrake.physics.sap_ift import project_cones
 
     mu = np.full(3, 0.8)
     Rt, Rn = np.full(3, 2e-4), np.full(3, 2e-2)

@@ -7,7 +7,7 @@ import pytest
 import torch
 from scipy.optimize import lsq_linear
 
-from gaitdrake import scaling as S
+from gaitdrake.body import scaling as S
 from gaitdrake.errors import ConfigError, DataError
 
 
@@ -197,7 +197,7 @@ def test_drake_program_built_once_and_reused():
 
 
 def test_import_builds_nothing():
-    code = ("import sys, gaitdrake.scaling as s; "
+    code = ("import sys, gaitdrake.body.scaling as s; "
             "assert s._DRAKE_QP is None; assert 'pydrake.solvers' not in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True)
 

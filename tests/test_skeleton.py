@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gaitdrake import skeleton as S
+from gaitdrake.body import skeleton as S
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -103,7 +103,7 @@ def test_marker_jacobian_matches_central_differences(skeleton):
 
 
 def test_standing_pose_held_by_joint_pd_for_two_seconds(skeleton):
-    from gaitdrake.demo import simulate_hold
+    from gaitdrake.cli.demo import simulate_hold
 
     run = simulate_hold(skeleton, 2.0, kp=3000.0)
     L = skeleton.layout
@@ -116,7 +116,7 @@ def test_standing_pose_held_by_joint_pd_for_two_seconds(skeleton):
 
 
 def test_passive_model_collapses(skeleton):
-    from gaitdrake.demo import simulate_hold
+    from gaitdrake.cli.demo import simulate_hold
 
     run = simulate_hold(skeleton, 1.5, kp=0.0)
     z = skeleton.layout.base_xyz_q[2]
@@ -124,7 +124,7 @@ def test_passive_model_collapses(skeleton):
 
 
 def test_model_info_cli_json():
-    out = subprocess.run([sys.executable, "-m", "gaitdrake.cli", "model", "info", "--height",
+    out = subprocess.run([sys.executable, "-m", "gaitdrake.cli.main", "model", "info", "--height",
                           "1.6", "--mass", "55", "--json"], capture_output=True, text=True,
                          check=True)
     d = json.loads(out.stdout)
@@ -135,7 +135,7 @@ def test_model_info_cli_json():
 
 
 def test_model_info_cli_rejects_bad_subject():
-    out = subprocess.run([sys.executable, "-m", "gaitdrake.cli", "model", "info", "--height",
+    out = subprocess.run([sys.executable, "-m", "gaitdrake.cli.main", "model", "info", "--height",
                           "7"], capture_output=True, text=True)
     assert out.returncode == 2
     assert "height" in out.stderr and "Traceback" not in out.stderr

@@ -52,7 +52,7 @@ def test_the_reconstruction_study_trains_each_variant_by_the_demo_recipe():
     controller varied, so its MLP row is the demo's run."""
     from reconstruction import variants
 
-    from gaitdrake import config as C
+    from gaitdrake.vae import config as C
 
     configs = Path(__file__).resolve().parent.parent / "studies" / "configs"
     demo = C.load(configs / "demo.toml")

@@ -6,9 +6,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from gaitdrake import synth as Y
-from gaitdrake.cycles import detect_cycles
-from gaitdrake.skeleton import FEET, MARKERS, MarkerKinematics, Subject, load
+from gaitdrake.data import synth as Y
+from gaitdrake.data.cycles import detect_cycles
+from gaitdrake.body.skeleton import FEET, MARKERS, MarkerKinematics, Subject, load
 
 SMALL = Y.SynthSubject("Small", 1.52, 52.0, asymmetry=-0.08, style_seed=11)
 TALL = Y.SynthSubject("Tall", 1.93, 95.0, asymmetry=0.09, style_seed=12)
@@ -215,7 +215,7 @@ def test_normative_attribution_and_classes():
 
 
 def test_generate_corpus_writes_c3d_that_reads_back(tmp_path):
-    mocap = pytest.importorskip("gaitdrake.mocap")
+    mocap = pytest.importorskip("gaitdrake.io.mocap")
     paths = Y.generate_corpus(tmp_path, subjects=1, trials=1, seed=2, seconds=2.0)
     assert len(paths) == 1 and paths[0].suffix == ".c3d"
     meta = json.loads((tmp_path / "corpus.json").read_text())
@@ -234,7 +234,7 @@ def test_generate_corpus_writes_c3d_that_reads_back(tmp_path):
 
 
 def test_synthetic_trial_through_prepare_and_datasets(walks):
-    from gaitdrake.dataset import CycleDataset, WindowDataset, prepare
+    from gaitdrake.data.dataset import CycleDataset, WindowDataset, prepare
 
     subj, v, _, res = walks[0]
     (p,) = prepare([res.trial], dt=0.005)

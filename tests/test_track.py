@@ -1,4 +1,4 @@
-"""Tracking (gaitdrake.track): recovering markers our own simulator produced, and clear errors.
+"""Tracking (gaitdrake.track.shooting): recovering markers our own simulator produced, and clear errors.
 
 The known truth is a rollout of the physics itself: a PD-driven squat-and-lift motion from the
 standing pose, torques well inside the limits, so an exact fit exists (zero marker error).
@@ -11,16 +11,16 @@ import pytest
 import torch
 
 from gaitdrake.errors import ConfigError, DataError
-from gaitdrake.records import Rollout, Trial
-from gaitdrake.skeleton import MARKERS
-from gaitdrake import track as TR
+from gaitdrake.io.records import Rollout, Trial
+from gaitdrake.body.skeleton import MARKERS
+from gaitdrake.track import shooting as TR
 
 STEPS = 20
 
 
 @pytest.fixture(scope="module")
 def physics():
-    from gaitdrake.physics import Physics
+    from gaitdrake.physics.bridge import Physics
 
     with Physics(workers=0) as p:
         yield p
@@ -108,7 +108,7 @@ def test_lbfgs_through_the_torch_vjp_descends(physics, truth):
 def test_gauss_newton_jacobian_matches_finite_differences(physics, truth):
     """∂r/∂θ of the Levenberg-Marquardt residuals (markers through the step Jacobians, scaling,
     regularisers, joint limits, s0 prior) against central differences of the double rollout."""
-    from gaitdrake.track_ms import _Residuals
+    from gaitdrake.track.multiple_shooting import _Residuals
 
     W = 3
     sk = physics.skeleton
@@ -236,7 +236,7 @@ def test_track_trial_empty_trial(physics):
 
 
 def test_cli_tracks_a_rollout_file_and_rejects_bad_input(physics, truth, tmp_path, capsys):
-    from gaitdrake.cli import main
+    from gaitdrake.cli.main import main
 
     short = Rollout(x=truth.x[:11], u=truth.u[:10], contact_force=truth.contact_force[:10],
                     contact_point=truth.contact_point[:10], markers=truth.markers[:11],
@@ -276,7 +276,7 @@ def test_multiple_shooting_defect_gradient_matches_finite_differences(physics, t
     """The defect constraint's AutoDiffXd gradient (from Physics.step_jacobians) against central
     differences of its double evaluation, through a non-identity input gradient."""
     from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
-    from gaitdrake.track_ms import defect_function
+    from gaitdrake.track.multiple_shooting import defect_function
 
     defect = defect_function(physics)
     z = np.concatenate([truth.x[5], truth.u[5], truth.x[6] + 1e-3])
@@ -314,7 +314,7 @@ def test_scaling_fitted_after_the_optimisation(physics, truth):
     """scaling_in_loss=False: the optimiser sees raw markers (its torques differ from the joint
     fit's), and the returned markers, scaling and RMSE are those of a scaling fitted to the
     returned trajectory."""
-    from gaitdrake import scaling
+    from gaitdrake.body import scaling
 
     p = truth.markers + np.array([0.004, -0.003, 0.002])  # an offset the scaling can absorb
     mask = np.ones(p.shape[:2], bool)
@@ -365,7 +365,7 @@ def test_polish_with_the_scaling_after_a_raw_loss_refinement(physics, truth):
 def test_presets():
     """"generic" is the defaults; "own-body" fits raw markers, then polishes with the scaling,
     from two starts that differ in the refinement's saturation term."""
-    from gaitdrake.track_presets import preset_starts
+    from gaitdrake.track.presets import preset_starts
 
     assert preset_starts("generic") == (TR.TrackConfig(),)
     first, second = preset_starts("own-body")
@@ -379,7 +379,7 @@ def test_presets():
 def test_track_best_keeps_the_start_that_fits_best(physics, truth):
     """track_best runs every start and keeps the least marker RMSE, whatever the order; the
     rollout records which start won and every start's RMSE."""
-    from gaitdrake.track_presets import track_best
+    from gaitdrake.track.presets import track_best
 
     T = 10
     trial = Trial(marker_names=MARKERS, p_WM=truth.markers[:T + 1] + 0.003,

@@ -1,4 +1,4 @@
-"""Whole-trial iLQR refinement (gaitdrake.track_ilqr) against independent references.
+"""Whole-trial iLQR refinement (gaitdrake.track.ilqr) against independent references.
 
 - The Gauss-Newton model's gradients equal central differences of the cost.
 - With negligible damping, the iLQR step (feed-forward + feedback through the linearised
@@ -11,10 +11,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from gaitdrake import track as TR
-from gaitdrake import track_ilqr as IL
+from gaitdrake.track import shooting as TR
+from gaitdrake.track import ilqr as IL
 from gaitdrake.errors import ConfigError
-from gaitdrake.skeleton import MARKERS
+from gaitdrake.body.skeleton import MARKERS
 
 from test_track import pd_motion, perturbed_guess
 
@@ -23,7 +23,7 @@ IDX = np.arange(len(MARKERS))
 
 @pytest.fixture(scope="module")
 def physics():
-    from gaitdrake.physics import Physics
+    from gaitdrake.physics.bridge import Physics
 
     with Physics(workers=0) as p:
         yield p

@@ -1,4 +1,4 @@
-"""gaitdrake.train / evaluate / commands.train: optimisation lowers the loss, resume is exact,
+"""gaitdrake.vae.train / evaluate / commands.train: optimisation lowers the loss, resume is exact,
 two gloo ranks give the one-process gradients, evaluate and synthesize on a tiny trained run."""
 import json
 import os
@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from gaitdrake import config as C
-from gaitdrake import train as T
-from gaitdrake.dataset import prepare, split_by_subject
-from gaitdrake.model import GaitVAE
-from gaitdrake.loss import LearnedNoise
+from gaitdrake.vae import config as C
+from gaitdrake.vae import train as T
+from gaitdrake.data.dataset import prepare, split_by_subject
+from gaitdrake.vae.model import GaitVAE
+from gaitdrake.vae.loss import LearnedNoise
 
 from test_model import TINY, make_trials
 
@@ -36,7 +36,7 @@ def _batch(data, length=6, n=4):
 
 @pytest.mark.parametrize("kind", ["kinematic", "physics"])
 def test_a_few_steps_lower_the_loss_deterministically(data, kind):
-    from gaitdrake.physics import Physics
+    from gaitdrake.physics.bridge import Physics
 
     cfg = tiny_cfg(kind)
     batch = _batch(data, length=4 if kind == "physics" else 8)
@@ -140,7 +140,7 @@ def _rank_gradients(rank, world, port, batch, cfg_dict, out):
                       WORLD_SIZE=str(world))
     import torch.distributed as dist
 
-    from gaitdrake.physics import Physics
+    from gaitdrake.physics.bridge import Physics
 
     d = T.init_distributed()
     cfg = C.from_dict(cfg_dict)
@@ -160,7 +160,7 @@ def _rank_gradients(rank, world, port, batch, cfg_dict, out):
 def test_two_gloo_ranks_equal_one_process(data, tmp_path):
     import torch.multiprocessing as mp
 
-    from gaitdrake.physics import Physics
+    from gaitdrake.physics.bridge import Physics
 
     cfg = tiny_cfg("physics")
     batch = _batch(data, length=3, n=4)
@@ -180,10 +180,10 @@ def test_two_gloo_ranks_equal_one_process(data, tmp_path):
 
 
 def test_evaluate_and_synthesize_on_a_tiny_run(data, skeleton, tmp_path):
-    from gaitdrake.cli import main
-    from gaitdrake.mocap import write_c3d
-    from gaitdrake.records import Rollout
-    from gaitdrake.skeleton import MarkerKinematics
+    from gaitdrake.cli.main import main
+    from gaitdrake.io.c3d import write_c3d
+    from gaitdrake.io.records import Rollout
+    from gaitdrake.body.skeleton import MarkerKinematics
 
     cfg = tiny_cfg("physics", stages=[{"length": 4, "epochs": 1}], eval_length=6, batches_per_epoch=1)
     run = tmp_path / "run"
@@ -198,7 +198,7 @@ def test_evaluate_and_synthesize_on_a_tiny_run(data, skeleton, tmp_path):
     # evaluate on a file the model never saw (a held-out trial written as C3D)
     c3d = write_c3d(tmp_path / "unseen.c3d", data[2][0].trial)
     ev_path = tmp_path / "ev.json"
-    from gaitdrake.evaluate import evaluate_run
+    from gaitdrake.vae.evaluate import evaluate_run
 
     ev = evaluate_run(run, [c3d], progress=False)
     assert ev["n_windows"] >= 1 and np.isfinite(ev["rmse_cm_mean"]) and ev["per_sequence"]
@@ -212,7 +212,7 @@ def test_evaluate_and_synthesize_on_a_tiny_run(data, skeleton, tmp_path):
     assert (tmp_path / "syn" / "sample_01.c3d").exists()
     assert main(["evaluate", str(tmp_path / "nope"), "--data", str(c3d)]) == 2
     # a diverging sample: the others are written (the same draws), the CLI names it and fails
-    import gaitdrake.evaluate as E
+    import gaitdrake.vae.evaluate as E
     from gaitdrake.errors import DivergenceError
 
     real = E._sample_rollouts
@@ -236,7 +236,7 @@ def test_evaluate_and_synthesize_on_a_tiny_run(data, skeleton, tmp_path):
 
 
 def test_training_writes_recordings_at_the_chosen_interval(data, tmp_path):
-    from gaitdrake.recording import read_recording
+    from gaitdrake.viz.recording import read_recording
 
     cfg = tiny_cfg("physics", stages=[{"length": 4, "epochs": 2}], eval_length=6,
                    batches_per_epoch=1, record_every=2)
@@ -296,7 +296,7 @@ def test_truncating_metrics_on_resume_drops_a_torn_line_and_later_rows(tmp_path)
 def test_read_metrics_rows_torn_lines_and_old_warm_start_rows(tmp_path):
     """read_metrics keeps rows with an iteration, counts unreadable lines, and reads a
     warm-start row of the earlier format (no iteration) as iteration 0."""
-    from gaitdrake.records import read_metrics
+    from gaitdrake.io.records import read_metrics
 
     path = tmp_path / "metrics.jsonl"
     path.write_text('{"kind": "warm_start", "windows": 2}\n'
@@ -408,7 +408,7 @@ def test_without_rewind_a_streak_only_skips(data, tmp_path, monkeypatch):
 
 def test_a_validation_where_every_window_diverged_scores_none(data, monkeypatch):
     """No simulated window means no RMSE (None), not 0 cm: it must never become the best."""
-    import gaitdrake.evaluate as E
+    import gaitdrake.vae.evaluate as E
 
     monkeypatch.setattr(E, "evaluate_windows",
                         lambda *a, **k: {"rmse_cm": [], "failed": 4, "per_marker_cm": []})
@@ -420,7 +420,7 @@ def test_one_diverged_window_costs_only_its_own_score(data):
     """evaluate_windows retries a diverged batch window by window: its batch-mates keep their
     scores (equal, to float32 rounding, to those of the batched evaluation)."""
     from gaitdrake.errors import DivergenceError
-    from gaitdrake.evaluate import evaluate_windows
+    from gaitdrake.vae.evaluate import evaluate_windows
 
     cfg = tiny_cfg()
     torch.manual_seed(0)

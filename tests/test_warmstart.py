@@ -1,4 +1,4 @@
-"""gaitdrake.warmstart: the imitation loss is zero exactly on a model's own behaviour (so states,
+"""gaitdrake.vae.warmstart: the imitation loss is zero exactly on a model's own behaviour (so states,
 torques and times are aligned), imitation recovers a teacher policy, and a run with a warm start
 tracks, caches, imitates and then trains."""
 import json
@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 import torch
 
-from gaitdrake import config as C
-from gaitdrake import train as T
-from gaitdrake import warmstart as W
-from gaitdrake.dataset import prepare, split_by_subject
+from gaitdrake.vae import config as C
+from gaitdrake.vae import train as T
+from gaitdrake.vae import warmstart as W
+from gaitdrake.data.dataset import prepare, split_by_subject
 from gaitdrake.errors import ConfigError
-from gaitdrake.model import GaitVAE
+from gaitdrake.vae.model import GaitVAE
 
 from test_model import TINY, make_trials
 

@@ -1,0 +1,60 @@
+"""`gaitdrake audit PATH... [--json] [--report DIR] [--mu 0.8] [--strict]`: physics-consistency audit.
+
+Exit status: 0 when every input was audited (whatever the verdicts), 1 with --strict when some
+gait's overall verdict is "fail", 2 on unreadable input (one line on stderr, no traceback).
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+def register(sub) -> None:
+    p = sub.add_parser("audit", help="physics-consistency audit of rollouts (.npz) or marker "
+                                     "trials (.c3d/.trc)")
+    p.add_argument("paths", nargs="+", type=Path, metavar="PATH",
+                   help="rollout .npz, or .c3d/.trc marker trial")
+    p.add_argument("--json", action="store_true", help="print a JSON list, one object per input")
+    p.add_argument("--report", type=Path, metavar="DIR",
+                   help="write report.md, plots and OpenSim exports (.trc, .mot) into DIR")
+    p.add_argument("--mu", type=float, default=0.8, help="friction coefficient (default 0.8)")
+    p.add_argument("--strict", action="store_true",
+                   help="exit 1 when any gait's overall verdict is fail (for CI)")
+    p.set_defaults(func=_run)
+
+
+def _line(res) -> str:
+    m, v = res.metrics, res.verdicts
+
+    def val(key, unit=""):
+        return "n/a" if m.get(key) is None else f"{m[key]:.3g}{' ' + unit if unit else ''}"
+
+    return (f"{res.name}: {v['overall'].upper()}  residual force peak {val('residual_force_peak_n', 'N')} "
+            f"(rms {val('residual_force_rms_n', 'N')}), moment peak {val('residual_moment_peak_nm', 'N m')}, "
+            f"penetration {val('penetration_max_mm', 'mm')}, floating {val('floating_max_mm', 'mm')}, "
+            f"skate {val('foot_skate_mm_per_frame', 'mm/frame')}, friction {val('friction_cone_violation')}, "
+            f"limits {val('joint_limit_violation_deg_s', 'deg s')}, peak vGRF {val('peak_vgrf_bw', 'BW')}, "
+            f"IK RMSE {val('ik_marker_rmse_cm', 'cm')}")
+
+
+def _run(args) -> int:
+    from gaitdrake.audit.core import audit_path
+    from gaitdrake.audit.report import write_report
+
+    if not args.mu > 0:
+        raise ValueError(f"--mu must be positive, got {args.mu}")
+    results = [audit_path(p, mu=args.mu) for p in args.paths]
+    if args.json:
+        print(json.dumps([r.to_json() for r in results], indent=2))
+    else:
+        for r in results:
+            print(_line(r))
+            bad = [k for k, s in r.verdicts.items() if s != "pass" and k != "overall"]
+            if bad:
+                print("  not passing: " + ", ".join(f"{k} ({r.verdicts[k]})" for k in bad))
+    if args.report is not None:
+        path = write_report(args.report, results)
+        if not args.json:
+            print(f"wrote {path}")
+    failed = any(r.verdicts["overall"] == "fail" for r in results)
+    return 1 if args.strict and failed else 0

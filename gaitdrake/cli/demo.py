@@ -1,0 +1,113 @@
+"""`make demo`, the main job: train the physics VAE on the built-in synthetic corpus with the
+curriculum for a few minutes, evaluate it on held-out subjects and write OUT/:
+
+    config.toml, checkpoint.pt, metrics.jsonl, metrics.json (test_rmse_cm_mean/sd, per marker,
+    budget), loss.png, markers.png, reconstructions/*.npz (Rollouts with `measured`),
+    reconstructions.rrd (Rerun), audit/ (physics-consistency report), reconstruction.png
+    (stick figure), samples/ (prior samples simulated, .npz + .c3d)
+
+Run: python -m gaitdrake.cli.demo --out runs/demo [--config studies/configs/demo.toml]
+`simulate_hold` (the standing skeleton under joint PD) is kept here for the skeleton tests.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from gaitdrake import resources
+from gaitdrake.errors import DivergenceError
+
+DEFAULT_CONFIG = resources.path("configs/demo.toml")
+# Files a training run writes; a fresh demo removes them so that `make demo` can be re-run.
+RUN_FILES = ("checkpoint.pt", "metrics.jsonl", "metrics.json", "config.toml", "loss.png",
+             "markers.png", "reconstructions.rrd", "reconstruction.png")
+
+
+def simulate_hold(skeleton, seconds: float, kp: float) -> dict:
+    """Simulate from the standing pose with explicit joint PD toward it (kp in N m/rad; the model's
+    implicit joint damping supplies the D term). kp = 0 is a passive collapse.
+
+    Returns t [T] (s), x [T, 42], u [T-1, 15] (N m), fz [T-1] total vertical contact force (N).
+    """
+    from tqdm import tqdm
+
+    plant, diagram, L = skeleton.plant, skeleton.diagram, skeleton.layout
+    ctx = diagram.CreateDefaultContext()
+    pctx = plant.GetMyContextFromRoot(ctx)
+    x0 = skeleton.standing_x()
+    plant.SetPositionsAndVelocities(pctx, x0)
+    q_ref = x0[L.joint_q]
+    port = diagram.get_input_port(0)
+    n = int(round(seconds / skeleton.dt))
+    xs, us, fz = [x0], [], []
+    for _ in tqdm(range(n), desc=f"hold kp={kp:g}", unit="step", leave=False):
+        x = xs[-1]
+        u = np.clip(kp * (q_ref - x[L.joint_q]), -skeleton.torque_limit, skeleton.torque_limit)
+        port.FixValue(ctx, u)
+        ctx.SetDiscreteState(diagram.EvalUniquePeriodicDiscreteUpdate(ctx).get_vector().value())
+        contacts = plant.get_contact_results_output_port().Eval(pctx)
+        fz.append(sum(-contacts.point_pair_contact_info(i).contact_force()[2]
+                      for i in range(contacts.num_point_pair_contacts())))
+        xs.append(plant.GetPositionsAndVelocities(pctx).copy())
+        us.append(u)
+    return {"t": np.arange(n + 1) * skeleton.dt, "x": np.array(xs), "u": np.array(us),
+            "fz": np.array(fz)}
+
+
+def run(cfg, out: Path, *, resume: bool = False, samples: int = 2) -> dict:
+    """Train + evaluate (gaitdrake.vae.train.train), then a stick figure of a test reconstruction and
+    `samples` prior samples. Returns the final metrics."""
+    from gaitdrake.vae.evaluate import synthesize
+    from gaitdrake.io.records import Rollout
+    from gaitdrake.vae.train import train
+
+    out.mkdir(parents=True, exist_ok=True)
+    if not resume:
+        for name in RUN_FILES:
+            (out / name).unlink(missing_ok=True)
+    metrics = train(cfg, out, resume=resume)
+    recon = out / "reconstructions" / "test_00.npz"
+    try:
+        from gaitdrake.viz.stickfigure import stick_figure_png
+    except ImportError:
+        stick_figure_png = None
+    if stick_figure_png is not None and recon.exists() and cfg.model.kind == "physics":
+        stick_figure_png(out / "reconstruction.png", Rollout.load(recon))
+    if samples and cfg.model.kind == "physics":
+        cond = None
+        if cfg.model.condition:
+            cond = dict(zip(cfg.model.condition, cfg.model.condition_mean))
+        try:
+            synthesize(out, samples, out / "samples", condition=cond)
+        except DivergenceError as e:  # the trained run and its evaluation stand
+            print(f"warning: {e}")
+    return metrics
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("runs/demo"))
+    parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
+    parser.add_argument("--resume", action="store_true", help="continue an interrupted demo")
+    args = parser.parse_args(argv)
+    from gaitdrake.vae import config
+
+    cfg = config.load(args.config)
+    st = " -> ".join(f"{s.length} frames x {s.epochs} epochs" for s in cfg.train.stages)
+    print(f"gaitdrake demo: {cfg.model.kind} VAE ({cfg.model.controller} controller) on the "
+          f"built-in corpus; curriculum {st}; budget {cfg.train.budget_seconds:.0f} s; out {args.out}")
+    m = run(cfg, args.out, resume=args.resume)
+    print(json.dumps({k: m[k] for k in ("test_rmse_cm_mean", "test_rmse_cm_sd", "test_windows",
+                                        "best_val_rmse_cm", "budget")}, indent=2))
+    print(f"held-out test RMSE {m['test_rmse_cm_mean']:.2f} ± {m['test_rmse_cm_sd']:.2f} cm "
+          f"after {m['budget']['iterations']} iterations / {m['budget']['seconds']:.0f} s; "
+          f"wrote {args.out}/")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,1 +1,0 @@
-"""CLI subcommands (see gaitdrake/cli.py)."""

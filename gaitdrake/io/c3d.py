@@ -1,0 +1,498 @@
+"""C3D in and out (ezc3d): markers, gaps, events, subject metadata and type-2/4 force platforms.
+
+`read_c3d` returns a `LabRecording` in metres in the file's own lab axes; the lab -> model frame
+rotation, the marker mapping and the treadmill conversion happen in gaitdrake.io.mocap.
+`write_c3d` writes a Trial (model frame) the way Vicon Nexus does: POINT:UNITS mm, labels with a
+subject prefix, gaps as zeros with residual -1, an EVENT group, PROCESSING:Height/Bodymass, and
+type-2 force platforms whose analog channels hold Fx Fy Fz (N) and Mx My Mz (N mm).
+
+Force-platform conventions (C3D User Guide, "TYPE-2"): CORNERS are listed in the plate's quadrant
+order (+x+y, -x+y, -x-y, +x-y) so they fix the plate axes in the lab; ORIGIN is the vector from the
+plate's sensor origin to the centre of its working surface, in plate axes (z < 0 when the sensor
+origin lies below the surface of a z-down plate). Channels are the force and moment the subject
+exerts ON the plate, about the sensor origin, in plate axes. Analog samples come from ezc3d
+already in physical units, (raw - ANALOG:OFFSET) * ANALOG:SCALE * ANALOG:GEN_SCALE; type-4
+plates additionally go through FORCE_PLATFORM:CAL_MATRIX.
+"""
+from __future__ import annotations
+
+import re
+import struct
+from pathlib import Path
+
+import numpy as np
+
+from gaitdrake.errors import DataError
+from gaitdrake.io.lab import LabPlates, LabRecording, blank_gaps
+from gaitdrake.io.records import GaitEvent, Trial
+
+LENGTH_UNITS = {"mm": 1e-3, "cm": 1e-2, "dm": 1e-1, "m": 1.0, "in": 0.0254, "inch": 0.0254}
+
+
+def output_units(path: Path, suffix: str, units: str, trial: Trial) -> tuple[float, np.ndarray]:
+    """Check a writer's file name and units; return (file units per metre, valid [T, M] bool)."""
+    if path.suffix.lower() != suffix:
+        raise DataError(f"{path}: a {suffix[1:].upper()} file name must end in {suffix}")
+    if units not in ("mm", "m"):
+        raise DataError(f"{path}: units must be 'mm' or 'm', not {units!r}")
+    return 1.0 / LENGTH_UNITS[units], trial.mask & np.isfinite(trial.p_WM).all(axis=2)
+MIN_COP_FORCE_N = 20.0  # below this |Fz| the COP is numerically meaningless
+
+# Groups in which Vicon and other pipelines list model outputs stored as POINT channels.
+_OUTPUT_GROUPS = {"ANGLES": "angles", "FORCES": "forces", "MOMENTS": "moments", "POWERS": "powers",
+                  "SCALARS": "scalars", "REACTIONS": "forces"}
+_OUTPUT_SUFFIXES = (("ANGLES", "angles"), ("ANGLE", "angles"), ("FORCES", "forces"),
+                    ("FORCE", "forces"), ("MOMENTS", "moments"), ("MOMENT", "moments"),
+                    ("POWERS", "powers"), ("POWER", "powers"))
+# Plug-in-Gait segment origin/axis virtual points (PELO, LFEA, RTIL, ...), joint centres and CoM.
+_VIRTUAL = re.compile(r"^(PEL|HED|TRX|[LR](FE|TI|FO|TO|CL|HU|RA|HN))[OALP]$|JC$|^CENTREOFMASS|^COM$"
+                      r"|^CENTEROFMASS")
+
+
+def strip_prefix(label: str) -> str:
+    """'Subject:LASI' -> 'LASI' (Vicon subject prefixes); whitespace trimmed."""
+    return label.strip().rsplit(":", 1)[-1].strip()
+
+
+def classify_channel(label: str, output_labels: dict[str, str]) -> str | None:
+    """The non-marker category of a POINT label ('angles', 'virtual', ...), or None for a marker.
+
+    output_labels: {upper-case unprefixed label: category} from the POINT:ANGLES/... groups.
+    """
+    name = strip_prefix(label).upper()
+    if not name or name.startswith("*"):
+        return "unlabelled"
+    if name in output_labels:
+        return output_labels[name]
+    for suffix, category in _OUTPUT_SUFFIXES:
+        if name.endswith(suffix) and len(name) > len(suffix):
+            return category
+    if _VIRTUAL.search(name):
+        return "virtual"
+    return None
+
+
+def _param(c, group: str, name: str, default=None):
+    groups = c["parameters"]
+    if group not in groups or name not in groups[group]:
+        return default
+    return groups[group][name]["value"]
+
+
+def _strings(value) -> list[str]:
+    if value is None:
+        return []
+    if isinstance(value, str):
+        return [value]
+    return [str(v).strip() for v in value]
+
+
+def _add_int(c, group: str, name: str, values, description: str = "") -> None:
+    """An INT parameter (ezc3d's add_parameter turns integer lists into FLOAT)."""
+    from ezc3d import ezc3d as swig
+
+    a = np.asarray(values, dtype=np.int64)
+    param = swig.Parameter(name, description)
+    param.set(swig.VecInt([int(v) for v in a.reshape(-1, order="F")]), list(a.shape))
+    c["parameters"].add_parameter(group, param)
+
+
+def _header_frames(path: Path) -> int | None:
+    """Frame count from the C3D header words 4-5 (first, last; 16-bit, 1-based), read from the
+    file itself: ezc3d shortens its own header and POINT:FRAMES to what it could read."""
+    with open(path, "rb") as fh:
+        head = fh.read(512)
+        if len(head) < 10 or head[0] < 1:
+            return None
+        fh.seek((head[0] - 1) * 512)
+        ph = fh.read(4)
+    endian = ">" if len(ph) == 4 and ph[3] - 83 == 3 else "<"  # processor 3 = MIPS (big-endian)
+    first, last = struct.unpack(endian + "HH", head[6:10])
+    if last == 65535 or last < first:  # saturated (> 65535 frames) or unset: unknown
+        return None
+    return last - first + 1
+
+
+def _check_size(path: Path, c) -> None:
+    """A file cut inside its data block reads without complaint in ezc3d (it stops at EOF); compare
+    the frame count the file's header announces, and the bytes that needs, with what is there."""
+    got = np.asarray(c["data"]["points"]).shape[2]
+    frames = _header_frames(path)
+    if frames is None:
+        return
+    if frames > got:
+        raise DataError(f"{path}: truncated C3D: the header announces {frames} frames, the file "
+                        f"holds {got}")
+    hdr = c["header"]
+    start = _param(c, "POINT", "DATA_START")
+    scale = _param(c, "POINT", "SCALE")
+    if start is None or scale is None:
+        return
+    word = 4 if float(np.ravel(scale)[0]) < 0 else 2
+    per_frame = 4 * hdr["points"]["size"] + hdr["analogs"]["size"] * _analog_ratio_header(c)
+    need = (int(np.ravel(start)[0]) - 1) * 512 + frames * per_frame * word
+    have = path.stat().st_size
+    if have < need:
+        raise DataError(f"{path}: truncated C3D: the header announces {frames} frames "
+                        f"(data needs {need} bytes) but the file has {have} bytes")
+
+
+def _analog_rate(path: Path, c, rate: float) -> float:
+    """ANALOG:RATE (Hz), checked to be an integer multiple of the point rate (0 if no analogs)."""
+    if c["header"]["analogs"]["size"] == 0:
+        return 0.0
+    arate_p = _param(c, "ANALOG", "RATE")
+    arate = float(np.ravel(arate_p)[0]) if arate_p is not None and len(np.ravel(arate_p)) \
+        else float(c["header"]["analogs"]["frame_rate"])
+    ratio = arate / rate
+    if ratio < 1 - 1e-9 or abs(ratio - round(ratio)) > 1e-6:
+        raise DataError(f"{path}: ANALOG:RATE {arate:g} Hz is not an integer multiple of "
+                        f"POINT:RATE {rate:g} Hz")
+    return arate
+
+
+def _analog_ratio_header(c) -> int:
+    pr = c["header"]["points"]["frame_rate"]
+    ar = c["header"]["analogs"]["frame_rate"]
+    return int(round(ar / pr)) if pr > 0 else 0
+
+
+def read_c3d(path: str | Path) -> LabRecording:
+    """Read a C3D file into a LabRecording (lab axes, metres, gaps NaN; see module docstring)."""
+    import ezc3d
+
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: no such file")
+    try:
+        c = ezc3d.c3d(str(path))
+    except Exception as e:  # ezc3d raises OSError/RuntimeError with its own wording
+        raise DataError(f"{path}: not a readable C3D file ({e})") from None
+    if np.asarray(c["data"]["points"]).ndim != 3 or np.asarray(c["data"]["points"]).shape[2] == 0:
+        raise DataError(f"{path}: POINT data has zero frames")
+    notes: list[str] = []
+    rate = float(c["header"]["points"]["frame_rate"])
+    rate_param = _param(c, "POINT", "RATE")
+    if rate_param is not None and len(np.ravel(rate_param)):
+        rate = float(np.ravel(rate_param)[0])
+    if not rate > 0:
+        raise DataError(f"{path}: POINT:RATE is {rate} Hz (must be positive)")
+    _analog_rate(path, c, rate)  # before the size check: a bad ratio misleads ezc3d
+    _check_size(path, c)
+    units_raw = _strings(_param(c, "POINT", "UNITS"))
+    units = units_raw[0].lower() if units_raw and units_raw[0] else ""
+    if not units:
+        units = "mm"
+        notes.append("POINT:UNITS missing: assumed mm (the C3D default of Vicon and Qualisys)")
+    if units not in LENGTH_UNITS:
+        raise DataError(f"{path}: POINT:UNITS {units_raw[0]!r} is not a length unit "
+                        f"({', '.join(LENGTH_UNITS)})")
+    k = LENGTH_UNITS[units]
+    labels = _strings(_param(c, "POINT", "LABELS"))
+    i = 2
+    while _param(c, "POINT", f"LABELS{i}") is not None:  # >255 points continue in LABELS2, ...
+        labels += _strings(_param(c, "POINT", f"LABELS{i}"))
+        i += 1
+    pts = np.asarray(c["data"]["points"], dtype=float)  # [4, N, T]
+    labels = labels[: pts.shape[1]]
+    if len(labels) < pts.shape[1]:
+        raise DataError(f"{path}: POINT:LABELS lists {len(labels)} labels for {pts.shape[1]} points")
+    xyz = np.transpose(pts[:3], (2, 1, 0)) * k  # [T, N, 3] m
+    residual = np.asarray(c["data"]["meta_points"]["residuals"], dtype=float)
+    blank_gaps(xyz)
+    if residual.size:
+        xyz[residual[0].T < 0] = np.nan  # a negative residual marks an invalid sample
+
+    output_labels = {}
+    for group, category in _OUTPUT_GROUPS.items():
+        for lab in _strings(_param(c, "POINT", group)):
+            output_labels[strip_prefix(lab).upper()] = category
+    channel_kind = tuple(classify_channel(lab, output_labels) for lab in labels)
+
+    start_field = _param(c, "TRIAL", "ACTUAL_START_FIELD")
+    if start_field is not None and len(np.ravel(start_field)) >= 1:
+        words = [int(v) for v in np.ravel(start_field)]
+        first = words[0] + (65536 * words[1] if len(words) > 1 else 0)  # two 16-bit words
+    else:
+        first = int(c["header"]["points"]["first_frame"]) + 1
+    t0 = (first - 1) / rate
+    events = _read_events(path, c, t0, (xyz.shape[0] - 1) / rate, notes)
+
+    subject = next(iter(_strings(_param(c, "SUBJECTS", "NAMES"))), "")
+    height = _first_number(c, "PROCESSING", ("Height", "HEIGHT", "height"))
+    mass = _first_number(c, "PROCESSING", ("Bodymass", "BODYMASS", "Mass", "MASS", "Weight"))
+    # C3D stores these as float32: round off the float32 tails (86.69999694 kg -> 86.7 kg).
+    if height is not None:
+        height = round(height_to_m(height), 5)
+    if mass is not None:
+        mass = round(mass, 4)
+    plates = _read_plates(path, c, rate, xyz.shape[0], k, units, notes)
+    return LabRecording(labels=tuple(labels), channel_kind=channel_kind, p_LM=xyz, rate_hz=rate,
+                        units_in_file=units, events=events, plates=plates, height_m=height,
+                        mass_kg=mass, subject=subject, source=str(path), notes=tuple(notes),
+                        format="c3d")
+
+
+def _first_number(c, group: str, names) -> float | None:
+    for n in names:
+        v = _param(c, group, n)
+        if v is not None and len(np.ravel(v)) and not isinstance(np.ravel(v)[0], str):
+            x = float(np.ravel(v)[0])
+            if x > 0:
+                return x
+    return None
+
+
+def height_to_m(h: float) -> float:
+    """Subject height stored in mm (Vicon), cm or m -> m."""
+    return h / 1000.0 if h > 300 else h / 100.0 if h > 3 else h
+
+
+def _read_events(path, c, t0: float, duration: float, notes: list[str]) -> tuple[GaitEvent, ...]:
+    used = _param(c, "EVENT", "USED")
+    if used is None or int(np.ravel(used)[0]) == 0:
+        return ()
+    n = int(np.ravel(used)[0])
+    times = np.asarray(_param(c, "EVENT", "TIMES", []), dtype=float)
+    if times.ndim == 1 and times.size % 2 == 0:  # a flattened [2, n] array
+        times = times.reshape(2, -1, order="F")
+    contexts = _strings(_param(c, "EVENT", "CONTEXTS"))
+    labels = _strings(_param(c, "EVENT", "LABELS"))
+    if times.shape[0] != 2 or times.shape[1] < n or len(contexts) < n or len(labels) < n:
+        raise DataError(f"{path}: EVENT group inconsistent: USED={n}, TIMES {times.shape}, "
+                        f"{len(contexts)} CONTEXTS, {len(labels)} LABELS")
+    out, skipped, outside = [], [], 0
+    for i in range(n):
+        ctx, lab = contexts[i].lower(), labels[i].lower()
+        side = "l" if ctx.startswith("l") else "r" if ctx.startswith("r") else None
+        kind = ("foot_strike" if ("strike" in lab or "contact" in lab) else
+                "foot_off" if "off" in lab else None)
+        if side is None or kind is None:
+            skipped.append(f"{contexts[i]} {labels[i]}")
+            continue
+        t = 60.0 * times[0, i] + times[1, i] - t0
+        if t < -1e-6 or t > duration + 1e-6:
+            outside += 1
+            continue
+        # float32 seconds in the file: 1e-6 s keeps the resolution, drops the tail
+        out.append(GaitEvent(side=side, kind=kind, time_s=round(float(max(t, 0.0)), 6)))
+    if skipped:
+        notes.append(f"EVENT: {len(skipped)} event(s) that are not left/right foot strike/off "
+                     f"ignored: {', '.join(sorted(set(skipped)))}")
+    if outside:
+        notes.append(f"EVENT: {outside} event(s) outside the trial's frames ignored")
+    return tuple(sorted(out, key=lambda e: e.time_s))
+
+
+def _moment_scale(unit: str, length_scale: float) -> tuple[float, bool]:
+    """Analog moment unit string -> (factor to N m, recognised)."""
+    u = re.sub(r"[\s.·*]", "", unit.lower())
+    if u in ("nmm", "nmmm"):
+        return 1e-3, True
+    if u in ("nm",):
+        return 1.0, True
+    return length_scale, False  # Visual3D's rule: moments in N x POINT:UNITS
+
+
+def plate_axes(corners: np.ndarray) -> np.ndarray:
+    """corners: [4, 3] lab positions in quadrant order -> R_LP [3, 3] (columns = plate x, y, z)."""
+    x = (corners[0] - corners[1]) + (corners[3] - corners[2])
+    y = (corners[1] - corners[2]) + (corners[0] - corners[3])
+    x = x / np.linalg.norm(x)
+    z = np.cross(x, y)
+    z /= np.linalg.norm(z)
+    return np.column_stack([x, np.cross(z, x), z])
+
+
+def plate_to_lab(F_P: np.ndarray, M_P: np.ndarray, corners: np.ndarray, origin: np.ndarray):
+    """Type-2 plate signals -> (grf on the subject [Ta, 3] (N), cop [Ta, 3] (m), free moment on the
+    subject [Ta, 3] (N m)), all in lab axes.
+
+    F_P, M_P: [Ta, 3] force (N) and moment about the sensor origin (N m) exerted on the plate, in
+    plate axes; corners [4, 3] (m, lab); origin [3] (m, plate axes, sensor origin -> surface centre).
+    COP is NaN where |Fz| < MIN_COP_FORCE_N.
+    """
+    R = plate_axes(corners)
+    centre = corners.mean(axis=0)
+    Fx, Fy, Fz = F_P.T
+    Mx, My, Mz = M_P.T
+    oz = origin[2]
+    ok = np.abs(Fz) >= MIN_COP_FORCE_N
+    safe = np.where(ok, Fz, 1.0)
+    # M = r x F + (0, 0, Tz) with r = (x, y, oz) on the working surface, solved for x, y, Tz.
+    x = (oz * Fx - My) / safe
+    y = (Mx + oz * Fy) / safe
+    tz = np.where(ok, Mz - (x * Fy - y * Fx), 0.0)
+    r_P = np.column_stack([x, y, np.full_like(x, oz)])
+    sensor_L = centre - R @ origin
+    cop = sensor_L + r_P @ R.T
+    cop[~ok] = np.nan
+    grf = -(F_P @ R.T)
+    free = -np.outer(tz, R[:, 2])
+    return grf, cop, free
+
+
+def _read_plates(path, c, rate, frames, k, units, notes) -> LabPlates | None:
+    used = _param(c, "FORCE_PLATFORM", "USED")
+    if used is None or int(np.ravel(used)[0]) == 0:
+        return None
+    n = int(np.ravel(used)[0])
+    analog = np.asarray(c["data"]["analogs"], dtype=float)  # [1, A, Ta], scaled by ezc3d
+    arate = _analog_rate(path, c, rate)
+    ratio = arate / rate
+    if analog.shape[2] != frames * int(round(ratio)):
+        raise DataError(f"{path}: ANALOG data has {analog.shape[2]} samples, expected "
+                        f"{frames} frames x {int(round(ratio))} = {frames * int(round(ratio))} "
+                        f"at ANALOG:RATE {arate:g} Hz")
+    types = [int(v) for v in np.ravel(_param(c, "FORCE_PLATFORM", "TYPE", []))]
+    corners = _param(c, "FORCE_PLATFORM", "CORNERS")
+    origin = _param(c, "FORCE_PLATFORM", "ORIGIN")
+    channel = _param(c, "FORCE_PLATFORM", "CHANNEL")
+    for name, v in (("TYPE", types if types else None), ("CORNERS", corners),
+                    ("ORIGIN", origin), ("CHANNEL", channel)):
+        if v is None or len(np.ravel(v)) == 0:
+            raise DataError(f"{path}: FORCE_PLATFORM:USED is {n} but FORCE_PLATFORM:{name} is missing")
+    corners = np.asarray(corners, dtype=float).reshape(3, 4, -1, order="F") * k
+    origin = np.asarray(origin, dtype=float).reshape(3, -1, order="F") * k
+    channel = np.asarray(channel, dtype=int).reshape(channel.shape[0] if np.ndim(channel) == 2
+                                                     else 6, -1, order="F")
+    cal = _param(c, "FORCE_PLATFORM", "CAL_MATRIX")
+    a_units = _strings(_param(c, "ANALOG", "UNITS"))
+    grfs, cops, frees = [], [], []
+    for p in range(n):
+        if p >= len(types) or types[p] not in (2, 4):
+            notes.append(f"FORCE_PLATFORM {p + 1}: type {types[p] if p < len(types) else '?'} "
+                         "is not supported (types 2 and 4 are): plate ignored")
+            continue
+        if corners.shape[2] <= p or origin.shape[1] <= p or channel.shape[1] <= p:
+            raise DataError(f"{path}: FORCE_PLATFORM:CORNERS/ORIGIN/CHANNEL have fewer entries "
+                            f"than FORCE_PLATFORM:USED={n}")
+        ch = channel[:6, p] - 1
+        if ch.min() < 0 or ch.max() >= analog.shape[1]:
+            raise DataError(f"{path}: FORCE_PLATFORM:CHANNEL of plate {p + 1} refers to analog "
+                            f"channel(s) {list(channel[:6, p])}, the file has {analog.shape[1]}")
+        sig = analog[0, ch].T  # [Ta, 6]
+        if types[p] == 4:
+            if cal is None:
+                raise DataError(f"{path}: plate {p + 1} is type 4 but FORCE_PLATFORM:CAL_MATRIX is missing")
+            C = np.asarray(cal, dtype=float).reshape(6, 6, -1, order="F")[:, :, p]
+            sig = sig @ C.T
+        mu = a_units[ch[3]] if len(a_units) > ch[3] else ""
+        ms, known = _moment_scale(mu, k)
+        if not known:
+            notes.append(f"FORCE_PLATFORM {p + 1}: moment unit {mu!r} not recognised: assumed "
+                         f"N {units} (POINT:UNITS)")
+        o = origin[:, p].copy()
+        if o[2] > 0:
+            o = -o
+            notes.append(f"FORCE_PLATFORM {p + 1}: ORIGIN z > 0, taken as the opposite vector "
+                         "(older AMTI convention)")
+        g, cp, fr = plate_to_lab(sig[:, :3], sig[:, 3:] * ms, corners[:, :, p].T, o)
+        grfs.append(g)
+        cops.append(cp)
+        frees.append(fr)
+    if not grfs:
+        return None
+    return LabPlates(grf=np.stack(grfs), cop=np.stack(cops), free_moment=np.stack(frees),
+                     rate_hz=arate)
+
+
+# ----------------------------------------------------------------------------- writing
+
+
+def write_c3d(path: str | Path, trial: Trial, *, subject_prefix: str = "", units: str = "mm",
+              first_frame: int = 1) -> Path:
+    """Write `trial` (model frame) as a Vicon-like C3D; returns the path.
+
+    units: POINT:UNITS ("mm" or "m"); subject_prefix: labels become "prefix:LASI";
+    first_frame: 1-based number of the first frame in the capture (TRIAL:ACTUAL_START_FIELD; event
+    times are written relative to the capture start, as Nexus does). Gaps (mask False) are written
+    as zeros with residual -1. Force plates, when present, become type-2 platforms whose analog
+    channels are the plate-axis force (N) and moment (N mm or N m) on the plate.
+    """
+    import ezc3d
+
+    path = Path(path)
+    k, valid = output_units(path, ".c3d", units, trial)
+    T, M = trial.mask.shape
+    xyz = np.where(valid[..., None], trial.p_WM, 0.0) * k
+    pts = np.ones((4, M, T))
+    pts[:3] = np.transpose(xyz, (2, 1, 0))
+    residual = np.where(valid.T, 0.0, -1.0)[None]
+    c = ezc3d.c3d()
+    prefix = f"{subject_prefix}:" if subject_prefix else ""
+    c["parameters"]["POINT"]["RATE"]["value"] = [float(trial.rate_hz)]
+    c["parameters"]["POINT"]["LABELS"]["value"] = [prefix + n for n in trial.marker_names]
+    c["parameters"]["POINT"]["UNITS"]["value"] = [units]
+    c["data"]["points"] = pts
+    c["data"]["meta_points"] = {"residuals": residual, "camera_masks": np.zeros((7, M, T), bool)}
+    c["header"]["points"]["first_frame"] = int(first_frame) - 1
+    _add_int(c, "TRIAL", "ACTUAL_START_FIELD", [int(first_frame), 0])
+    _add_int(c, "TRIAL", "ACTUAL_END_FIELD", [int(first_frame) + T - 1, 0])
+    if trial.subject or subject_prefix:
+        c.add_parameter("SUBJECTS", "NAMES", [trial.subject or subject_prefix])
+        c.add_parameter("SUBJECTS", "LABEL_PREFIXES", [prefix])
+        _add_int(c, "SUBJECTS", "USES_PREFIXES", [int(bool(prefix))])
+    if trial.height_m is not None:
+        c.add_parameter("PROCESSING", "Height", float(trial.height_m * 1000.0), "subject height (mm)")
+    if trial.mass_kg is not None:
+        c.add_parameter("PROCESSING", "Bodymass", float(trial.mass_kg), "subject mass (kg)")
+    t0 = (int(first_frame) - 1) / trial.rate_hz
+    for e in trial.events:
+        t = e.time_s + t0
+        c.add_event([float(t // 60), float(t - 60 * (t // 60))],
+                    context="Left" if e.side == "l" else "Right",
+                    label="Foot Strike" if e.kind == "foot_strike" else "Foot Off",
+                    subject=trial.subject or subject_prefix)
+    if trial.force_plates is not None:
+        _write_plates(path, c, trial, k, units)
+    c.write(str(path))
+    return path
+
+
+def _write_plates(path: Path, c, trial: Trial, k: float, units: str) -> None:
+    fp = trial.force_plates
+    P, Ta = fp.grf.shape[:2]
+    ratio = fp.rate_hz / trial.rate_hz
+    if abs(ratio - round(ratio)) > 1e-6 or Ta != trial.num_frames * int(round(ratio)):
+        raise DataError(f"{path}: force plates have {Ta} samples at {fp.rate_hz:g} Hz, which is "
+                        f"not an integer multiple of {trial.num_frames} frames at {trial.rate_hz:g} Hz")
+    # Plate axes as in most floor-mounted AMTI plates: x along the walkway, z down.
+    R = np.diag([1.0, -1.0, -1.0])
+    origin = np.array([0.0, 0.0, -0.040])  # sensor origin 40 mm below the surface
+    signals, corners, origins = [], [], []
+    for p in range(P):
+        grf, cop, tz_sub = fp.grf[p], fp.cop[p], fp.free_moment[p]
+        loaded = np.isfinite(cop).all(axis=1) & (np.abs(grf[:, 2]) >= MIN_COP_FORCE_N)
+        if loaded.any():
+            lo, hi = cop[loaded].min(axis=0), cop[loaded].max(axis=0)
+            centre = np.array([*(0.5 * (lo[:2] + hi[:2])), float(np.median(cop[loaded, 2]))])
+            half = np.maximum([0.30, 0.20], 0.5 * (hi[:2] - lo[:2]) + 0.05)
+        else:
+            centre, half = np.zeros(3), np.array([0.30, 0.20])
+        quad = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], dtype=float) * half
+        corners.append(np.array([centre + R @ np.array([qx, qy, 0.0]) for qx, qy in quad]))
+        origins.append(origin)
+        F_P = -(grf @ R)  # force on the plate, plate axes (R^T = R^-1, rows of grf @ R)
+        r_P = (np.where(loaded[:, None], cop, centre) - centre) @ R + origin
+        tz_P = -(tz_sub * R[2, 2])  # vertical free moment on the plate about plate z
+        M_P = np.cross(r_P, F_P) + np.outer(np.where(loaded, tz_P, 0.0), [0.0, 0.0, 1.0])
+        signals.append(np.column_stack([F_P, M_P * (1000.0 if units == "mm" else 1.0)]))
+    labels, analog_units = [], []
+    for p in range(P):
+        labels += [f"{a}{p + 1}" for a in ("Fx", "Fy", "Fz", "Mx", "My", "Mz")]
+        analog_units += ["N"] * 3 + ["Nmm" if units == "mm" else "Nm"] * 3
+    A = 6 * P
+    c["parameters"]["ANALOG"]["RATE"]["value"] = [float(fp.rate_hz)]
+    c["parameters"]["ANALOG"]["LABELS"]["value"] = labels
+    c["parameters"]["ANALOG"]["SCALE"]["value"] = [1.0] * A
+    c["parameters"]["ANALOG"]["UNITS"]["value"] = analog_units
+    c["parameters"]["ANALOG"]["GEN_SCALE"]["value"] = [1.0]
+    c["data"]["analogs"] = np.concatenate(signals, axis=1).T[None]
+    _add_int(c, "FORCE_PLATFORM", "USED", [int(P)])
+    _add_int(c, "FORCE_PLATFORM", "TYPE", np.full(P, 2))
+    _add_int(c, "FORCE_PLATFORM", "ZERO", [1, 0])
+    cor = np.stack([x.T for x in corners], axis=2) * k  # [3, 4, P]
+    c.add_parameter("FORCE_PLATFORM", "CORNERS", cor)
+    c.add_parameter("FORCE_PLATFORM", "ORIGIN", np.stack(origins, axis=1) * k)
+    _add_int(c, "FORCE_PLATFORM", "CHANNEL", np.arange(1, A + 1).reshape(P, 6).T)

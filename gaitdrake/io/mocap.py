@@ -1,0 +1,472 @@
+"""Motion capture in: C3D, TRC and Lencioni .mat files -> `Trial` in the model frame.
+
+The only place where units and lab axes are converted. A file reader (gaitdrake.io.c3d, .trc,
+.lencioni) returns a `LabRecording` (metres, the file's lab axes, the file's labels); this module
+then
+1. maps file labels to the model's markers (Plug-in-Gait by default, a TOML table otherwise),
+2. finds the vertical axis (trunk/pelvis minus feet) and the walking direction (pelvis travel;
+   on a treadmill, opposite to the stance foot's motion) unless given, and rotates lab -> model
+   (Z up, X forward, Y left, right-handed),
+3. decides treadmill vs overground (pelvis progression < 0.25 m/s) and moves treadmill trials into
+   the belt frame (x += v_belt t), with v_belt given or estimated from the stance foot,
+and records all of it in `Trial.notes` (and, structured, in `inspect`).
+"""
+from __future__ import annotations
+
+import contextlib
+import tomllib
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from gaitdrake import resources
+from gaitdrake.errors import DataError
+from gaitdrake.io.c3d import read_c3d, strip_prefix
+from gaitdrake.io.lab import LabRecording
+from gaitdrake.io.lencioni import read_lencioni
+from gaitdrake.io.markers import MARKERS, PELVIS_MARKERS
+from gaitdrake.io.records import ForcePlates, Trial
+from gaitdrake.io.trc import read_trc
+
+TREADMILL_MAX_PROGRESSION_M_S = 0.25  # slower pelvis progression than this: no overground walking
+STATIC_MAX_BELT_M_S = 0.15  # ... and feet slower than this: a static trial, not a treadmill
+AXIS_SNAP_DEG = 10.0  # directions this close to a lab axis are taken as that axis
+
+_UPPER = ("C7", "T10", "CLAV", "STRN") + PELVIS_MARKERS
+_LOWER = ("LANK", "RANK", "LHEE", "RHEE", "LTOE", "RTOE")
+_FEET = {"l": ("LHEE", "LTOE", "LANK"), "r": ("RHEE", "RTOE", "RANK")}
+SUPPORTED = (".c3d", ".trc", ".mat")
+
+
+@dataclass(frozen=True)
+class Conversion:
+    """How a recording was brought into the model frame (for `inspect`).
+
+    R_ML [3, 3]: p_model = R_ML p_lab (before the treadmill shift); vertical/forward: lab
+    direction names ("+Z", "-Y" or a vector when not along an axis); belt_speed_m_s: None overground.
+    """
+
+    R_ML: np.ndarray
+    vertical: str
+    forward: str
+    treadmill: bool
+    belt_speed_m_s: float | None
+    belt_speed_source: str | None
+    units_in_file: str
+    format: str
+    missing_markers: tuple[str, ...]
+    all_gap_markers: tuple[str, ...]
+    extra_markers: tuple[str, ...]
+    excluded_channels: dict = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------- mapping
+
+
+def default_mapping() -> dict[str, list[str]]:
+    """Plug-in-Gait: {model marker: [file label, ...]} from gaitdrake/resources/pig_mapping.toml."""
+    return load_mapping(resources.path("pig_mapping.toml"))
+
+
+def load_mapping(mapping: dict | str | Path) -> dict[str, list[str]]:
+    """A mapping {model marker: "file label" or [alternatives]} from a dict or a TOML file.
+
+    Keys must be model markers (gaitdrake.body.skeleton.MARKERS); matching of file labels is
+    case-insensitive and ignores subject prefixes ("Name:LASI").
+    """
+    source = "mapping"
+    if isinstance(mapping, (str, Path)):
+        source = str(mapping)
+        p = Path(mapping)
+        if not p.is_file():
+            raise DataError(f"{p}: no such mapping file")
+        try:
+            mapping = tomllib.loads(p.read_text())
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+            raise DataError(f"{p}: not a valid TOML mapping ({e})") from None
+        mapping = mapping.get("markers", mapping)
+    out: dict[str, list[str]] = {}
+    for key, val in mapping.items():
+        if key not in MARKERS:
+            raise DataError(f"{source}: {key!r} is not a model marker (known: {' '.join(MARKERS)})")
+        alts = [val] if isinstance(val, str) else list(val) if isinstance(val, (list, tuple)) else None
+        if not alts or not all(isinstance(a, str) and a.strip() for a in alts):
+            raise DataError(f"{source}: {key} must map to a file label or a list of labels, "
+                            f"not {val!r}")
+        out[key] = alts
+    if not out:
+        raise DataError(f"{source}: the mapping is empty")
+    return out
+
+
+def map_markers(labels: Sequence[str], kinds: Sequence[str | None], mapping: dict[str, list[str]],
+                source: str) -> tuple[list[tuple[str, int]], list[str]]:
+    """-> ([(model marker, column in the file)], unmapped marker labels), file order kept.
+
+    Only columns whose kind is None (markers) take part; the first alternative present wins;
+    two columns matching one model marker (e.g. two subjects' prefixes) -> DataError.
+    """
+    by_name: dict[str, list[int]] = {}
+    for j, (lab, kind) in enumerate(zip(labels, kinds)):
+        if kind is None:
+            by_name.setdefault(strip_prefix(lab).upper(), []).append(j)
+    taken: dict[int, str] = {}
+    for model, alts in mapping.items():
+        for alt in alts:
+            cols = by_name.get(strip_prefix(alt).upper())
+            if not cols:
+                continue
+            if len(cols) > 1:
+                raise DataError(f"{source}: marker {model} matches {len(cols)} channels "
+                                f"({', '.join(labels[c] for c in cols)}); keep one subject per "
+                                "file or give an explicit mapping")
+            taken[cols[0]] = model
+            break
+    pairs = sorted(((m, j) for j, m in taken.items()), key=lambda p: p[1])
+    unmapped = [labels[j] for j, k in enumerate(kinds) if k is None and j not in taken]
+    return pairs, unmapped
+
+
+# ----------------------------------------------------------------------------- frames
+
+_AXIS_NAMES = "XYZ"
+
+
+def parse_direction(s: str, what: str) -> np.ndarray:
+    """'+Z', '-y', 'x' -> unit lab vector [3]."""
+    t = s.strip().upper()
+    sign = -1.0 if t.startswith("-") else 1.0
+    t = t.lstrip("+-")
+    if t not in ("X", "Y", "Z"):
+        raise DataError(f"{what} must be one of +X -X +Y -Y +Z -Z, not {s!r}")
+    v = np.zeros(3)
+    v[_AXIS_NAMES.index(t)] = sign
+    return v
+
+
+def direction_name(v: np.ndarray) -> str:
+    """A unit vector -> '+X'-style name when along an axis, else '[0.71, 0.71, 0]'."""
+    i = int(np.argmax(np.abs(v)))
+    if abs(abs(v[i]) - 1.0) < 1e-9:
+        return ("+" if v[i] > 0 else "-") + _AXIS_NAMES[i]
+    return "[" + ", ".join(f"{x:.3f}" for x in v) + "]"
+
+
+def _snap(v: np.ndarray) -> np.ndarray:
+    """Round a unit vector to the nearest lab axis when within AXIS_SNAP_DEG."""
+    i = int(np.argmax(np.abs(v)))
+    if abs(v[i]) >= np.cos(np.radians(AXIS_SNAP_DEG)):
+        out = np.zeros(3)
+        out[i] = np.sign(v[i])
+        return out
+    return v / np.linalg.norm(v)
+
+
+def _mean_of(p: np.ndarray, names: Sequence[str], wanted: Sequence[str]) -> np.ndarray:
+    """[T, 3] per-frame mean of the wanted markers present (NaN where none is valid)."""
+    cols = [i for i, n in enumerate(names) if n in wanted]
+    if not cols:
+        return np.full((p.shape[0], 3), np.nan)
+    with _quiet():
+        return np.nanmean(p[:, cols], axis=1)
+
+
+@contextlib.contextmanager
+def _quiet():
+    """Silence numpy's 'mean of empty slice' RuntimeWarning: all-NaN frames are expected."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        yield
+
+
+def detect_vertical(p: np.ndarray, names: Sequence[str]) -> np.ndarray | None:
+    """Lab up [3]: the axis of largest mean trunk/pelvis-minus-foot separation (None if unknown)."""
+    up = _mean_of(p, names, _UPPER)
+    low = _mean_of(p, names, _LOWER)
+    with _quiet():
+        sep = np.nanmean(up - low, axis=0)
+    if not np.isfinite(sep).all() or np.abs(sep).max() < 0.2:
+        return None
+    i = int(np.argmax(np.abs(sep)))
+    v = np.zeros(3)
+    v[i] = np.sign(sep[i])
+    return v
+
+
+def _horizontal(v: np.ndarray, up: np.ndarray) -> np.ndarray:
+    return v - np.outer(v @ up, up) if v.ndim == 2 else v - (v @ up) * up
+
+
+def _velocity(x: np.ndarray, rate: float, half_window_s: float = 0.03) -> np.ndarray:
+    """[T, 3] -> [T, 3] central difference over +-half_window (m/s); NaN where undefined."""
+    k = max(1, int(round(half_window_s * rate)))
+    v = np.full_like(x, np.nan)
+    if x.shape[0] > 2 * k:
+        v[k:-k] = (x[2 * k:] - x[:-2 * k]) * rate / (2 * k)
+    return v
+
+
+def pelvis_progression(p: np.ndarray, names, up: np.ndarray, rate: float):
+    """-> (horizontal travel [3] (m) first->last valid pelvis frame, average speed (m/s))."""
+    pel = _mean_of(p, names, PELVIS_MARKERS)
+    if not np.isfinite(pel).all(axis=1).any():
+        with _quiet():
+            pel = np.nanmean(p, axis=1)  # no pelvis marker: the centroid of what there is
+    ok = np.flatnonzero(np.isfinite(pel).all(axis=1))
+    if len(ok) < 2:
+        return np.zeros(3), 0.0
+    d = _horizontal(pel[ok[-1]] - pel[ok[0]], up)
+    return d, float(np.linalg.norm(d) / ((ok[-1] - ok[0]) / rate))
+
+
+def stance_velocity(p: np.ndarray, names, axis: np.ndarray, rate: float) -> float:
+    """Velocity (m/s, lab) along `axis` [3] at which the feet's markers dwell: the mode of the heel,
+    toe and ankle velocities. On a treadmill a stance foot moves with the belt; each of its markers
+    rides the belt for a third to a half of the cycle (heel early, toe late in stance) while swing
+    and roll-over velocities spread out, so the densest velocity is the belt's (NaN if no feet)."""
+    vals = []
+    for m in (*_FEET["l"], *_FEET["r"]):
+        if m in names:
+            v = _velocity(p[:, list(names).index(m)], rate) @ axis
+            vals.append(v[np.isfinite(v)])
+    v = np.concatenate(vals) if vals else np.empty(0)
+    if len(v) < 10:
+        return float("nan")
+    lo, hi = np.percentile(v, [1, 99])
+    edges = np.arange(lo - 0.1, hi + 0.11, 0.01)
+    hist, _ = np.histogram(v, bins=edges)
+    kernel = np.exp(-0.5 * (np.arange(-6, 7) / 3.0) ** 2)  # 0.03 m/s Gaussian smoothing
+    peak = edges[np.argmax(np.convolve(hist, kernel, mode="same"))] + 0.005
+    near = v[np.abs(v - peak) < 0.05]
+    return float(np.median(near)) if len(near) else float(peak)
+
+
+def walking_axis_from_feet(p: np.ndarray, names, up: np.ndarray) -> np.ndarray | None:
+    """Horizontal principal direction of foot excursion [3] (sign arbitrary), None if no feet."""
+    rows = []
+    for side in ("l", "r"):
+        f = _mean_of(p, names, _FEET[side])
+        f = f[np.isfinite(f).all(axis=1)]
+        if len(f) > 2:
+            rows.append(_horizontal(f - f.mean(axis=0), up))
+    if not rows:
+        return None
+    X = np.concatenate(rows)
+    _, _, vt = np.linalg.svd(X, full_matrices=False)
+    return vt[0]
+
+
+def rotation_lab_to_model(up: np.ndarray, forward: np.ndarray) -> np.ndarray:
+    """R_ML [3, 3] (rows: model X, Y, Z in lab coordinates), right-handed, Y = Z x X."""
+    z = up / np.linalg.norm(up)
+    x = _horizontal(forward, z)
+    n = np.linalg.norm(x)
+    if n < 1e-6:
+        raise DataError("the walking direction is parallel to the vertical axis")
+    x = x / n
+    return np.stack([x, np.cross(z, x), z])
+
+
+# ----------------------------------------------------------------------------- conversion
+
+
+def to_trial(rec: LabRecording, *, mapping=None, vertical: str | None = None,
+             forward: str | None = None, belt_speed: float | None = None,
+             treadmill: bool | None = None, required: Sequence[str] = ()) -> tuple[Trial, Conversion]:
+    """LabRecording -> (Trial in the model frame, Conversion); see the module docstring."""
+    src = rec.source
+    notes = list(rec.notes)
+    if rec.p_LM.shape[0] == 0:
+        raise DataError(f"{src}: zero frames")
+    if mapping is not None:
+        table = load_mapping(mapping)
+    elif rec.default_mapping is not None:
+        table = load_mapping(rec.default_mapping)
+    else:
+        table = default_mapping()
+    pairs, unmapped = map_markers(rec.labels, rec.channel_kind, table, src)
+    excluded: dict[str, int] = {}
+    for k in rec.channel_kind:
+        if k is not None:
+            excluded[k] = excluded.get(k, 0) + 1
+    if excluded:
+        notes.append("excluded non-marker POINT channels: "
+                     + ", ".join(f"{n} {k}" for k, n in sorted(excluded.items())))
+    if not pairs:
+        markers = [lab for lab, k in zip(rec.labels, rec.channel_kind) if k is None]
+        raise DataError(f"{src}: no marker maps to the model's markers ({' '.join(MARKERS)}); "
+                        f"file markers: {' '.join(markers[:40]) or '(none)'}"
+                        f"{' ...' if len(markers) > 40 else ''}; give a TOML mapping file")
+    if unmapped:
+        notes.append(f"dropped {len(unmapped)} marker(s) the model does not use: {' '.join(unmapped)}")
+    names = [m for m, _ in pairs]
+    p = rec.p_LM[:, [j for _, j in pairs]].copy()
+    valid = np.isfinite(p).all(axis=2)
+    p[~valid] = np.nan
+    missing = [m for m in MARKERS if m not in names]
+    all_gap = [m for i, m in enumerate(names) if not valid[:, i].any()]
+    bad_required = [m for m in required if m in missing or m in all_gap]
+    unknown_required = [m for m in required if m not in MARKERS]
+    if unknown_required:
+        raise DataError(f"{src}: required marker(s) {' '.join(unknown_required)} are not model markers")
+    if bad_required:
+        unmeasured = [m for m in bad_required if m in all_gap]
+        raise DataError(f"{src}: required marker(s) missing: {' '.join(bad_required)}"
+                        + (f" (present but never measured: {' '.join(unmeasured)})"
+                           if unmeasured else ""))
+    if missing:
+        notes.append(f"model markers not in the file: {' '.join(missing)}")
+    if all_gap:
+        notes.append(f"marker(s) with no valid frame (kept, fully masked): {' '.join(all_gap)}")
+    gaps = [(m, int((~valid[:, i]).sum())) for i, m in enumerate(names) if (~valid[:, i]).any()]
+    if gaps:
+        notes.append("masked frames per marker: " + ", ".join(f"{m} {n}" for m, n in gaps))
+
+    rate = rec.rate_hz
+    R, belt, belt_src = _frame(p, names, rate, src, notes, vertical=vertical, forward=forward,
+                               belt_speed=belt_speed, treadmill=treadmill)
+    q = p @ R.T
+    units = rec.units_in_file
+    notes.append("units: m in the file, no conversion" if units == "m" else f"units: {units} -> m")
+    if belt is not None:
+        q[..., 0] += belt * (np.arange(q.shape[0]) / rate)[:, None]
+        notes.append(f"treadmill: belt frame, x += {belt:.3f} m/s * t (belt speed {belt_src})")
+    plates = None
+    if rec.plates is not None:
+        lp = rec.plates
+        cop = lp.cop @ R.T
+        if belt is not None:
+            cop[..., 0] += belt * (np.arange(cop.shape[1]) / lp.rate_hz)[None, :]
+        plates = ForcePlates(grf=lp.grf @ R.T, cop=cop, free_moment=(lp.free_moment @ R.T)[..., 2],
+                             rate_hz=lp.rate_hz)
+    trial = Trial(marker_names=tuple(names), p_WM=q, mask=valid, rate_hz=rate,
+                  interpolated=np.zeros_like(valid), height_m=rec.height_m, mass_kg=rec.mass_kg,
+                  subject=rec.subject, events=tuple(rec.events), force_plates=plates, source=src,
+                  notes=tuple(notes))
+    conv = Conversion(R_ML=R, vertical=direction_name(R[2]), forward=direction_name(R[0]),
+                      treadmill=belt is not None, belt_speed_m_s=belt, belt_speed_source=belt_src,
+                      units_in_file=units, format=rec.format, missing_markers=tuple(missing),
+                      all_gap_markers=tuple(all_gap), extra_markers=tuple(unmapped),
+                      excluded_channels=excluded)
+    return trial, conv
+
+
+def _frame(p, names, rate, src, notes, *, vertical, forward, belt_speed, treadmill):
+    """Lab -> model rotation and treadmill decision for p [T, M, 3] (m, lab); appends to notes.
+
+    -> (R_ML [3, 3], belt speed (m/s) or None when overground/static, "given"/"estimated"/None).
+    """
+    up = parse_direction(vertical, "vertical") if vertical else detect_vertical(p, names)
+    if up is None:
+        up = np.array([0.0, 0.0, 1.0])
+        notes.append("vertical axis not detectable (no trunk/pelvis and foot markers): assumed +Z")
+    else:
+        notes.append(f"vertical axis: lab {direction_name(up)} ({'given' if vertical else 'detected'})")
+    travel, speed = pelvis_progression(p, names, up, rate)
+    if belt_speed is not None:
+        if not (np.isfinite(belt_speed) and 0.0 < belt_speed < 10.0):
+            raise DataError(f"{src}: belt speed {belt_speed} m/s must be in (0, 10)")
+        if treadmill is None:
+            treadmill = True
+    fwd_given = parse_direction(forward, "forward") if forward else None
+    if fwd_given is not None and abs(fwd_given @ up) > 0.5:
+        raise DataError(f"{src}: forward {forward} is the vertical axis {direction_name(up)}")
+    is_treadmill = treadmill if treadmill is not None else speed < TREADMILL_MAX_PROGRESSION_M_S
+    belt, belt_src = None, None
+    if is_treadmill:
+        if fwd_given is not None:
+            fwd = fwd_given
+        else:
+            axis = walking_axis_from_feet(p, names, up)
+            if axis is None:
+                raise DataError(f"{src}: treadmill trial without foot markers: give --forward")
+            axis = _snap(axis)
+            m = stance_velocity(p, names, axis, rate)
+            fwd = -np.sign(m) * axis if np.isfinite(m) and m != 0 else axis
+        est = -stance_velocity(p, names, _horizontal(fwd, up), rate)
+        est = 0.0 if not np.isfinite(est) else est
+        if belt_speed is not None:
+            belt, belt_src = float(belt_speed), "given"
+        elif treadmill is None and abs(est) < STATIC_MAX_BELT_M_S:
+            # neither the pelvis nor the stance foot moves: a static trial, not a treadmill
+            notes.append(f"pelvis progression {speed:.2f} m/s and stance-foot speed {abs(est):.2f} "
+                         "m/s: static trial, no treadmill conversion")
+        else:
+            belt, belt_src = est, "estimated"
+    else:
+        if fwd_given is not None:
+            fwd = fwd_given
+        elif np.linalg.norm(travel) > 1e-6:
+            fwd = _snap(travel / np.linalg.norm(travel))
+        else:
+            fwd = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+            notes.append("no progression at all: forward axis arbitrary")
+    R = rotation_lab_to_model(up, fwd)
+    notes.append(f"walking direction: lab {direction_name(R[0])} "
+                 f"({'given' if fwd_given is not None else 'detected'}); pelvis progression "
+                 f"{speed:.2f} m/s")
+    return R, belt, belt_src
+
+
+def _recordings(path: Path) -> list[LabRecording]:
+    ext = path.suffix.lower()
+    if ext == ".c3d":
+        return [read_c3d(path)]
+    if ext == ".trc":
+        return [read_trc(path)]
+    if ext == ".mat":
+        return read_lencioni(path)
+    raise DataError(f"{path}: unsupported file type {path.suffix or '(no extension)'!r} "
+                    f"(supported: {' '.join(SUPPORTED)})")
+
+
+def read_trial(path: str | Path, *, mapping: dict | str | Path | None = None,
+               vertical: str | None = None, forward: str | None = None,
+               belt_speed: float | None = None, treadmill: bool | None = None,
+               required: Sequence[str] = ()) -> Trial:
+    """Read one .c3d or .trc file -> Trial (m, model frame, model markers only; see notes).
+
+    mapping: {model marker: file label(s)} or a TOML file (default Plug-in-Gait);
+    vertical/forward: lab directions like "+Y" (default: detected); belt_speed (m/s) implies a
+    treadmill; treadmill: force the decision (default: pelvis progression < 0.25 m/s);
+    required: model markers that must be present and measured (DataError listing all missing).
+    """
+    path = Path(path)
+    if path.suffix.lower() not in (".c3d", ".trc"):
+        raise DataError(f"{path}: read_trial reads one .c3d or .trc file "
+                        f"(use read_trials for .mat files and directories)"
+                        if path.suffix.lower() == ".mat" else
+                        f"{path}: unsupported file type {path.suffix or '(no extension)'!r} "
+                        f"(supported: {' '.join(SUPPORTED)})")
+    rec = _recordings(path)[0]
+    return to_trial(rec, mapping=mapping, vertical=vertical, forward=forward,
+                    belt_speed=belt_speed, treadmill=treadmill, required=required)[0]
+
+
+def read_trials(path: str | Path, **kw) -> list[Trial]:
+    """A file (.c3d/.trc -> [one Trial]; Lencioni SubjectN.mat -> every Walking trial) or a
+    directory (every supported file in it, sorted by name). Keywords as for read_trial."""
+    return [t for t, _ in convert_all(Path(path), **kw)]
+
+
+def supported_files(directory: Path) -> list[Path]:
+    files = sorted(f for f in directory.iterdir() if f.suffix.lower() in SUPPORTED and f.is_file())
+    if not files:
+        raise DataError(f"{directory}: no {'/'.join(SUPPORTED)} files in this directory")
+    return files
+
+
+def convert_all(path: Path, **kw) -> list[tuple[Trial, Conversion]]:
+    if path.is_dir():
+        files = supported_files(path)
+    elif path.exists():
+        files = [path]
+    else:
+        raise DataError(f"{path}: no such file or directory")
+    out = []
+    for f in files:
+        out += [to_trial(rec, **kw) for rec in _recordings(f)]
+    return out

@@ -1,0 +1,1 @@
+"""Layer 7, trajectory optimisation: the initial state and torques whose simulation tracks a trial."""

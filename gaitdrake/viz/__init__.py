@@ -1,0 +1,1 @@
+"""Layer 5, pictures: Rerun recordings of trials and rollouts, stick figures."""
