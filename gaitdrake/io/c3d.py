@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from gaitdrake.errors import DataError
+from gaitdrake.io.c3d_check import check_c3d
 from gaitdrake.io.lab import LabPlates, LabRecording, blank_gaps
 from gaitdrake.io.records import GaitEvent, Trial
 
@@ -164,6 +165,7 @@ def read_c3d(path: str | Path) -> LabRecording:
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: no such file")
+    check_c3d(path)  # header and parameter section, before the C library sees them
     try:
         c = ezc3d.c3d(str(path))
     except Exception as e:  # ezc3d raises OSError/RuntimeError with its own wording

@@ -29,6 +29,7 @@ from gaitdrake.io.lab import LabRecording
 from gaitdrake.io.lencioni import read_lencioni
 from gaitdrake.io.markers import MARKERS, PELVIS_MARKERS
 from gaitdrake.io.records import ForcePlates, Trial
+from gaitdrake.io.sanity import mask_impossible
 from gaitdrake.io.trc import read_trc
 
 TREADMILL_MAX_PROGRESSION_M_S = 0.25  # slower pelvis progression than this: no overground walking
@@ -304,6 +305,7 @@ def to_trial(rec: LabRecording, *, mapping=None, vertical: str | None = None,
         notes.append(f"dropped {len(unmapped)} marker(s) the model does not use: {' '.join(unmapped)}")
     names = [m for m, _ in pairs]
     p = rec.p_LM[:, [j for _, j in pairs]].copy()
+    notes += mask_impossible(p, rec.rate_hz, names)  # impossible samples -> gaps
     valid = np.isfinite(p).all(axis=2)
     p[~valid] = np.nan
     missing = [m for m in MARKERS if m not in names]
