@@ -1,6 +1,4 @@
 """The differentiable scaling fit against scipy's lsq_linear, central differences and by hand."""
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -196,12 +194,6 @@ def test_drake_program_built_once_and_reused():
     assert len(qp.prog.GetAllCosts()) == 1 and len(qp.prog.bounding_box_constraints()) == 1
 
 
-def test_import_builds_nothing():
-    code = ("import sys, gaitdrake.body.scaling as s; "
-            "assert s._DRAKE_QP is None; assert 'pydrake.solvers' not in sys.modules")
-    subprocess.run([sys.executable, "-c", code], check=True)
-
-
 def test_apply_reproduces_noise_free_data_and_float32():
     p, fb, x, mask = _problem(6, B=3, p_valid=1.0)
     alpha = torch.tensor([[1.1, 0.9, 1.3], [0.7, 1.6, 1.0], [1.0, 1.0, 1.9]], dtype=torch.float64)
@@ -212,8 +204,12 @@ def test_apply_reproduces_noise_free_data_and_float32():
     for est, true in ((a, alpha), (b, beta), (g, gamma)):
         assert torch.allclose(est, true, rtol=0, atol=1e-9)
     assert torch.allclose(S.apply(p, fb, a, b, g), x, rtol=0, atol=1e-9)
-    a32 = S.fit(p.float(), fb.float(), x.float())[0]
-    assert a32.dtype == torch.float64 and torch.allclose(a32, alpha, atol=1e-4)
+    # float32 inputs are fitted in float64: the only error is the inputs' rounding, at most
+    # eps32 / 2 of the largest coordinate, which this well-conditioned design amplifies little
+    fit32 = S.fit(p.float(), fb.float(), x.float())
+    tol = 100 * torch.finfo(torch.float32).eps * x.abs().max().item()
+    for est, true in zip(fit32, (alpha, beta, gamma)):
+        assert est.dtype == torch.float64 and (est - true).abs().max().item() <= tol
 
 
 def test_bounds_and_inputs_are_validated():
@@ -239,7 +235,7 @@ def test_bounds_and_inputs_are_validated():
 def test_drake_polish_falls_back_when_the_active_set_is_wrong(monkeypatch):
     # read every variable within half the box of a bound as active: the KKT check must reject
     # those guesses and the enumeration must still return the optimum
-    monkeypatch.setattr(S, "_ACTIVE_RTOL", 0.5)
+    monkeypatch.setattr(S, "ACTIVE_RTOL", 0.5)
     p, fb, x, mask = _problem(1)
     bounds = S.ScalingBounds()
     qp = S.drake_qp()

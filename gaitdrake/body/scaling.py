@@ -24,14 +24,10 @@ Forward solvers (`fit(..., solver=...)`):
 - "enumerate": exact active-set enumeration, batched in numpy: all 27 (free / at lower / at
   upper)^3 candidates are solved, the infeasible ones dropped and the one of least cost kept.
   The optimum is always one of the candidates, so this is exact, not a heuristic.
-The default is DEFAULT_SOLVER = "drake-osqp", the MathematicalProgram path the design asks for.
-benchmarks/scaling.py measures all of them side by side (B = 16 x 3 problems, T = 200, M = 16,
-2 shared cores): drake-osqp ~40 us per problem at best and ~45 us median on a quiet machine, but
-several times that median when other jobs load the cores (the pydrake update + Solve loop is ~30
-of the 40); enumerate ~15 us and steady under load; lsq_linear on the full design 150-400 us.
-Pass solver="enumerate" where the forward time matters more than using Drake.
-Either solver is a small part of a fit's forward + backward, which the torch normal equations
-and their backward dominate (~250-400 us per problem).
+The default is DEFAULT_SOLVER = "drake-osqp", the MathematicalProgram path the design asks for;
+"enumerate" needs no Drake call and is the faster and steadier under load (benchmarks/scaling.py
+times them side by side; figures in docs/performance.md). Either is a small part of a fit's
+forward + backward, which the torch normal equations and their backward dominate.
 
 Backward: implicit differentiation of the KKT conditions with the active set. A variable at a
 bound (or pinned, below) has zero gradient; the free ones solve H_ff theta_f = b_f - H_fa theta_a.
@@ -53,6 +49,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from pydrake.solvers import ClarabelSolver, MathematicalProgram, OsqpSolver, SolverOptions
 from torch import Tensor
 
 from gaitdrake.errors import ConfigError, DataError
@@ -68,7 +65,7 @@ _DEFAULT_THETA = np.array([1.0, 1.0, 0.0])
 # A candidate (or the polished Drake answer) may leave its box by this fraction of the box width.
 _FEAS_RTOL = 1e-9
 # Drake's answer is taken as lying on a bound within this fraction of the box width.
-_ACTIVE_RTOL = 1e-6
+ACTIVE_RTOL = 1e-6
 # KKT multiplier sign check, relative to the problem's scale (H normalised by the sample count).
 _KKT_RTOL = 1e-7
 
@@ -132,7 +129,7 @@ def normal_equations(p_WM: Tensor, p_WFb: Tensor, x: Tensor, mask: Tensor | None
     n_t = m.to(torch.float64).sum(dim=2)  # [B, T, 1] valid markers per frame
     f = torch.where(n_t > 0, fb, zero)  # [B, T, 3]
     # The pelvis regressor is constant over markers, so its sums go through per-frame sums: half
-    # the full-size [B, T, M, 3] work (measured 30 % faster forward and backward).
+    # the full-size [B, T, M, 3] work.
     d_t, x_t = d.sum(dim=2), xs.sum(dim=2)
     sdd, sdx = (d * d).sum(dim=(1, 2)), (d * xs).sum(dim=(1, 2))
     sd, sx = d_t.sum(dim=1), x_t.sum(dim=1)
@@ -214,8 +211,6 @@ class DrakeBoxQP:
     """
 
     def __init__(self) -> None:
-        from pydrake.solvers import MathematicalProgram
-
         self.prog = MathematicalProgram()
         self.theta = self.prog.NewContinuousVariables(3, "theta")
         self.cost = self.prog.AddQuadraticCost(np.eye(3), np.zeros(3), self.theta, is_convex=True)
@@ -228,8 +223,6 @@ class DrakeBoxQP:
 
     def _solver(self, name: str):
         if name not in self._solvers:
-            from pydrake.solvers import ClarabelSolver, OsqpSolver, SolverOptions
-
             options = SolverOptions()
             if name == "drake-osqp":
                 solver = OsqpSolver()
@@ -257,7 +250,7 @@ class DrakeBoxQP:
 
         H: [P, 3, 3] (normalised: same minimiser), b: [P, 3], lo/hi: [P, 3] (equal on pinned vars).
         Returns theta [P, 3] and the fixed set [P, 3] bool. polish=False returns the solver's raw
-        answer (its fixed set read off within _ACTIVE_RTOL), for measuring the solver alone.
+        answer (its fixed set read off within ACTIVE_RTOL), for measuring the solver alone.
         """
         solver, options = self._solver(name)
         P = H.shape[0]
@@ -273,7 +266,7 @@ class DrakeBoxQP:
                 raw[p] = result.GetSolution(theta)
             self.solves += P
         width = hi - lo
-        tol = _ACTIVE_RTOL * np.maximum(width, 1e-300)
+        tol = ACTIVE_RTOL * np.maximum(width, 1e-300)
         at_lo = (raw <= lo + tol) | (width == 0)
         at_hi = (raw >= hi - tol) & ~at_lo
         fixed = at_lo | at_hi

@@ -12,9 +12,13 @@ which matters for cadence: one frame at 100 Hz is ~1 % of a stride.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy.interpolate import CubicSpline
+from scipy.ndimage import binary_dilation
+from scipy.signal import find_peaks, savgol_filter
 
 from gaitdrake.errors import DataError
 from gaitdrake.io.records import GaitEvent, Trial
@@ -80,8 +84,6 @@ class _quiet_nanmean:
     """Silence numpy's 'Mean of empty slice' warning: all-NaN frames stay NaN on purpose."""
 
     def __enter__(self):
-        import warnings
-
         self._w = warnings.catch_warnings()
         self._w.__enter__()
         warnings.simplefilter("ignore", RuntimeWarning)
@@ -101,8 +103,6 @@ def _fill_nan_linear(y: np.ndarray) -> np.ndarray:
 
 def _extrema_times(y: np.ndarray, valid: np.ndarray, rate_hz: float, *, maxima: bool) -> list[float]:
     """Sub-frame times (s) of the prominent maxima (or minima) of y [T] where `valid` [T]."""
-    from scipy.signal import find_peaks, savgol_filter
-
     s = _fill_nan_linear(y)
     if not np.isfinite(s).any():
         return []
@@ -213,8 +213,6 @@ def fill_gaps(trial: Trial, max_gap_s: float = 0.1) -> Trial:
     ends of the trial (no data on one side to interpolate from) stay masked. `notes` report how
     many gaps and frames were filled and left, per marker.
     """
-    from scipy.interpolate import CubicSpline
-
     if max_gap_s < 0:
         raise ValueError(f"max_gap_s={max_gap_s} must be >= 0")
     T, M = trial.mask.shape
@@ -270,8 +268,6 @@ def resample(trial: Trial, dt: float) -> Trial:
     is valid only when both original frames around it are valid, and interpolated when either is.
     Events and force plates keep their own times/rates.
     """
-    from scipy.interpolate import CubicSpline
-
     if not dt > 0:
         raise ValueError(f"dt={dt} s must be positive")
     T, M = trial.mask.shape
@@ -310,9 +306,6 @@ def marker_velocities(p_WM: np.ndarray, mask: np.ndarray, dt: float, *, window_s
     window_s: window length (s, rounded to an odd frame count >= polyorder + 2).
     Returns [T, M, 3] velocities (m/s), NaN wherever the window touches a masked frame.
     """
-    from scipy.ndimage import binary_dilation
-    from scipy.signal import savgol_filter
-
     T, M = mask.shape
     win = int(round(window_s / dt)) | 1
     win = max(win, (polyorder + 2) | 1)

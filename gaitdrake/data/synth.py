@@ -22,6 +22,7 @@ counter-rotating the pelvis (trunk upright with a small forward lean), subtalar 
 from __future__ import annotations
 
 import functools
+import hashlib
 import json
 import math
 import time
@@ -29,13 +30,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.signal import butter, filtfilt, savgol_filter
 
 from gaitdrake import resources
-from gaitdrake.data.cycles import _runs
-from gaitdrake.errors import DataError
-from gaitdrake.io.records import ForcePlates, GaitEvent, Trial
 from gaitdrake.body.skeleton import GRAVITY, JOINTS, MARKERS, MarkerKinematics, Subject, load
+from gaitdrake.data.cycles import _runs
 from gaitdrake.data.synth_contact import Feet, smoothstep, walk
+from gaitdrake.errors import DataError
+from gaitdrake.io.c3d import write_c3d
+from gaitdrake.io.mocap import read_trial
+from gaitdrake.io.records import ForcePlates, GaitEvent, Trial
 
 NORMATIVE_PATH = resources.path("normative.json")
 CLASSES = ("VerySlow", "Slow", "Free", "Fast", "VeryFast")
@@ -98,7 +102,7 @@ class SynthResult:
     cadence_steps_per_min: float
 
 
-def _class_weights(v_star: float) -> np.ndarray:
+def class_weights(v_star: float) -> np.ndarray:
     """[5] weights of the speed classes for dimensionless speed v_star (linear, clamped)."""
     w = np.zeros(len(CLASSES))
     x = float(np.clip(v_star, CLASS_SPEED[0], CLASS_SPEED[-1]))
@@ -153,7 +157,7 @@ def _nominal(sk, subject: SynthSubject, speed: float, cadence: float, t: np.ndar
     """Nominal q [T, 21] (pelvis translation zero), phases [T, 2] (l, r) and stance fraction."""
     L = sk.layout
     v_star = speed / math.sqrt(GRAVITY * _leg_length(sk))
-    w = _class_weights(v_star)
+    w = class_weights(v_star)
     stance = float(w @ np.array(CLASS_STANCE))
     variables = ("pelvis_tilt", "pelvis_obliquity", "pelvis_rotation", "hip_flexion",
                  "hip_adduction", "hip_rotation", "knee_flexion", "ankle_dorsiflexion")
@@ -243,21 +247,14 @@ def _events(phases, t, stance_frac) -> tuple[GaitEvent, ...]:
     return tuple(sorted(ev, key=lambda e: e.time_s))
 
 
-def _force_plates(sk, q, stance, t, feet, plate_size=(0.5, 0.45), upsample=10):
-    """Two force plates under one right and the next left stance, from m (a_COM − g).
-
-    The total ground reaction is split between the feet in double support by a load share that
-    moves smoothly from the trailing to the leading foot; each foot's COP is the mean bottom
-    point of its spheres within 2 mm of the ground. Returns (ForcePlates at upsample x the
-    marker rate, description) or (None, reason) when no whole stance of each side fits.
-    """
-    from scipy.signal import butter, filtfilt, savgol_filter
-
+def _com_and_foot_cops(sk, q, stance, feet):
+    """Centre of mass [T, 3] (m) and each stance foot's COP [T, 2, 3] (m, NaN in swing): the mean
+    bottom point of its spheres within 2 mm of the lowest."""
     plant = sk.plant
     ctx = plant.CreateDefaultContext()
-    com = np.empty((len(t), 3))
-    cop_f = np.full((len(t), 2, 3), np.nan)
-    for k in range(len(t)):
+    com = np.empty((len(q), 3))
+    cop_f = np.full((len(q), 2, 3), np.nan)
+    for k in range(len(q)):
         plant.SetPositions(ctx, q[k])
         com[k] = plant.CalcCenterOfMassPositionInWorld(ctx)
         c, _ = feet.eval(q[k], jac=False)
@@ -268,31 +265,77 @@ def _force_plates(sk, q, stance, t, feet, plate_size=(0.5, 0.45), upsample=10):
                 pts = c[f, near].copy()
                 pts[:, 2] = 0.0
                 cop_f[k, f] = pts.mean(axis=0)
+    return com, cop_f
+
+
+def _load_share(stance) -> np.ndarray:
+    """[T, 2] each foot's share of the ground reaction: 1 in single stance, moving smoothly from
+    the trailing to the leading foot over double support."""
+    share = stance.astype(float)
+    for k0, k1 in _runs(stance.all(axis=1)):
+        if k0 == 0 or k1 == len(stance):
+            continue
+        lead = int(np.flatnonzero(~stance[k0 - 1])[0]) if (~stance[k0 - 1]).any() else 0
+        s = smoothstep((np.arange(k0, k1) - k0 + 0.5) / (k1 - k0))
+        share[k0:k1, lead], share[k0:k1, 1 - lead] = s, 1 - s
+    return share
+
+
+def _plate_centres(stance, cop_f):
+    """Centres [3] of two plates, under the right stance nearest mid-trial and the next left one
+    (whole stances only); None when the trial holds no whole stance of each foot."""
+    T = len(stance)
+    whole = {f: [(a, b) for a, b in _runs(stance[:, f]) if a > 0 and b < T] for f in range(2)}
+    if not whole[0] or not whole[1]:
+        return None
+    mid = T // 2
+    r_stance = min(whole[1], key=lambda ab: abs(0.5 * (ab[0] + ab[1]) - mid))
+    l_after = [ab for ab in whole[0] if ab[0] > r_stance[0]] or whole[0]
+    l_stance = l_after[0]
+    return [np.nanmean(cop_f[a:b, f], axis=0) for f, (a, b) in ((1, r_stance), (0, l_stance))]
+
+
+def _upsample(y, upsample):
+    """[T, 3] -> [T upsample, 3], linear between marker frames."""
+    k = np.arange(len(y))
+    k_up = np.arange(len(y) * upsample) / upsample
+    return np.stack([np.interp(k_up, k, y[:, i]) for i in range(y.shape[1])], axis=1)
+
+
+def _upsample_cop(y, upsample):
+    """[T, 3] -> [T upsample, 3]; NaN (unloaded) where the nearest marker frame is NaN."""
+    k = np.arange(len(y))
+    k_up = np.arange(len(y) * upsample) / upsample
+    ok = np.isfinite(y).all(axis=1)
+    out = np.full((len(k_up), 3), np.nan)
+    near = np.clip(np.round(k_up).astype(int), 0, len(y) - 1)
+    fill = ok[near]
+    if ok.sum() >= 2:
+        for i in range(3):
+            out[fill, i] = np.interp(k_up[fill], k[ok], y[ok, i])
+    return out
+
+
+def _force_plates(sk, q, stance, t, feet, plate_size=(0.5, 0.45), upsample=10):
+    """Two force plates under one right and the next left stance, from m (a_COM − g).
+
+    The total ground reaction is split between the feet in double support by a load share that
+    moves smoothly from the trailing to the leading foot; each foot's COP is the mean bottom
+    point of its spheres within 2 mm of the ground. Returns (ForcePlates at upsample x the
+    marker rate (the C3D writer wants an integer number of analog samples per marker frame),
+    description) or (None, reason) when no whole stance of each side fits.
+    """
+    com, cop_f = _com_and_foot_cops(sk, q, stance, feet)
     dt = t[1] - t[0]
     # a 6 Hz low-pass (the usual cut-off for gait kinematics) before differentiating twice:
     # the kinematic walk's acceleration has steps where the rolling foot changes sphere
     b, a = butter(4, 6.0 * 2 * dt)
     acc = savgol_filter(filtfilt(b, a, com, axis=0), 9, 3, deriv=2, delta=dt, axis=0)
     total = sk.mass_kg * (acc + np.array([0.0, 0.0, GRAVITY]))
-    share = stance.astype(float)
-    for k0, k1 in _runs(stance.all(axis=1)):
-        if k0 == 0 or k1 == len(t):
-            continue
-        lead = int(np.flatnonzero(~stance[k0 - 1])[0]) if (~stance[k0 - 1]).any() else 0
-        s = smoothstep((np.arange(k0, k1) - k0 + 0.5) / (k1 - k0))
-        share[k0:k1, lead], share[k0:k1, 1 - lead] = s, 1 - s
-    # whole stances of each side, inside the trial
-    whole = {f: [(a, b) for a, b in _runs(stance[:, f]) if a > 0 and b < len(t)] for f in range(2)}
-    if not whole[0] or not whole[1]:
+    share = _load_share(stance)
+    plates = _plate_centres(stance, cop_f)
+    if plates is None:
         return None, "no whole stance of each foot within the trial: no force plates"
-    mid = len(t) // 2
-    r_stance = min(whole[1], key=lambda ab: abs(0.5 * (ab[0] + ab[1]) - mid))
-    l_after = [ab for ab in whole[0] if ab[0] > r_stance[0]] or whole[0]
-    l_stance = l_after[0]
-    plates = []
-    for f, (a, b) in ((1, r_stance), (0, l_stance)):
-        centre = np.nanmean(cop_f[a:b, f], axis=0)
-        plates.append(centre)
     hx, hy = plate_size[0] / 2, plate_size[1] / 2
     grf = np.zeros((2, len(t), 3))
     cop = np.full((2, len(t), 3), np.nan)
@@ -302,25 +345,9 @@ def _force_plates(sk, q, stance, t, feet, plate_size=(0.5, 0.45), upsample=10):
                       & (np.abs(cop_f[:, f, 1] - centre[1]) < hy) & (share[:, f] > 0))
             grf[p] += np.where(inside, share[:, f], 0.0)[:, None] * total
             cop[p][inside] = cop_f[inside, f]  # plates are a step apart: one foot at a time
-    # the C3D writer wants an integer number of analog samples per marker frame
-    k_up = np.arange(len(t) * upsample) / upsample
-    k = np.arange(len(t))
-
-    def up(y):
-        return np.stack([np.interp(k_up, k, y[:, i]) for i in range(y.shape[1])], axis=1)
-
-    def up_cop(y):
-        ok = np.isfinite(y).all(axis=1)
-        out = np.full((len(k_up), 3), np.nan)
-        near = np.clip(np.round(k_up).astype(int), 0, len(t) - 1)
-        fill = ok[near]
-        if ok.sum() >= 2:
-            for i in range(3):
-                out[fill, i] = np.interp(k_up[fill], k[ok], y[ok, i])
-        return out
-
-    fp = ForcePlates(grf=np.stack([up(g) for g in grf]), cop=np.stack([up_cop(c) for c in cop]),
-                     free_moment=np.zeros((2, len(k_up))), rate_hz=upsample / dt)
+    fp = ForcePlates(grf=np.stack([_upsample(g, upsample) for g in grf]),
+                     cop=np.stack([_upsample_cop(c, upsample) for c in cop]),
+                     free_moment=np.zeros((2, len(t) * upsample)), rate_hz=upsample / dt)
     desc = (f"force plates: 2 ({plate_size[0]} x {plate_size[1]} m areas) centred at "
             + ", ".join(f"({c[0]:.3f}, {c[1]:.3f})" for c in plates)
             + " m under a right then a left stance; GRF = m (a_COM - g) shared between the feet"
@@ -328,7 +355,7 @@ def _force_plates(sk, q, stance, t, feet, plate_size=(0.5, 0.45), upsample=10):
     return fp, desc
 
 
-def _check_walk(sk, q, dt, subject, speed, seed):
+def check_walk(sk, q, dt, subject, speed, seed):
     """Refuse a walk the per-frame IK did not hold together (it can, far from the curves'
     natural stride): non-finite values, a pelvis surging beyond 3 x speed + 1 m/s, or a foot
     sphere more than 2 mm below the ground."""
@@ -350,6 +377,103 @@ def _validate(subject: SynthSubject, speed, cadence, seconds, rate_hz):
     for name, v, lo, hi in checks:
         if not (lo <= v <= hi):
             raise DataError(f"synthetic subject {subject.name!r}: {name}={v} is outside {lo}-{hi}")
+
+
+@dataclass(frozen=True)
+class _Walked:
+    """One whole walk at a hip amplitude and cadence, its warm-up dropped."""
+
+    error: float  # |achieved - requested speed| (m/s)
+    speed: float  # achieved pelvis speed over whole right strides (m/s)
+    hip_amp: float
+    cadence: float
+    q: np.ndarray
+    stance: np.ndarray
+    phases: np.ndarray
+    stance_frac: float
+    events: tuple
+
+
+def _walk_once(sk, subject, speed_m_s, amp, cadence, phase0, warm_cycles, rate_hz, n,
+               seed) -> _Walked:
+    """Simulate warm-up plus n frames at hip amplitude amp and cadence (steps/min); keep n."""
+    dt = 1.0 / rate_hz
+    f = cadence / 120.0
+    n_warm = int(round(warm_cycles / f * rate_hz))
+    t_all = (np.arange(n_warm + n) - n_warm) * dt
+    # _nominal's clock is phase0 + f t: start the warm-up at phase0
+    q, stance, phases, frac = _simulate(sk, subject, speed_m_s, cadence, t_all,
+                                        phase0 - f * t_all[0], amp, seed)
+    q, stance, phases, t = q[n_warm:], stance[n_warm:], phases[n_warm:], t_all[n_warm:]
+    events = _events(phases, t, frac)
+    strikes = [e.time_s for e in events if e.side == "r" and e.kind == "foot_strike"]
+    k0, k1 = ((int(round(s * rate_hz)) for s in (strikes[0], strikes[-1]))
+              if len(strikes) >= 2 else (0, n - 1))
+    v = _pelvis_speed(sk, q[k0:k1 + 1], t[k0:k1 + 1])
+    return _Walked(abs(v - speed_m_s), v, amp, cadence, q, stance, phases, frac, events)
+
+
+def _fit_stride(walk_at, speed_m_s, cadence, natural, height_m) -> _Walked:
+    """The walk whose speed is nearest speed_m_s, of up to three; walk_at(amp, cadence) walks.
+
+    The stride length follows from the hip amplitude, nearly in proportion but not smoothly
+    (the feet's contact sets change with it), and not from the timing: proportional steps on
+    whole walks, the best kept. Picking the cadence (natural), start at amplitude 1 and move the
+    cadence first, within ±10 % of natural_cadence; else guess strides of 0.78 body heights.
+    """
+    best = None
+    if natural:
+        amp, lo_c, hi_c = 1.0, 0.9 * cadence, 1.1 * cadence
+    else:
+        amp = float(np.clip(speed_m_s * 120.0 / cadence / (0.78 * height_m), 0.6, 1.6))
+    for _ in range(3):
+        out = walk_at(amp, cadence)
+        best = out if best is None or out.error < best.error else best
+        if best.error < 0.015 * speed_m_s:
+            break
+        ratio = speed_m_s / max(out.speed, 1e-3)
+        if natural:
+            wanted = cadence * ratio
+            cadence = float(np.clip(wanted, lo_c, hi_c))
+            ratio = wanted / cadence
+        amp = float(np.clip(amp * ratio, 0.6, 1.6))
+    return best
+
+
+def _limit_note(sk, q) -> str | None:
+    """A note on the frames where the feet's contact forced a joint past its limit, or None."""
+    jq = sk.layout.joint_q
+    lo_deg, hi_deg = np.degrees(sk.joint_lower), np.degrees(sk.joint_upper)
+    over = np.maximum(np.degrees(q[:, jq]) - hi_deg, lo_deg - np.degrees(q[:, jq]))
+    if not np.any(over > 0.01):
+        return None
+    j = int(np.argmax(over.max(axis=0)))
+    return (f"synthetic: joint limits exceeded on {int(np.any(over > 0.01, axis=1).sum())}"
+            f" frame(s), most by {JOINTS[j]} ({over[:, j].max():.1f} deg): the feet's"
+            " contact takes precedence")
+
+
+def _gaps(rng, mask, t, rate_hz) -> str | None:
+    """Knock Poisson(1.5) gaps of 2 frames to 0.3 s out of random markers (mask, in place);
+    the note listing them, or None."""
+    made = []
+    for _ in range(int(rng.poisson(1.5))):
+        j = int(rng.integers(len(MARKERS)))
+        length = int(rng.integers(2, max(3, int(0.3 * rate_hz))))
+        a = int(rng.integers(0, max(1, len(t) - length)))
+        mask[a:a + length, j] = False
+        made.append(f"{MARKERS[j]} {t[a]:.2f}-{t[min(a + length, len(t)) - 1]:.2f} s")
+    return "synthetic gaps: " + "; ".join(made) if made else None
+
+
+def _walk_note(subject, speed_m_s, cadence_requested, w: _Walked, stride, seed) -> str:
+    requested = ("natural cadence" if cadence_requested is None
+                 else f"{cadence_requested:.2f} steps/min")
+    return (f"synthetic: {subject.name}, {subject.height_m:.3f} m, {subject.mass_kg:.1f} kg, "
+            f"asymmetry {subject.asymmetry:+.3f}; requested {speed_m_s:.3f} m/s at "
+            f"{requested}, achieved {w.speed:.3f} m/s at {w.cadence:.2f} steps/min (stride "
+            f"{stride:.3f} m, hip amplitude x{w.hip_amp:.3f}); stance fraction "
+            f"{w.stance_frac:.3f}; seed {seed}")
 
 
 def generate(subject: SynthSubject, speed_m_s: float, cadence_steps_per_min: float | None = None,
@@ -378,82 +502,26 @@ def generate(subject: SynthSubject, speed_m_s: float, cadence_steps_per_min: flo
     warm_cycles = 1.5 + rng.uniform(0.0, 1.0)  # random phase at t = 0, transients dropped
     dt = 1.0 / rate_hz
     n = int(round(seconds * rate_hz)) + 1
-
-    def walk(amp, cadence):
-        f = cadence / 120.0
-        n_warm = int(round(warm_cycles / f * rate_hz))
-        t_all = (np.arange(n_warm + n) - n_warm) * dt
-        # _nominal's clock is phase0 + f t: start the warm-up at phase0
-        q, stance, phases, frac = _simulate(sk, subject, speed_m_s, cadence, t_all,
-                                            phase0 - f * t_all[0], amp, seed)
-        q, stance, phases, t = q[n_warm:], stance[n_warm:], phases[n_warm:], t_all[n_warm:]
-        events = _events(phases, t, frac)
-        strikes = [e.time_s for e in events if e.side == "r" and e.kind == "foot_strike"]
-        k0, k1 = ((int(round(s * rate_hz)) for s in (strikes[0], strikes[-1]))
-                  if len(strikes) >= 2 else (0, n - 1))
-        v = _pelvis_speed(sk, q[k0:k1 + 1], t[k0:k1 + 1])
-        return abs(v - speed_m_s), v, amp, cadence, q, stance, phases, frac, events
-
-    # The stride length follows from the hip amplitude, nearly in proportion but not smoothly
-    # (the feet's contact sets change with it), and not from the timing. Proportional steps on
-    # whole walks, the best kept. Picking the cadence, start at amplitude 1 and move the cadence
-    # first, within ±10 % of natural_cadence; else guess strides of 0.78 body heights.
-    best = None
-    if natural:
-        amp, lo_c, hi_c = 1.0, 0.9 * cadence, 1.1 * cadence
-    else:
-        amp = float(np.clip(speed_m_s * 120.0 / cadence / (0.78 * subject.height_m), 0.6, 1.6))
-    for _ in range(3):
-        out = walk(amp, cadence)
-        best = out if best is None or out[0] < best[0] else best
-        if best[0] < 0.015 * speed_m_s:
-            break
-        ratio = speed_m_s / max(out[1], 1e-3)
-        if natural:
-            wanted = cadence * ratio
-            cadence = float(np.clip(wanted, lo_c, hi_c))
-            ratio = wanted / cadence
-        amp = float(np.clip(amp * ratio, 0.6, 1.6))
-    _, v, hip_amp, cadence, q, stance, phases, stance_frac, events = best
-    f = cadence / 120.0
-    _check_walk(sk, q, dt, subject, speed_m_s, seed)
+    w = _fit_stride(lambda amp, cad: _walk_once(sk, subject, speed_m_s, amp, cad, phase0,
+                                                warm_cycles, rate_hz, n, seed),
+                    speed_m_s, cadence, natural, subject.height_m)
+    q, stance = w.q, w.stance
+    check_walk(sk, q, dt, subject, speed_m_s, seed)
     t = np.arange(n) * dt
     # lab placement: the walk crosses x = 0 at mid-trial, along y = 0 on average
     xy = q[:, L.base_xyz_q[:2]]
     q[:, L.base_xyz_q[:2]] -= np.array([xy[len(t) // 2, 0], xy[:, 1].mean()])
-    stride = v * 120.0 / cadence
-    lo_deg, hi_deg = np.degrees(sk.joint_lower), np.degrees(sk.joint_upper)
-    over = np.maximum(np.degrees(q[:, L.joint_q]) - hi_deg, lo_deg - np.degrees(q[:, L.joint_q]))
-    limit_note = None
-    if np.any(over > 0.01):
-        j = int(np.argmax(over.max(axis=0)))
-        limit_note = (f"synthetic: joint limits exceeded on {int(np.any(over > 0.01, axis=1).sum())}"
-                      f" frame(s), most by {JOINTS[j]} ({over[:, j].max():.1f} deg): the feet's"
-                      " contact takes precedence")
+    stride = w.speed * 120.0 / w.cadence
+    limit_note = _limit_note(sk, q)
     mk = MarkerKinematics(sk)
     p_clean = np.stack([mk.positions(qk) for qk in q])
     rng_m = np.random.default_rng([seed, subject.style_seed, 5])
-    p = p_clean + _soft_tissue(t, f, rng_m) + rng_m.normal(0.0, noise_m / math.sqrt(3), p_clean.shape)
+    p = (p_clean + _soft_tissue(t, w.cadence / 120.0, rng_m)
+         + rng_m.normal(0.0, noise_m / math.sqrt(3), p_clean.shape))
     mask = np.ones(p.shape[:2], bool)
-    notes = [f"synthetic: {subject.name}, {subject.height_m:.3f} m, {subject.mass_kg:.1f} kg, "
-             f"asymmetry {subject.asymmetry:+.3f}; requested {speed_m_s:.3f} m/s at "
-             f"{'natural cadence' if natural else f'{cadence_steps_per_min:.2f} steps/min'}, achieved"
-             f" {v:.3f} m/s at {cadence:.2f} steps/min (stride {stride:.3f} m, "
-             f"hip amplitude x{hip_amp:.3f}); stance fraction {stance_frac:.3f}; seed {seed}",
+    notes = [_walk_note(subject, speed_m_s, cadence_steps_per_min, w, stride, seed),
              f"synthetic: curves {normative()['source']} ({normative()['licence']})"]
-    if limit_note:
-        notes.append(limit_note)
-    if gaps:
-        n_gaps = int(rng_m.poisson(1.5))
-        made = []
-        for _ in range(n_gaps):
-            j = int(rng_m.integers(len(MARKERS)))
-            length = int(rng_m.integers(2, max(3, int(0.3 * rate_hz))))
-            a = int(rng_m.integers(0, max(1, len(t) - length)))
-            mask[a:a + length, j] = False
-            made.append(f"{MARKERS[j]} {t[a]:.2f}-{t[min(a + length, len(t)) - 1]:.2f} s")
-        if made:
-            notes.append("synthetic gaps: " + "; ".join(made))
+    notes += [m for m in (limit_note, _gaps(rng_m, mask, t, rate_hz) if gaps else None) if m]
     fp = None
     if force_plates and treadmill_belt_m_s is None:
         fp, desc = _force_plates(sk, q, stance, t, Feet(sk))
@@ -465,10 +533,10 @@ def generate(subject: SynthSubject, speed_m_s: float, cadence_steps_per_min: flo
     notes.append(f"synthetic: generated in {time.perf_counter() - wall:.2f} s")
     trial = Trial(marker_names=MARKERS, p_WM=p, mask=mask, rate_hz=rate_hz,
                   interpolated=np.zeros_like(mask), height_m=subject.height_m,
-                  mass_kg=subject.mass_kg, subject=subject.name, events=events, force_plates=fp,
+                  mass_kg=subject.mass_kg, subject=subject.name, events=w.events, force_plates=fp,
                   source=f"synth:{subject.name}:seed{seed}", notes=tuple(notes))
-    return SynthResult(trial=trial, q=q, stance=stance, speed_m_s=v, stride_length_m=stride,
-                       cadence_steps_per_min=cadence)
+    return SynthResult(trial=trial, q=q, stance=stance, speed_m_s=w.speed, stride_length_m=stride,
+                       cadence_steps_per_min=w.cadence)
 
 
 def generate_trial(subject: SynthSubject, speed_m_s: float,
@@ -534,8 +602,6 @@ def generate_corpus(out_dir, subjects: int = 8, trials: int = 3, seed: int = 0, 
     """Write a synthetic corpus as Vicon-like C3D files (mm, "SynthNN:" label prefix, events,
     optional force plates) plus `corpus.json` (per file: subject, height, mass, asymmetry,
     requested and achieved speed, cadence, seed). Returns the C3D paths."""
-    from gaitdrake.io.c3d import write_c3d
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths, index = [], []
@@ -568,8 +634,6 @@ def generate_corpus(out_dir, subjects: int = 8, trials: int = 3, seed: int = 0, 
 def generator_digest() -> str:
     """SHA-256 (first 16 hex digits) of the generator's code and normative data: a cached corpus
     written by another version of the walker is stale."""
-    import hashlib
-
     here = Path(__file__).resolve().parent
     h = hashlib.sha256()
     for f in (here / "synth.py", here / "synth_contact.py", NORMATIVE_PATH):
@@ -586,8 +650,6 @@ def default_corpus(cache_dir=None) -> list[Trial]:
     other corpus settings, or has lost a file.
     """
     if cache_dir is not None:
-        from gaitdrake.io.mocap import read_trial
-
         cache = Path(cache_dir)
         index = cache / "corpus.json"
         if index.is_file():

@@ -12,6 +12,7 @@ import itertools
 import math
 
 import numpy as np
+from pydrake.multibody.tree import JacobianWrtVariable
 
 from gaitdrake.body.skeleton import FEET
 
@@ -53,8 +54,6 @@ class Feet:
     """Contact-sphere kinematics of both feet: centres [2, 4, 3] and Jacobians [2, 4, 3, 21]."""
 
     def __init__(self, sk):
-        from pydrake.multibody.tree import JacobianWrtVariable
-
         self.plant = sk.plant
         self.ctx = self.plant.CreateDefaultContext()
         self.kqdot = JacobianWrtVariable.kQDot
@@ -218,6 +217,120 @@ def _solve_contacts(feet, start, target, wk, lo, hi, pins, landing, floor, headi
     return q, c
 
 
+class _Contacts:
+    """What the walk carries from frame to frame: the pinned spheres and held headings of the
+    stance feet, the landings under way, and the sphere centres of the last two frames."""
+
+    def __init__(self, feet, pins, headings, prev_c):
+        self.feet = feet
+        self.pins = pins  # foot -> {sphere: anchor centre [3] (m)}
+        self.headings = headings  # foot -> heading (rad) held while it stands
+        # foot -> (sphere, centre [3] and velocity [3] (m, m/s) when its landing began, aim [3])
+        self.land = {}
+        self.prev_c, self.prev2_c = prev_c, None
+        self.prev_heading = feet.heading.copy()
+
+    def strikes_and_offs(self, k, in_stance):
+        """Pin a striking foot where it touched; release a foot that comes off."""
+        feet = self.feet
+        for f in range(2):
+            if in_stance[k, f] and f not in self.pins and k > 0:  # strike: pin where it touched
+                s = (self.land[f][0] if f in self.land
+                     else int(np.argmin(self.prev_c[f, :, 2] - feet.radius[f])))
+                self.pins[f] = {s: np.array([self.prev_c[f, s, 0], self.prev_c[f, s, 1],
+                                             feet.radius[f, s]])}
+                self.headings[f] = self.prev_heading[f]
+                self.land.pop(f, None)
+            elif not in_stance[k, f] and f in self.pins:  # foot off
+                del self.pins[f]
+                self.headings.pop(f, None)
+
+    def landings(self, k, q, q_nom, in_stance, cyc, land_window, dt, window_s, xyz):
+        """{foot: (sphere, target centre [3])} of the feet in their landing window at frame k."""
+        feet, N = self.feet, len(q_nom)
+        landing = {}
+        for f in range(2):
+            if not in_stance[k, f] and cyc[k, f] > 1 - land_window:
+                if f not in self.land:
+                    # land on the sphere that is lowest in the curves' pose at the strike
+                    ahead = np.flatnonzero(in_stance[k:, f])
+                    k_s = k + ahead[0] if len(ahead) else N - 1
+                    c_nom, _ = feet.eval(q_nom[k_s], jac=False)  # pelvis translation 0
+                    s = int(np.argmin(c_nom[f, :, 2] - feet.radius[f]))
+                    v0 = ((self.prev_c[f, s] - self.prev2_c[f, s]) / dt
+                          if self.prev2_c is not None else np.zeros(3))
+                    # aim where the curves would put the foot: its place relative to the pelvis
+                    # at the strike, the pelvis carried on at its present velocity
+                    v_pel = (q[k - 1, xyz] - q[k - 2, xyz]) / dt if k > 1 else np.zeros(3)
+                    pelvis = q[k - 1, xyz] + v_pel * (k_s - k + 1) * dt
+                    aim = pelvis + _reachable(c_nom[f, s], feet.hip(q_nom[k_s], f),
+                                              feet.radius[f, s] - pelvis[2])
+                    self.land[f] = (s, self.prev_c[f, s].copy(), v0, aim)
+                s, p0, v0, aim = self.land[f]
+                tau = (cyc[k, f] - (1 - land_window)) / land_window
+                landing[f] = (s, _landing_target(p0, v0, aim, feet.radius[f, s], tau, window_s))
+        return landing
+
+    def solved(self, c, qk):
+        """Record frame k's solution: its sphere centres and the feet's headings."""
+        self.prev_c, self.prev2_c = c, self.prev_c
+        self.feet.eval(qk, jac=False)
+        self.prev_heading = self.feet.heading.copy()
+
+
+def _first_frame(feet, q_nom0, in_stance0, xyz):
+    """The first frame's configuration, with the stance foot's lowest sphere on the ground below
+    the pelvis, and the walk's contact state pinned there."""
+    q0 = q_nom0.copy()
+    c, _ = feet.eval(q0, jac=False)
+    f0 = int(np.flatnonzero(in_stance0)[0])
+    s0 = int(np.argmin(c[f0, :, 2] - feet.radius[f0]))
+    q0[xyz] += np.array([0.0, 0.0, feet.radius[f0, s0]]) - np.array([0.0, 0.0, c[f0, s0, 2]])
+    pins = {f0: {s0: np.array([c[f0, s0, 0], c[f0, s0, 1], feet.radius[f0, s0]])}}
+    prev_c = feet.eval(q0, jac=False)[0]
+    return q0, _Contacts(feet, pins, {f0: float(feet.heading[f0])}, prev_c)
+
+
+def _leg_weights(k, track, leg_q, pins, landing, cyc, stance_frac, land_window):
+    """Frame k's tracking weights [21] and the swing feet's floors {foot: height (m)}.
+
+    The say over the pelvis passes smoothly from the trailing leg to the leading one: the
+    supporting leg softens while the other lands, and over double support (progress p) the
+    weights go to 1 (leading) and SOFT_LEG (trailing), so the pelvis keeps moving at a strike
+    and a released leg carries no correction of its own.
+    """
+    wk = track.copy()
+    floor = {}
+    for f in range(2):
+        if f not in pins:  # a swing leg adapts to clear the ground
+            wk[leg_q[f]] = W_ANGLE * SOFT_LEG
+            swing = (cyc[k, f] - stance_frac) / max(1 - land_window - stance_frac, 1e-9)
+            if f in landing:  # the rest of the foot stays off the ground until the strike
+                tau = (cyc[k, f] - (1 - land_window)) / land_window
+                floor[f] = CLEARANCE_M * (1 - tau) ** 2
+            else:
+                floor[f] = CLEARANCE_M * smoothstep(swing / 0.15)
+    for f in landing:  # the supporting leg starts to give way before the strike too
+        tau = (cyc[k, f] - (1 - land_window)) / land_window
+        wk[leg_q[1 - f]] = W_ANGLE * SOFT_LEG ** (STANCE_YIELD * tau)
+    if len(pins) == 2:
+        lead = int(np.argmin(cyc[k]))
+        p = cyc[k, lead] / max(cyc[k, lead] + stance_frac - cyc[k, 1 - lead], 1e-9)
+        wk[leg_q[lead]] = W_ANGLE * SOFT_LEG ** (1 - p)
+        wk[leg_q[1 - lead]] = W_ANGLE * SOFT_LEG ** (STANCE_YIELD + (1 - STANCE_YIELD) * p)
+    return wk, floor
+
+
+def _coast(k, wk, target, q, stride_frames, xy):
+    """While both feet (or a landing foot) pull on it, the pelvis rather coasts on horizontally
+    at its mean velocity of the last stride and the legs adapt: the legs' curves disagree most
+    in double support. (Extrapolating the last frame's velocity instead feeds back on itself
+    and can run away.) Sets wk and target in place."""
+    m = min(k - 1, stride_frames)
+    wk[xy] = W_ANGLE * PELVIS_COAST
+    target[xy] = q[k - 1, xy] + (q[k - 1, xy] - q[k - 1 - m, xy]) / m
+
+
 def walk(sk, q_nom, phases, stance_frac, dt, land_window=0.12):
     """Per-frame IK over a nominal trajectory.
 
@@ -226,9 +339,10 @@ def walk(sk, q_nom, phases, stance_frac, dt, land_window=0.12):
     Returns q [N, 21] and stance [N, 2] bool.
     """
     L = sk.layout
+    xyz = L.base_xyz_q
     feet = Feet(sk)
     N = len(q_nom)
-    track = np.full(L.nq, W_ANGLE); track[L.base_xyz_q] = 0.0
+    track = np.full(L.nq, W_ANGLE); track[xyz] = 0.0
     leg_q = [np.array([L.q_index(f"{j}_{side}") for j in LEG_JOINTS]) for side in ("l", "r")]
     lo, hi = sk.q_limits()
     cyc = np.mod(phases, 1.0)
@@ -236,96 +350,27 @@ def walk(sk, q_nom, phases, stance_frac, dt, land_window=0.12):
     if in_stance[0].all() or not in_stance[0].any():
         raise ValueError("the walk must start in single support")
     q = np.empty_like(q_nom)
-    # first frame: put the stance foot's lowest sphere on the ground below the pelvis
-    q0 = q_nom[0].copy()
-    c, _ = feet.eval(q0, jac=False)
-    f0 = int(np.flatnonzero(in_stance[0])[0])
-    s0 = int(np.argmin(c[f0, :, 2] - feet.radius[f0]))
-    q0[L.base_xyz_q] += np.array([0.0, 0.0, feet.radius[f0, s0]]) - np.array([0.0, 0.0, c[f0, s0, 2]])
-    pins = {f0: {s0: np.array([c[f0, s0, 0], c[f0, s0, 1], feet.radius[f0, s0]])}}
-    prev_c, prev2_c = feet.eval(q0, jac=False)[0], None
-    headings = {f0: float(feet.heading[f0])}
-    prev_heading = feet.heading.copy()
-    land = {}  # foot -> (sphere, centre [3] and velocity [3] (m, m/s) when the landing began)
+    q0, state = _first_frame(feet, q_nom[0], in_stance[0], xyz)
     fade = math.exp(-dt / DEVIATION_TAU_S)
     stride_s = dt / max(float(np.median(np.diff(phases[:, 1]))), 1e-9)
     window_s = land_window * stride_s
     stride_frames = max(1, int(round(stride_s / dt)))
-    qk = q0
     for k in range(N):
-        for f in range(2):
-            if in_stance[k, f] and f not in pins and k > 0:  # strike: pin where it touched
-                s = land[f][0] if f in land else int(np.argmin(prev_c[f, :, 2] - feet.radius[f]))
-                pins[f] = {s: np.array([prev_c[f, s, 0], prev_c[f, s, 1], feet.radius[f, s]])}
-                headings[f] = prev_heading[f]
-                land.pop(f, None)
-            elif not in_stance[k, f] and f in pins:  # foot off
-                del pins[f]
-                headings.pop(f, None)
-        landing = {}
-        for f in range(2):
-            if not in_stance[k, f] and cyc[k, f] > 1 - land_window:
-                if f not in land:
-                    # land on the sphere that is lowest in the curves' pose at the strike
-                    ahead = np.flatnonzero(in_stance[k:, f])
-                    k_s = k + ahead[0] if len(ahead) else N - 1
-                    c_nom, _ = feet.eval(q_nom[k_s], jac=False)  # pelvis translation 0
-                    s = int(np.argmin(c_nom[f, :, 2] - feet.radius[f]))
-                    v0 = (prev_c[f, s] - prev2_c[f, s]) / dt if prev2_c is not None else np.zeros(3)
-                    # aim where the curves would put the foot: its place relative to the pelvis
-                    # at the strike, the pelvis carried on at its present velocity
-                    xyz = L.base_xyz_q
-                    v_pel = (q[k - 1, xyz] - q[k - 2, xyz]) / dt if k > 1 else np.zeros(3)
-                    pelvis = q[k - 1, xyz] + v_pel * (k_s - k + 1) * dt
-                    aim = pelvis + _reachable(c_nom[f, s], feet.hip(q_nom[k_s], f),
-                                              feet.radius[f, s] - pelvis[2])
-                    land[f] = (s, prev_c[f, s].copy(), v0, aim)
-                s, p0, v0, aim = land[f]
-                tau = (cyc[k, f] - (1 - land_window)) / land_window
-                landing[f] = (s, _landing_target(p0, v0, aim, feet.radius[f, s], tau, window_s))
+        state.strikes_and_offs(k, in_stance)
+        landing = state.landings(k, q, q_nom, in_stance, cyc, land_window, dt, window_s, xyz)
         # targets carry the previous frame's deviation from the curves, fading with DEVIATION_TAU_S:
         # constraints that start or stop (strike, foot off, landing) then move the body smoothly
         target = q_nom[k] + (fade * (q[k - 1] - q_nom[k - 1]) if k else 0.0)
-        target[L.base_xyz_q] = 0.0
-        # The say over the pelvis passes smoothly from the trailing leg to the leading one: the
-        # supporting leg softens while the other lands, and over double support (progress p)
-        # the weights go to 1 (leading) and SOFT_LEG (trailing), so the pelvis keeps moving at a
-        # strike and a released leg carries no correction of its own.
-        wk = track.copy()
-        floor = {}
-        for f in range(2):
-            if f not in pins:  # a swing leg adapts to clear the ground
-                wk[leg_q[f]] = W_ANGLE * SOFT_LEG
-                swing = (cyc[k, f] - stance_frac) / max(1 - land_window - stance_frac, 1e-9)
-                if f in landing:  # the rest of the foot stays off the ground until the strike
-                    tau = (cyc[k, f] - (1 - land_window)) / land_window
-                    floor[f] = CLEARANCE_M * (1 - tau) ** 2
-                else:
-                    floor[f] = CLEARANCE_M * smoothstep(swing / 0.15)
-        for f in landing:  # the supporting leg starts to give way before the strike too
-            tau = (cyc[k, f] - (1 - land_window)) / land_window
-            wk[leg_q[1 - f]] = W_ANGLE * SOFT_LEG ** (STANCE_YIELD * tau)
-        if len(pins) == 2:
-            lead = int(np.argmin(cyc[k]))
-            p = cyc[k, lead] / max(cyc[k, lead] + stance_frac - cyc[k, 1 - lead], 1e-9)
-            wk[leg_q[lead]] = W_ANGLE * SOFT_LEG ** (1 - p)
-            wk[leg_q[1 - lead]] = W_ANGLE * SOFT_LEG ** (STANCE_YIELD + (1 - STANCE_YIELD) * p)
-        if k > 1 and PELVIS_COAST and (len(pins) == 2 or landing):
-            # while both feet (or a landing foot) pull on it, the pelvis rather coasts on
-            # horizontally at its mean velocity of the last stride and the legs adapt: the
-            # legs' curves disagree most in double support. (Extrapolating the last frame's
-            # velocity instead feeds back on itself and can run away.)
-            m = min(k - 1, stride_frames)
-            xy = L.base_xyz_q[:2]
-            wk[xy] = W_ANGLE * PELVIS_COAST
-            target[xy] = q[k - 1, xy] + (q[k - 1, xy] - q[k - 1 - m, xy]) / m
+        target[xyz] = 0.0
+        wk, floor = _leg_weights(k, track, leg_q, state.pins, landing, cyc, stance_frac,
+                                 land_window)
+        if k > 1 and PELVIS_COAST and (len(state.pins) == 2 or landing):
+            _coast(k, wk, target, q, stride_frames, xyz[:2])
         start = 2 * q[k - 1] - q[k - 2] if k > 1 else (q[k - 1] if k else q0)
-        qk, c = _solve_contacts(feet, start, target, wk, lo, hi, pins, landing, floor, headings,
-                                L.base_xyz_q)
+        qk, c = _solve_contacts(feet, start, target, wk, lo, hi, state.pins, landing, floor,
+                                state.headings, xyz)
         q[k] = qk
-        prev_c, prev2_c = c, prev_c
-        feet.eval(qk, jac=False)
-        prev_heading = feet.heading.copy()
+        state.solved(c, qk)
     return q, in_stance
 
 
