@@ -307,6 +307,74 @@ def test_force_plates_compared(skeleton):
     assert g["rmse_pct_bw"]["z"] == pytest.approx(10.0, abs=0.2)
     assert g["rmse_pct_bw"]["x"] < 0.2
     assert r.verdicts["grf_vs_plates_rmse_pct_bw"] == "warn"
+    assert g["plate_peak_vgrf_bw"] == [pytest.approx(0.9)]
+    assert r.metrics["measured_peak_vgrf_bw"] == pytest.approx(0.9)
+
+
+def test_force_plates_that_cannot_be_compared_say_why(skeleton):
+    """Plates giving the force on the plate (−Z) are present but unusable: the result says why
+    instead of null, and no plate verdict is given."""
+    T = 20
+    grf = np.zeros((1, T, 3))
+    grf[0, :, 2] = -skeleton.weight_n
+    plates = ForcePlates(grf=grf, cop=np.zeros((1, T, 3)), free_moment=np.zeros((1, T)), rate_hz=100.0)
+    r = audit_trial(marker_trial(skeleton, still(skeleton, T), force_plates=plates))
+    g = r.metrics["grf_vs_plates"]
+    assert "rmse_pct_bw" not in g and "force on the plate" in g["reason"]
+    assert g["plates"] == 1 and r.metrics["measured_peak_vgrf_bw"] == pytest.approx(-1.0)
+    assert "grf_vs_plates_rmse_pct_bw" not in r.verdicts
+    # loaded only after the trial's last frame: present, with the reason
+    late = np.zeros((1, 2 * T, 3))
+    late[0, T + 5:, 2] = skeleton.weight_n
+    plates = ForcePlates(grf=late, cop=np.zeros((1, 2 * T, 3)), free_moment=np.zeros((1, 2 * T)),
+                         rate_hz=100.0)
+    g = audit_trial(marker_trial(skeleton, still(skeleton, T), force_plates=plates)).metrics["grf_vs_plates"]
+    assert "only outside the analysed frames" in g["reason"]
+    assert g["measured_peak_vgrf_bw"] == pytest.approx(1.0)
+
+
+def test_trial_with_gaps_is_audited_segment_by_segment(skeleton, tmp_path):
+    """Standing still with the pelvis markers missing for the first 0.1 s and every marker missing
+    for 0.2 s in the middle: two segments are audited, both pass as the unbroken trial does, and
+    the report names them."""
+    T = 60
+    trial = marker_trial(skeleton, still(skeleton, T))
+    trial.mask[:10, :3] = False
+    trial.mask[25:45] = False
+    trial.p_WM[~trial.mask] = np.nan
+    r = audit_trial(trial)
+    m = r.metrics
+    assert [(s["start_s"], s["stop_s"], s["frames"]) for s in m["segments"]] == [
+        (0.10, 0.24, 15), (0.45, 0.59, 15)]
+    assert m["num_frames"] == 30 and m["frames_in_file"] == T
+    assert m["frames_analysed_pct"] == pytest.approx(50.0)
+    assert m["ik_converged_pct"] == pytest.approx(100.0)
+    assert m["ik_markers_missing"] == []
+    assert r.series["t"].shape == (30,) and r.series["t"][15] == pytest.approx(0.45)
+    assert m["residual_force_peak_n"] < 5.0 and m["foot_skate_mm_per_frame"] < 0.1
+    assert r.verdicts["overall"] == "pass"
+    text = write_report(tmp_path, [r]).read_text()
+    assert "Analysed 50 % of 60 frames: 0.10-0.24 s (15 frames), 0.45-0.59 s (15 frames)" in text
+    header, cols, data = read_mot(tmp_path / "synthetic.c3d_ik.mot")
+    assert data.shape[0] == 30 and np.isfinite(data).all()
+
+
+def test_trial_with_a_subset_of_markers(skeleton):
+    """No PSIS markers, no trunk markers, RTOE masked in every frame: audited with what is there,
+    the missing markers named."""
+    qs = still(skeleton, 20)
+    full = marker_trial(skeleton, qs)
+    keep = [i for i, n in enumerate(MARKERS) if n not in ("LPSI", "RPSI", "C7", "T10", "CLAV", "STRN")]
+    mask = full.mask[:, keep].copy()
+    names = tuple(MARKERS[i] for i in keep)
+    mask[:, names.index("RTOE")] = False
+    p = np.where(mask[..., None], full.p_WM[:, keep], np.nan)
+    r = audit_trial(Trial(marker_names=names, p_WM=p, mask=mask, rate_hz=100.0, height_m=1.75,
+                          mass_kg=75.0, source="subset.trc"))
+    m = r.metrics
+    assert m["ik_markers_missing"] == ["LPSI", "RPSI", "RTOE", "C7", "T10", "CLAV", "STRN"]
+    assert m["ik_marker_rmse_cm"] < 0.1 and m["frames_analysed_pct"] == 100.0
+    assert m["penetration_max_mm"] < 2.0 and m["residual_force_peak_n"] < 5.0
 
 
 def test_force_plates_compared_per_foot(skeleton):
@@ -395,10 +463,10 @@ def test_cli_json_and_bad_inputs(tmp_path, standing, skeleton, capsys):
     assert main(["audit", str(good), "--mu", "-1"]) == 2
     with pytest.raises(DataError, match="need at least 3 frames"):
         audit_trial(marker_trial_short())
-    no_pelvis = marker_trial(skeleton, still(skeleton, 5))
-    no_pelvis.mask[:, :3] = False  # LASI, RASI, LPSI unseen
-    with pytest.raises(DataError, match=r"synthetic.c3d: IK start: need at least 3 of the pelvis"):
-        audit_trial(no_pelvis)
+    two = marker_trial(skeleton, still(skeleton, 5))
+    two.mask[:, 2:] = False  # only LASI and RASI seen: nothing to place a body on
+    with pytest.raises(DataError, match=r"synthetic.c3d: IK: no run of at least"):
+        audit_trial(two)
 
 
 def marker_trial_short():

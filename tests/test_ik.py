@@ -1,10 +1,11 @@
-"""IK against known truths: joint angles that generated synthetic markers (exact, masked, noisy),
-joint limits, analytic derivatives of a sinusoid, the RPY kinematic map, and bad inputs."""
+"""IK against known truths: joint angles that generated synthetic markers (exact, masked, noisy,
+gaps at the start and in the middle, a subset of the model's markers), joint limits, analytic
+derivatives of a sinusoid, the RPY kinematic map, and bad inputs."""
 import numpy as np
 import pytest
 
 from gaitdrake.errors import DataError
-from gaitdrake.body.ik import solve_ik, trial_ik
+from gaitdrake.body.ik import find_segments, solve_ik, trial_ik
 from gaitdrake.io.records import Trial
 from gaitdrake.body.skeleton import MARKERS, MarkerKinematics
 
@@ -103,10 +104,14 @@ def test_trial_ik_and_bad_inputs(skeleton):
         solve_ik(p[..., :2], ones, 100.0, skeleton)
     with pytest.raises(DataError, match="marker names"):
         solve_ik(p, ones, 100.0, skeleton, marker_names=MARKERS[:3])
-    no_pelvis = ones.copy()
-    no_pelvis[:, [MARKERS.index(m) for m in ("LASI", "RASI")]] = False
-    with pytest.raises(DataError, match="pelvis markers"):
-        solve_ik(p, no_pelvis, 100.0, skeleton)
+    two = np.zeros_like(ones)
+    two[:, [MARKERS.index(m) for m in ("LASI", "RASI")]] = True  # 2 markers cannot place a body
+    with pytest.raises(DataError, match="no run of at least 0.1 s .* 3 model markers visible"):
+        solve_ik(p, two, 100.0, skeleton)
+    late = ones.copy()
+    late[:-2, :] = False  # visible only in the last 2 of 5 frames: too short to analyse
+    with pytest.raises(DataError, match="no run of at least"):
+        solve_ik(p, late, 100.0, skeleton)
     with pytest.raises(DataError, match="none of the data's markers"):
         solve_ik(p, ones, 100.0, skeleton, marker_names=tuple(f"X{i}" for i in range(len(MARKERS))))
     with pytest.raises(DataError, match="unknown marker"):
@@ -124,3 +129,63 @@ def test_marker_weights(skeleton):
     err = lambda r: np.degrees(np.abs(r.q_raw - q)[:, L.joint_q]).max()
     assert err(ignored) < 0.1 and ignored.marker_rmse_m < 1e-3
     assert err(biased) > 1.0  # the misplaced marker drags the trunk
+
+
+def test_find_segments():
+    ok = np.ones(100, bool)
+    assert find_segments(ok, 100.0) == ((0, 100),)
+    ok[:7] = False  # a late start
+    ok[40:45] = False  # 5 frames = 0.05 s: bridged
+    ok[60:80] = False  # 20 frames = 0.2 s: splits
+    ok[95:97] = False  # bridged; the trial ends on an ok frame
+    assert find_segments(ok, 100.0) == ((7, 60), (80, 100))
+    ok[80:92] = False  # what is left after the long gap (8 frames < 0.1 s) is too short
+    assert find_segments(ok, 100.0) == ((7, 60),)
+    assert find_segments(np.zeros(10, bool), 100.0) == ()
+    assert find_segments(np.ones(4, bool), 100.0) == ((0, 4),)  # a short trial is one segment
+
+
+def test_gaps_at_the_start_and_in_the_middle(skeleton):
+    """Pelvis markers missing at the start (1 of 4 visible) and every marker missing for 0.2 s:
+    IK starts where 3 pelvis markers are seen, restarts after the gap, and recovers the truth
+    in both segments; frames outside them are NaN."""
+    L = skeleton.layout
+    q = motion(skeleton, T=60, seed=4)
+    p = markers_of(skeleton, q)
+    mask = np.ones(p.shape[:2], bool)
+    mask[:12, [MARKERS.index(m) for m in ("LASI", "RASI", "LPSI")]] = False
+    mask[30:50] = False
+    p[~mask] = np.nan
+    r = solve_ik(p, mask, 100.0, skeleton, smooth_hz=None)
+    assert r.segments == ((12, 30), (50, 60))
+    assert np.isnan(r.q_raw[:12]).all() and np.isnan(r.q[30:50]).all()
+    assert not r.converged[:12].any() and np.isnan(r.per_frame_rmse_m[30:50]).all()
+    seen = r.analysed
+    assert seen.sum() == 28
+    assert r.marker_rmse_m <= 1e-3
+    assert np.degrees(np.abs(r.q_raw - q)[seen][:, L.joint_q]).max() < 0.1
+    assert np.abs(r.q_raw - q)[seen][:, L.base_xyz_q].max() < 1e-4
+    smooth = solve_ik(p, mask, 100.0, skeleton, smooth_hz=10.0)  # filtered segment by segment
+    assert np.isfinite(smooth.vdot[seen]).all() and np.isnan(smooth.vdot[~seen]).all()
+
+
+def test_subset_of_model_markers(skeleton):
+    """A trial without the PSIS markers, C7 and the left toe (absent columns) and with RTIB in no
+    frame: IK uses what is there, starting from a rigid fit of the visible markers."""
+    L = skeleton.layout
+    q = motion(skeleton, T=20, seed=5)
+    p = markers_of(skeleton, q)
+    keep = [i for i, m in enumerate(MARKERS) if m not in ("LPSI", "RPSI", "C7", "LTOE")]
+    names = tuple(MARKERS[i] for i in keep)
+    sub = p[:, keep]
+    mask = np.ones(sub.shape[:2], bool)
+    mask[:, names.index("RTIB")] = False
+    sub[~mask] = np.nan
+    r = solve_ik(sub, mask, 100.0, skeleton, marker_names=names, smooth_hz=None)
+    assert r.segments == ((0, 20),)
+    assert r.marker_names == names
+    assert r.marker_rmse_m <= 1e-3
+    # the observed chain is recovered; toe (LTOE gone) and shank rotation are unobservable
+    legs = [L.q_index(f"{j}_{s}") for j in ("hip_flexion", "knee_flexion") for s in "lr"]
+    assert np.degrees(np.abs(r.q_raw - q)[:, legs]).max() < 0.5
+    assert np.abs(r.q_raw - q)[:, L.base_xyz_q].max() < 5e-3

@@ -14,8 +14,8 @@ actuated rows (the joint torques τ). D is the joint damping declared in the mod
 - Our rollouts (SAP, time step dt): the simulator's recorded contact forces are used, and the
   residual is a check of the pipeline. The dynamics are evaluated at the point consistent with
   Drake's SAP step: M(q_k)(v_{k+1} − v_k)/dt + C(q_k, v_k) v_k − τ_g(q_k) + D v_{k+1} (bias
-  explicit, joint damping implicit), with the contact force of step k acting at q_k. Measured:
-  residual ≤ 5e-5 N on a squatting rollout; with the bias at v_{k+1} instead it was up to 6 N.
+  explicit, joint damping implicit), with the contact force of step k acting at q_k: at this point
+  a rollout's residual is zero up to the solver's tolerance, so anything larger is a pipeline bug.
 
 Thresholds (pass/warn/fail) are in `THRESHOLDS` with their sources (DESIGN.md, "Physics-consistency
 audit: accepted numbers"); where the literature gives none, the value is a gaitdrake convention and
@@ -28,9 +28,12 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+from pydrake.multibody.tree import JacobianWrtVariable, MultibodyForces
+from pydrake.solvers import ClarabelSolver, MathematicalProgram
 
-from gaitdrake.errors import DataError
+from gaitdrake.body.ik import trial_ik
 from gaitdrake.body.skeleton import GRAVITY, JOINTS, MARKERS, Subject, center_of_mass, load, subject_of
+from gaitdrake.errors import DataError
 from gaitdrake.io.mocap import read_trial
 from gaitdrake.io.records import Rollout
 
@@ -126,8 +129,6 @@ class _Dynamics:
     """Equation-of-motion terms and foot-sphere kinematics on one plant context."""
 
     def __init__(self, skeleton):
-        from pydrake.multibody.tree import MultibodyForces
-
         self.sk = skeleton
         self.plant = skeleton.plant
         self.ctx = self.plant.CreateDefaultContext()
@@ -162,8 +163,6 @@ class _Dynamics:
 
     def contact_jacobian(self, q, i: int, p_WC) -> np.ndarray:
         """[3, 21] translational Jacobian (w.r.t. v) of the point of sphere i's body at p_WC (m)."""
-        from pydrake.multibody.tree import JacobianWrtVariable
-
         self.plant.SetPositions(self.ctx, q)
         X = self.plant.EvalBodyPoseInWorld(self.ctx, self.bodies[i])
         w = self.plant.world_frame()
@@ -207,8 +206,6 @@ class _ContactQP:
     sphere not allowed to carry any (zero lies in its cone)."""
 
     def __init__(self, n: int, mu: float):
-        from pydrake.solvers import ClarabelSolver, MathematicalProgram
-
         self.prog = MathematicalProgram()
         self.x = self.prog.NewContinuousVariables(3 * n, "f")
         self.cost = self.prog.AddQuadraticCost(np.eye(3 * n), np.zeros(3 * n), self.x,
@@ -248,18 +245,21 @@ def _foot_loads(f, p, sides) -> dict[str, np.ndarray]:
     return out
 
 
-def _skating(p_WC, R, o, contact):
-    """Slip of the foot material point under each contacting sphere between adjacent frames.
+def _skating(p_WC, R, o, contact, segments):
+    """Slip of the foot material point under each contacting sphere between adjacent frames of a
+    segment.
 
     p_WC [N, 8, 3], R [N, 8, 3, 3], o [N, 8, 3] sphere lowest points and body poses; contact
-    [N, 8] bool. Returns per-pair horizontal slips [K] (m).
+    [N, 8] bool; segments: frame ranges (start, stop) whose neighbours are adjacent in time.
+    Returns per-pair horizontal slips [K] (m).
     """
     slips = []
-    for k in range(p_WC.shape[0] - 1):
-        for i in np.flatnonzero(contact[k] & contact[k + 1]):
-            p_B = R[k, i].T @ (p_WC[k, i] - o[k, i])  # the foot point touching at frame k
-            moved = R[k + 1, i] @ p_B + o[k + 1, i] - p_WC[k, i]
-            slips.append(float(np.hypot(moved[0], moved[1])))
+    for a, b in segments:
+        for k in range(a, b - 1):
+            for i in np.flatnonzero(contact[k] & contact[k + 1]):
+                p_B = R[k, i].T @ (p_WC[k, i] - o[k, i])  # the foot point touching at frame k
+                moved = R[k + 1, i] @ p_B + o[k + 1, i] - p_WC[k, i]
+                slips.append(float(np.hypot(moved[0], moved[1])))
     return np.asarray(slips)
 
 
@@ -267,24 +267,29 @@ def _rms(x):
     return float(np.sqrt(np.mean(np.sum(x**2, axis=-1)))) if len(x) else 0.0
 
 
-def _metrics(sk, *, t, q, qdot_joint, tau, f, p_force, heights, p_WC, R, o, skate_contact,
-             residual_w, rate_hz, mu) -> tuple[dict, dict]:
-    """Metrics shared by rollouts and trials; returns (metrics, series)."""
-    L = sk.layout
+def _second_derivative(x: np.ndarray, rate_hz: float, segments) -> np.ndarray:
+    """d²x/dt² of x [N] by central differences inside each segment (0 on segments < 3 frames)."""
+    out = np.zeros_like(x)
+    for a, b in segments:
+        if b - a > 2:
+            d = np.gradient(x[a:b], 1 / rate_hz, edge_order=2)
+            out[a:b] = np.gradient(d, 1 / rate_hz, edge_order=2)
+    return out
+
+
+def _residual_metrics(sk, q, com, f, residual_w) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray]:
+    """Residual force and moment (about the COM) figures; f [N, 8, 3], residual_w [N, 6].
+    -> (metrics, moment about the COM [N, 3], about the pelvis origin [N, 3], force [N, 3])."""
     W = sk.weight_n
-    n = q.shape[0]
-    com = center_of_mass(sk, q).reshape(-1, 3)
     M_pelvis, F_res = residual_w[:, :3], residual_w[:, 3:]
     # moment about the COM: M_C = M_P + (p_P − p_C) × F
-    M_com = M_pelvis + np.cross(q[:, L.base_xyz_q] - com, F_res)
+    M_com = M_pelvis + np.cross(q[:, sk.layout.base_xyz_q] - com, F_res)
     F_ext = f.sum(axis=1)
-    peak_ext = float(np.max(np.linalg.norm(F_ext, axis=1))) if n else 0.0
+    peak_ext = float(np.max(np.linalg.norm(F_ext, axis=1))) if len(q) else 0.0
     com_height = float(np.mean(com[:, 2]))
     rf = np.linalg.norm(F_res, axis=1)
     rm = np.linalg.norm(M_com, axis=1)
     m = {
-        "num_frames": int(n), "rate_hz": float(rate_hz), "mu": float(mu),
-        "mass_kg": float(sk.mass_kg), "height_m": float(sk.subject.height_m),
         "residual_force_peak_n": float(rf.max()), "residual_force_rms_n": _rms(F_res),
         "residual_force_peak_pct_bw": float(100 * rf.max() / W),
         "residual_force_pct_peak_external": float(100 * rf.max() / peak_ext) if peak_ext > 0 else None,
@@ -293,20 +298,12 @@ def _metrics(sk, *, t, q, qdot_joint, tau, f, p_force, heights, p_WC, R, o, skat
             float(100 * rm.max() / (com_height * peak_ext)) if peak_ext > 0 else None,
         "peak_external_force_n": peak_ext,
     }
-    lowest = heights.min(axis=1)
-    m["penetration_max_mm"] = float(max(0.0, -lowest.min()) * 1e3)
-    # the body needs support where its COM is not in free fall
-    acc_z = (np.gradient(np.gradient(com[:, 2], 1 / rate_hz, edge_order=2), 1 / rate_hz, edge_order=2)
-             if n > 2 else np.zeros(n))
-    supported = acc_z + GRAVITY > SUPPORT_ACCEL_FRACTION * GRAVITY
-    floating = supported & (lowest > FLOAT_TOLERANCE_M)
-    m["floating_max_mm"] = float(lowest[floating].max() * 1e3) if floating.any() else 0.0
-    m["floating_frames_pct"] = float(100 * floating.mean())
-    slips = _skating(p_WC, R, o, skate_contact)
-    limit = SKATE_SPEED_M_S / rate_hz
-    m["foot_skate_mm_per_frame"] = float(slips.mean() * 1e3) if slips.size else 0.0
-    m["foot_skate_peak_mm_per_frame"] = float(slips.max() * 1e3) if slips.size else 0.0
-    m["foot_skate_pct_contact"] = float(100 * np.mean(slips > limit)) if slips.size else 0.0
+    return m, M_com, M_pelvis, F_res
+
+
+def _contact_metrics(f, mu: float) -> dict:
+    """Unilateral contact and friction-cone figures of the contact forces f [N, 8, 3] (N)."""
+    m = {}
     fn = f[..., 2]
     ft = np.linalg.norm(f[..., :2], axis=-1)
     loaded = np.linalg.norm(f, axis=-1) > MIN_FORCE_N
@@ -317,17 +314,54 @@ def _metrics(sk, *, t, q, qdot_joint, tau, f, p_force, heights, p_WC, R, o, skat
     m["friction_cone_violation"] = float(np.clip(ratio - 1, 0, None).max()) if ratio.size else 0.0
     bad = np.count_nonzero(ratio > 1 + 1e-3) + np.count_nonzero(loaded & (fn <= 0))
     m["friction_cone_violation_pct_samples"] = float(100 * bad / loaded.sum()) if loaded.any() else 0.0
+    return m
+
+
+def _ground_metrics(heights, com_z, p_WC, R, o, skate_contact, rate_hz, segments):
+    """Penetration, floating and foot-skate figures; -> (metrics, supported [N] bool)."""
+    m = {}
+    lowest = heights.min(axis=1)
+    m["penetration_max_mm"] = float(max(0.0, -lowest.min()) * 1e3)
+    # the body needs support where its COM is not in free fall
+    supported = _second_derivative(com_z, rate_hz, segments) + GRAVITY > SUPPORT_ACCEL_FRACTION * GRAVITY
+    floating = supported & (lowest > FLOAT_TOLERANCE_M)
+    m["floating_max_mm"] = float(lowest[floating].max() * 1e3) if floating.any() else 0.0
+    m["floating_frames_pct"] = float(100 * floating.mean())
+    slips = _skating(p_WC, R, o, skate_contact, segments)
+    limit = SKATE_SPEED_M_S / rate_hz
+    m["foot_skate_mm_per_frame"] = float(slips.mean() * 1e3) if slips.size else 0.0
+    m["foot_skate_peak_mm_per_frame"] = float(slips.max() * 1e3) if slips.size else 0.0
+    m["foot_skate_pct_contact"] = float(100 * np.mean(slips > limit)) if slips.size else 0.0
+    return m, supported
+
+
+def _metrics(sk, *, t, q, qdot_joint, tau, f, p_force, heights, p_WC, R, o, skate_contact,
+             residual_w, rate_hz, mu, segments=None) -> tuple[dict, dict]:
+    """Metrics shared by rollouts and trials over N frames; returns (metrics, series).
+
+    segments: frame ranges (start, stop) of runs adjacent in time (default: all N frames), so
+    that time derivatives and frame-to-frame slips never cross a gap.
+    """
+    L = sk.layout
+    n = q.shape[0]
+    segments = ((0, n),) if segments is None else tuple(segments)
+    com = center_of_mass(sk, q).reshape(-1, 3)
+    m = {"num_frames": int(n), "rate_hz": float(rate_hz), "mu": float(mu),
+         "mass_kg": float(sk.mass_kg), "height_m": float(sk.subject.height_m)}
+    residual, M_com, M_pelvis, F_res = _residual_metrics(sk, q, com, f, residual_w)
+    m.update(residual)
+    ground, supported = _ground_metrics(heights, com[:, 2], p_WC, R, o, skate_contact, rate_hz,
+                                        segments)
+    m.update(ground)
+    m.update(_contact_metrics(f, mu))
     qj = q[:, L.joint_q]
     exceed = np.clip(qj - sk.joint_upper, 0, None) + np.clip(sk.joint_lower - qj, 0, None)
     m["joint_limit_violation_deg_s"] = float(np.degrees(exceed.sum()) / rate_hz)
     power = tau * qdot_joint
-    peaks = {}
-    for name in JOINTS:
-        j = JOINTS.index(name)
-        peaks[name] = {"torque_nm_per_kg": float(np.abs(tau[:, j]).max() / sk.mass_kg),
-                       "power_w_per_kg": float(np.abs(power[:, j]).max() / sk.mass_kg)}
-    m["peak_joint"] = peaks
-    m["peak_vgrf_bw"] = float(F_ext[:, 2].max() / W) if n else 0.0
+    m["peak_joint"] = {name: {"torque_nm_per_kg": float(np.abs(tau[:, j]).max() / sk.mass_kg),
+                              "power_w_per_kg": float(np.abs(power[:, j]).max() / sk.mass_kg)}
+                       for j, name in enumerate(JOINTS)}
+    m["peak_vgrf_bw"] = float(f.sum(axis=1)[:, 2].max() / sk.weight_n) if n else 0.0
     series = {"t": t, "q": q, "tau": tau, "residual_force": F_res, "residual_moment": M_com,
               "residual_moment_pelvis": M_pelvis, "contact_force": f, "sphere_height": heights,
               "com": com, "power": power, "supported": supported}
@@ -335,12 +369,17 @@ def _metrics(sk, *, t, q, qdot_joint, tau, f, p_force, heights, p_WC, R, o, skat
     return m, series
 
 
+def plate_rmse_pct_bw(m: dict) -> float | None:
+    """The largest per-axis RMSE (% BW) of the plate comparison in metrics m, or None when no
+    comparison was made."""
+    g = m.get("grf_vs_plates")
+    return max(g["rmse_pct_bw"].values()) if g and "rmse_pct_bw" in g else None
+
+
 def _verdicts(m: dict) -> dict[str, str]:
     v = {}
     for key, th in THRESHOLDS.items():
-        value = m.get(key)
-        if key == "grf_vs_plates_rmse_pct_bw":
-            value = None if m.get("grf_vs_plates") is None else max(m["grf_vs_plates"]["rmse_pct_bw"].values())
+        value = plate_rmse_pct_bw(m) if key == "grf_vs_plates_rmse_pct_bw" else m.get(key)
         if value is not None:
             v[key] = th.verdict(float(value))
     for base, (tq, pw) in REFERENCE_PEAKS.items():
@@ -352,6 +391,29 @@ def _verdicts(m: dict) -> dict[str, str]:
     order = {"pass": 0, "warn": 1, "fail": 2}
     v["overall"] = max(v.values(), key=order.__getitem__) if v else "pass"
     return v
+
+
+def _rollout_dynamics(dyn: _Dynamics, x, cf, cp, dt: float) -> dict:
+    """Per step k of a rollout: residual base wrench [T, 6], joint torques [T, 15], sphere lowest
+    points / heights / poses, and the force application points [T, 8, 3]."""
+    L = dyn.sk.layout
+    T = cf.shape[0]
+    q, v = x[:, :L.nq], x[:, L.nq:]
+    base = np.concatenate([L.base_w_v, L.base_v_v])
+    out = {"res": np.empty((T, 6)), "tau": np.empty((T, L.nu)), "p_low": np.empty((T, 8, 3)),
+           "R": np.empty((T, 8, 3, 3)), "o": np.empty((T, 8, 3)), "p_force": np.empty((T, 8, 3))}
+    for k in range(T):
+        out["p_low"][k], out["R"][k], out["o"][k] = dyn.spheres(q[k])
+        # a force without a recorded point acts at the sphere's lowest point
+        out["p_force"][k] = np.where(np.isfinite(cp[k]), cp[k], out["p_low"][k])
+        h = dyn.generalized(q[k], v[k], (v[k + 1] - v[k]) / dt, v_damping=v[k + 1])
+        Jf = np.zeros(L.nv)
+        for i in np.flatnonzero(np.linalg.norm(cf[k], axis=1) > 0):
+            Jf += dyn.contact_jacobian(q[k], i, out["p_force"][k, i]).T @ cf[k, i]
+        gen = h - Jf
+        out["res"][k], out["tau"][k] = gen[base], gen[L.joint_v]
+    out["heights"] = out["p_low"][..., 2]
+    return out
 
 
 def audit_rollout(rollout, *, mu: float = 0.8, name: str = "rollout") -> AuditResult:
@@ -369,34 +431,18 @@ def audit_rollout(rollout, *, mu: float = 0.8, name: str = "rollout") -> AuditRe
         raise DataError(f"{name}: contact_force/contact_point must be [T, 8, 3], got {cf.shape}, {cp.shape}")
     if T < 2 or not np.isfinite(x).all() or not np.isfinite(cf).all():
         raise DataError(f"{name}: need ≥ 2 finite steps (x, contact_force)")
-    dyn = _Dynamics(sk)
     dt = float(rollout.dt)
-    q, v = x[:, :L.nq], x[:, L.nq:]
-    base = np.concatenate([L.base_w_v, L.base_v_v])
-    res = np.empty((T, 6))
-    tau = np.empty((T, L.nu))
-    heights = np.empty((T, 8))
-    p_low, R, o = np.empty((T, 8, 3)), np.empty((T, 8, 3, 3)), np.empty((T, 8, 3))
-    p_force = np.empty((T, 8, 3))
-    for k in range(T):
-        p_low[k], R[k], o[k] = dyn.spheres(q[k])
-        heights[k] = p_low[k, :, 2]
-        # a force without a recorded point acts at the sphere's lowest point
-        p_force[k] = np.where(np.isfinite(cp[k]), cp[k], p_low[k])
-        h = dyn.generalized(q[k], v[k], (v[k + 1] - v[k]) / dt, v_damping=v[k + 1])
-        Jf = np.zeros(L.nv)
-        for i in np.flatnonzero(np.linalg.norm(cf[k], axis=1) > 0):
-            Jf += dyn.contact_jacobian(q[k], i, p_force[k, i]).T @ cf[k, i]
-        gen = h - Jf
-        res[k], tau[k] = gen[base], gen[L.joint_v]
+    d = _rollout_dynamics(_Dynamics(sk), x, cf, cp, dt)
     contact = np.linalg.norm(cf, axis=2) > MIN_FORCE_N
-    m, series = _metrics(sk, t=np.arange(T) * dt, q=q[:T], qdot_joint=v[1:, L.joint_v],
-                         tau=tau, f=cf, p_force=p_force, heights=heights, p_WC=p_force, R=R, o=o,
-                         skate_contact=contact, residual_w=res, rate_hz=1.0 / dt, mu=mu)
+    m, series = _metrics(sk, t=np.arange(T) * dt, q=x[:T, :L.nq], qdot_joint=x[1:, L.nq:][:, L.joint_v],
+                         tau=d["tau"], f=cf, p_force=d["p_force"], heights=d["heights"],
+                         p_WC=d["p_force"], R=d["R"], o=d["o"], skate_contact=contact,
+                         residual_w=d["res"], rate_hz=1.0 / dt, mu=mu)
     u = np.asarray(rollout.u, float)
-    if u.shape == tau.shape:
-        m["torque_vs_commanded_max_nm"] = float(np.abs(tau - u).max())
+    if u.shape == d["tau"].shape:
+        m["torque_vs_commanded_max_nm"] = float(np.abs(d["tau"] - u).max())
     m["grf_vs_plates"] = None
+    m["measured_peak_vgrf_bw"] = None
     m["ik_marker_rmse_cm"] = None
     markers = np.asarray(rollout.markers, float)
     markers = markers[:T] if markers.ndim == 3 else None
@@ -409,40 +455,80 @@ def audit_rollout(rollout, *, mu: float = 0.8, name: str = "rollout") -> AuditRe
 
 
 PLATE_FOOT_M = 0.15  # a foot is on a plate when its COP is this close to the plate COP (under the ~0.18 m stance width)
+PLATE_LOADED_N = 20.0  # a plate sample (or an estimated foot force) is loaded above this vertical force
+
+
+def _resample(t: np.ndarray, tp: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """a [Tp, 3] sampled at tp -> [N, 3] at t, interpolating each axis over its finite samples
+    (0 where an axis has none)."""
+    out = np.zeros((len(t), 3))
+    for c in range(3):
+        ok = np.isfinite(a[:, c])
+        if ok.any():
+            out[:, c] = np.interp(t, tp[ok], a[ok, c])
+    return out
+
+
+def _plate_peaks(fp, weight_n: float) -> dict:
+    """Per plate and overall the measured peak vertical force on the body, in body weights."""
+    fz = np.nan_to_num(fp.grf[..., 2], nan=-np.inf).max(axis=1)  # [P]
+    peaks = [float(v / weight_n) if np.isfinite(v) else None for v in fz]
+    finite = [p for p in peaks if p is not None]
+    return {"plates": int(fp.grf.shape[0]), "plate_peak_vgrf_bw": peaks,
+            "measured_peak_vgrf_bw": max(finite) if finite else None}
+
+
+def _unloaded_reason(fp, t) -> str:
+    """Why no plate sample at the analysed frame times t [N] counts as loaded."""
+    fz = fp.grf[..., 2]
+    if not np.isfinite(fz).any():
+        return "the force plates hold no finite vertical force"
+    hi, lo = float(np.nanmax(fz)), float(np.nanmin(fz))
+    if hi <= PLATE_LOADED_N:
+        why = (f"no plate sample has a vertical force on the body above {PLATE_LOADED_N:g} N "
+               f"(range {lo:.0f} to {hi:.0f} N)")
+        if lo < -PLATE_LOADED_N:
+            why += "; the plates seem to give the force on the plate, not on the body"
+        return why
+    return (f"the plates are loaded (peak {hi:.0f} N) only outside the analysed frames "
+            f"{t[0]:.2f}-{t[-1]:.2f} s" if len(t) else "no frame was analysed")
 
 
 def _plates_vs(trial, t, series, weight_n):
-    """Compare estimated and measured GRF plate by plate, resampled to the frame times t [N].
+    """Compare estimated and measured GRF plate by plate, resampled to the analysed frame times t [N].
 
-    Each loaded plate sample (F_z > 20 N) is compared with the summed estimated GRF of the feet
-    whose estimated COP lies within PLATE_FOOT_M of the plate's COP (zero if none), so steps off
-    the plates do not count. Returns ({"rmse_pct_bw", "correlation", "samples"} or None,
-    measured total GRF [N, 3] for plots, or None).
+    Each loaded plate sample (F_z > PLATE_LOADED_N) is compared with the summed estimated GRF of
+    the feet whose estimated COP lies within PLATE_FOOT_M of the plate's COP (zero if none), so
+    steps off the plates do not count. Returns (None without plates, else {"plates",
+    "plate_peak_vgrf_bw", "measured_peak_vgrf_bw"} plus either "rmse_pct_bw", "correlation",
+    "samples" or a "reason" why no comparison was made; measured total GRF [N, 3] or None).
     """
     fp = trial.force_plates
-    if fp is None or fp.grf.size == 0:
+    if fp is None:
         return None, None
+    if fp.grf.size == 0:
+        return {"plates": int(fp.grf.shape[0]), "reason": "the force-plate record holds no samples",
+                "plate_peak_vgrf_bw": [], "measured_peak_vgrf_bw": None}, None
+    out = _plate_peaks(fp, weight_n)
     tp = np.arange(fp.grf.shape[1]) / fp.rate_hz
-
-    def resample(a):  # [Tp, 3] -> [N, 3]
-        return np.stack([np.interp(t, tp, np.nan_to_num(a[:, c])) for c in range(3)], axis=1)
-
     meas_all, est_all = [], []
     for plate in range(fp.grf.shape[0]):
-        grf, cop = resample(fp.grf[plate]), resample(fp.cop[plate])
-        loaded = grf[:, 2] > 20.0
+        grf, cop = _resample(t, tp, fp.grf[plate]), _resample(t, tp, fp.cop[plate])
+        loaded = grf[:, 2] > PLATE_LOADED_N
         est = np.zeros_like(grf)
         for side in ("l", "r"):
             F, c = series[f"grf_{side}"], series[f"cop_{side}"]
-            near = (F[:, 2] > 20.0) & (np.linalg.norm(np.nan_to_num(c[:, :2], nan=1e9) - cop[:, :2], axis=1) < PLATE_FOOT_M)
+            near = ((F[:, 2] > PLATE_LOADED_N)
+                    & (np.linalg.norm(np.nan_to_num(c[:, :2], nan=1e9) - cop[:, :2], axis=1) < PLATE_FOOT_M))
             est[near] += F[near]
         meas_all.append(grf[loaded])
         est_all.append(est[loaded])
     meas, est = np.concatenate(meas_all), np.concatenate(est_all)
-    total = sum(resample(fp.grf[p]) for p in range(fp.grf.shape[0]))
+    total = sum(_resample(t, tp, fp.grf[p]) for p in range(fp.grf.shape[0]))
     if meas.shape[0] == 0:
-        return None, total
-    out = {"rmse_pct_bw": {}, "correlation": {}, "samples": int(meas.shape[0])}
+        out["reason"] = _unloaded_reason(fp, t)
+        return out, total
+    out.update({"rmse_pct_bw": {}, "correlation": {}, "samples": int(meas.shape[0])})
     for c, ax in enumerate("xyz"):
         out["rmse_pct_bw"][ax] = float(100 * np.sqrt(np.mean((est[:, c] - meas[:, c]) ** 2)) / weight_n)
         sd = est[:, c].std() * meas[:, c].std()
@@ -450,11 +536,65 @@ def _plates_vs(trial, t, series, weight_n):
     return out, total
 
 
+def _trial_dynamics(dyn: _Dynamics, ik, frames: np.ndarray, segments, mu: float) -> dict:
+    """Contact-force QP and inverse dynamics of the analysed frames (indices `frames` [N] into
+    the IK result; `segments` their local runs). -> contact forces f [N, 8, 3], residual base
+    wrench [N, 6], joint torques [N, 15], sphere lowest points / heights / poses, speeds [N, 8]."""
+    L = dyn.sk.layout
+    N = len(frames)
+    base = np.concatenate([L.base_w_v, L.base_v_v])
+    q, v, vdot = ik.q[frames], ik.v[frames], ik.vdot[frames]
+    d = {"f": np.zeros((N, 8, 3)), "res": np.empty((N, 6)), "tau": np.empty((N, L.nu)),
+         "p_low": np.empty((N, 8, 3)), "R": np.empty((N, 8, 3, 3)), "o": np.empty((N, 8, 3))}
+    for k in range(N):
+        d["p_low"][k], d["R"][k], d["o"][k] = dyn.spheres(q[k])
+    d["heights"] = d["p_low"][..., 2]
+    d["speed"] = np.zeros((N, 8))
+    for a, b in segments:
+        if b - a > 1:
+            d["speed"][a:b] = np.linalg.norm(np.gradient(d["p_low"][a:b, :, :2], 1.0 / ik.rate_hz,
+                                                         axis=0), axis=-1)
+    candidates = (d["heights"] <= CONTACT_WINDOW_M) & (d["speed"] <= CONTACT_SPEED_M_S)
+    for k in range(N):
+        h = dyn.generalized(q[k], v[k], vdot[k])
+        d["f"][k] = estimate_contact_forces(dyn, q[k], h, d["p_low"][k], d["heights"][k], mu,
+                                            candidates=candidates[k])
+        Jf = sum((dyn.contact_jacobian(q[k], i, d["p_low"][k, i]).T @ d["f"][k, i]
+                  for i in np.flatnonzero(np.abs(d["f"][k]).sum(axis=1) > 0)), np.zeros(L.nv))
+        gen = h - Jf
+        d["res"][k], d["tau"][k] = gen[base], gen[L.joint_v]
+    return d
+
+
+def _local_segments(segments) -> tuple[tuple[int, int], ...]:
+    """Frame ranges of the trial -> the same runs as ranges into the concatenated analysed frames."""
+    out, n = [], 0
+    for a, b in segments:
+        out.append((n, n + b - a))
+        n += b - a
+    return tuple(out)
+
+
+def _ik_metrics(ik, trial) -> dict:
+    """What the IK did: marker RMSE, convergence, the analysed segments of the trial, and the
+    model markers it never saw (absent from the trial or masked in every frame)."""
+    analysed = ik.analysed
+    seen = {n for n, col in zip(trial.marker_names, trial.mask.T) if col.any()}
+    return {
+        "ik_marker_rmse_cm": float(ik.marker_rmse_m * 100),
+        "ik_converged_pct": float(100 * ik.converged[analysed].mean()),
+        "frames_in_file": int(len(analysed)),
+        "frames_analysed_pct": float(100 * analysed.mean()),
+        "segments": [{"start_s": a / ik.rate_hz, "stop_s": (b - 1) / ik.rate_hz, "frames": b - a}
+                     for a, b in ik.segments],
+        "ik_markers_missing": [n for n in MARKERS if n not in seen],
+    }
+
+
 def audit_trial(trial, *, mu: float = 0.8, name: str | None = None, skeleton=None,
                 smooth_hz: float | None = 6.0) -> AuditResult:
-    """Audit a marker `Trial` (p_WM [T, M, 3]): IK, then per-frame contact-force QP (N = T frames)."""
-    from gaitdrake.body.ik import trial_ik
-
+    """Audit a marker `Trial` (p_WM [T, M, 3]): IK, then per-frame contact-force QP on the
+    analysed frames (N of the T frames, in the IK's segments; see `gaitdrake.body.ik`)."""
     name = name or (Path(trial.source).name if trial.source else "trial")
     if trial.num_frames < 3:
         raise DataError(f"{name}: need at least 3 frames, got {trial.num_frames}")
@@ -464,38 +604,25 @@ def audit_trial(trial, *, mu: float = 0.8, name: str | None = None, skeleton=Non
     except DataError as e:
         raise DataError(f"{name}: {e}") from None
     L = sk.layout
-    dyn = _Dynamics(sk)
-    T = trial.num_frames
-    base = np.concatenate([L.base_w_v, L.base_v_v])
-    f = np.zeros((T, 8, 3))
-    res, tau = np.empty((T, 6)), np.empty((T, L.nu))
-    p_low, R, o = np.empty((T, 8, 3)), np.empty((T, 8, 3, 3)), np.empty((T, 8, 3))
-    for k in range(T):
-        p_low[k], R[k], o[k] = dyn.spheres(ik.q[k])
-    heights = p_low[..., 2]
-    speed = np.linalg.norm(np.gradient(p_low[..., :2], 1.0 / trial.rate_hz, axis=0), axis=-1)
-    candidates = (heights <= CONTACT_WINDOW_M) & (speed <= CONTACT_SPEED_M_S)
-    for k in range(T):
-        h = dyn.generalized(ik.q[k], ik.v[k], ik.vdot[k])
-        f[k] = estimate_contact_forces(dyn, ik.q[k], h, p_low[k], heights[k], mu,
-                                       candidates=candidates[k])
-        Jf = sum((dyn.contact_jacobian(ik.q[k], i, p_low[k, i]).T @ f[k, i]
-                  for i in np.flatnonzero(np.abs(f[k]).sum(axis=1) > 0)), np.zeros(L.nv))
-        gen = h - Jf
-        res[k], tau[k] = gen[base], gen[L.joint_v]
-    m, series = _metrics(sk, t=ik.times, q=ik.q, qdot_joint=ik.v[:, L.joint_v], tau=tau, f=f,
-                         p_force=p_low, heights=heights, p_WC=p_low, R=R, o=o,
-                         skate_contact=(heights <= SKATE_CONTACT_M) & (speed <= SKATE_MAX_SPEED_M_S),
-                         residual_w=res,
-                         rate_hz=trial.rate_hz, mu=mu)
-    m["grf_vs_plates"], measured = _plates_vs(trial, ik.times, series, sk.weight_n)
+    frames = np.flatnonzero(ik.analysed)
+    segments = _local_segments(ik.segments)
+    d = _trial_dynamics(_Dynamics(sk), ik, frames, segments, mu)
+    skate = (d["heights"] <= SKATE_CONTACT_M) & (d["speed"] <= SKATE_MAX_SPEED_M_S)
+    m, series = _metrics(sk, t=ik.times[frames], q=ik.q[frames],
+                         qdot_joint=ik.v[frames][:, L.joint_v], tau=d["tau"], f=d["f"],
+                         p_force=d["p_low"], heights=d["heights"], p_WC=d["p_low"], R=d["R"],
+                         o=d["o"], skate_contact=skate, residual_w=d["res"],
+                         rate_hz=trial.rate_hz, mu=mu, segments=segments)
+    m["grf_vs_plates"], measured = _plates_vs(trial, series["t"], series, sk.weight_n)
+    m["measured_peak_vgrf_bw"] = (None if m["grf_vs_plates"] is None
+                                  else m["grf_vs_plates"]["measured_peak_vgrf_bw"])
     if measured is not None:
         series["measured_grf"] = measured
-    m["ik_marker_rmse_cm"] = float(ik.marker_rmse_m * 100)
+    m.update(_ik_metrics(ik, trial))
     # without height/mass in the file the reference subject (1.75 m, 75 kg) is assumed
     m["subject_from_file"] = skeleton is None and bool(trial.height_m and trial.mass_kg)
-    m["ik_converged_pct"] = float(100 * ik.converged.mean())
-    series["q_raw"] = ik.q_raw
+    series["q_raw"] = ik.q_raw[frames]
+    series["segment"] = np.repeat(np.arange(len(segments)), [b - a for a, b in segments])
     return AuditResult(name=name, metrics=m, verdicts=_verdicts(m), series=series, kind="trial",
                        marker_names=tuple(trial.marker_names), markers=trial.p_WM,
                        rate_hz=trial.rate_hz, mass_kg=sk.mass_kg, events=tuple(trial.events))

@@ -8,6 +8,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+# The audit library (Drake, matplotlib) is imported when the command runs, not when `gaitdrake`
+# builds its parser: every other subcommand would pay for it.
+
 
 def register(sub) -> None:
     p = sub.add_parser("audit", help="physics-consistency audit of rollouts (.npz) or marker "
@@ -34,7 +37,26 @@ def _line(res) -> str:
             f"penetration {val('penetration_max_mm', 'mm')}, floating {val('floating_max_mm', 'mm')}, "
             f"skate {val('foot_skate_mm_per_frame', 'mm/frame')}, friction {val('friction_cone_violation')}, "
             f"limits {val('joint_limit_violation_deg_s', 'deg s')}, peak vGRF {val('peak_vgrf_bw', 'BW')}, "
-            f"IK RMSE {val('ik_marker_rmse_cm', 'cm')}")
+            f"IK RMSE {val('ik_marker_rmse_cm', 'cm')}" + _trial_line(m))
+
+
+def _trial_line(m: dict) -> str:
+    """A marker trial's IK coverage and force-plate comparison (empty for rollouts)."""
+    if "segments" not in m:
+        return ""
+    text = (f"\n  IK converged {m['ik_converged_pct']:.3g} % of {m['num_frames']} analysed frames "
+            f"({m['frames_analysed_pct']:.3g} % of the file, {len(m['segments'])} segment(s): "
+            + ", ".join(f"{s['start_s']:.2f}-{s['stop_s']:.2f} s" for s in m["segments"]) + ")")
+    if m.get("ik_markers_missing"):
+        text += "; markers never seen: " + " ".join(m["ik_markers_missing"])
+    g = m.get("grf_vs_plates")
+    if g is not None:
+        peak = g.get("measured_peak_vgrf_bw")
+        text += f"\n  plates: measured peak vGRF {'n/a' if peak is None else f'{peak:.3g}'} BW, "
+        text += ("estimated vs measured RMSE " + ", ".join(f"{k} {v:.3g}" for k, v in
+                                                          g["rmse_pct_bw"].items()) + " % BW"
+                 if "rmse_pct_bw" in g else f"no comparison: {g['reason']}")
+    return text
 
 
 def _run(args) -> int:
