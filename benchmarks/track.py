@@ -1,4 +1,4 @@
-"""Tracking benchmark: marker RMSE and wall time of each tracking method.
+"""Tracking benchmark: marker RMSE and wall time of each tracking configuration.
 
 1. short: 20 steps of our own simulator (PD-driven motion from standing, tests/test_track.py's
    truth) tracked from a perturbed start; an exact fit exists, so the RMSE measures the optimizer.
@@ -8,9 +8,8 @@
    the first K subjects of the built-in corpus (with their style offsets and asymmetry).
 
 Run: .venv/bin/python benchmarks/track.py [--json OUT] [--skip-cycle] [--methods a,b]
-Methods: gauss-newton (shooting, Levenberg-Marquardt), lbfgs (shooting, torch), and
-multiple-shooting (per window, SNOPT); each followed by the whole-trial iLQR refinement
-(TrackConfig.refine_iterations) unless suffixed "-windows" (e.g. gauss-newton-windows);
+Methods: gauss-newton (Gauss-Newton shooting windows, then the whole-trial iLQR refinement of
+TrackConfig.refine_iterations); suffix "-windows" (gauss-newton-windows) drops the refinement;
 suffix "-rawloss" optimises the raw markers and fits the scaling afterwards
 (TrackConfig.scaling_in_loss = False); suffix "-staged" does that with 80 refinement
 iterations, then polishes with 30 more with the scaling in the loss (polish_iterations);
@@ -36,9 +35,16 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
+from gaitdrake.body.skeleton import MARKERS, Subject  # noqa: E402
+from gaitdrake.data import synth  # noqa: E402
+from gaitdrake.physics.bridge import Physics  # noqa: E402
+from gaitdrake.track import shooting as TR  # noqa: E402
+from gaitdrake.track.presets import preset_starts, track_best  # noqa: E402
+from test_track import pd_motion, perturbed_guess  # noqa: E402
+
 
 def method_config(name: str, base):
-    if name.endswith("-ownbody"):  # the first start of the "own-body" preset (track_presets)
+    if name.endswith("-ownbody"):  # the first start of the "own-body" preset
         own, default = preset("own-body"), preset("generic")
         changes = {f.name: getattr(own, f.name) for f in dataclasses.fields(own)
                    if getattr(own, f.name) != getattr(default, f.name)}
@@ -50,23 +56,19 @@ def method_config(name: str, base):
         return method_config(name[:-len("-rawloss")], dataclasses.replace(base, scaling_in_loss=False))
     if name.endswith("-windows"):  # the windows alone, without the whole-trial refinement
         return method_config(name[:-len("-windows")], dataclasses.replace(base, refine_iterations=0))
-    if name == "multiple-shooting":
-        return dataclasses.replace(base, method="multiple-shooting")
-    return dataclasses.replace(base, method="shooting", optimizer=name)
+    if name != "gauss-newton":
+        raise SystemExit(f"method {name!r}: expected gauss-newton with suffixes (see the docstring)")
+    return base
 
 
 def preset(name: str):
     """The first start of a preset (gaitdrake.track.presets)."""
-    from gaitdrake.track.presets import preset_starts
-
     return preset_starts(name)[0]
 
 
 def parse_settings(items) -> dict:
     """["w_torque=0.01", ...] -> {"w_torque": 0.01}, typed as the TrackConfig field's default."""
-    from gaitdrake.track.shooting import TrackConfig
-
-    defaults = dataclasses.asdict(TrackConfig())
+    defaults = dataclasses.asdict(TR.TrackConfig())
     out = {}
     for item in items:
         key, sep, value = item.partition("=")
@@ -78,10 +80,6 @@ def parse_settings(items) -> dict:
 
 
 def short_problem(physics, methods, iterations: int) -> dict:
-    from gaitdrake.track import shooting as TR
-    from gaitdrake.body.skeleton import MARKERS
-    from test_track import pd_motion, perturbed_guess
-
     truth = pd_motion(physics, 20)
     guess = perturbed_guess(truth, 0.01)
     mask = np.ones(truth.markers.shape[:2], bool)
@@ -109,16 +107,11 @@ TRIALS = (("bench", 1.75, 75.0, 1.2, 0), ("small", 1.60, 58.0, 1.0, 1), ("tall",
 def corpus_specs(k: int) -> list:
     """The first trial of each of the first k subjects of the built-in corpus (gaitdrake.data.synth
     corpus_plan: per-subject style offsets, asymmetry and trunk lean, which TRIALS lack)."""
-    from gaitdrake.data import synth
-
     plan = synth.corpus_plan(8, 2, 0)  # the built-in corpus (gaitdrake.data.synth.default_corpus)
     return [("corpus", it) for it in plan[::2][:k]]
 
 
 def cycle_problem(physics, methods, config_changes: dict, save_dir=None, spec=TRIALS[0]) -> dict:
-    from gaitdrake.data import synth
-    from gaitdrake.track import shooting as TR
-
     if spec[0] == "corpus":  # a corpus_plan item, generated as the corpus does (3 s, 100 Hz)
         it = spec[1]
         subject, speed = it["subject"], it["speed_m_s"]
@@ -134,8 +127,6 @@ def cycle_problem(physics, methods, config_changes: dict, save_dir=None, spec=TR
     for m in methods:
         t = time.perf_counter()
         if m == "own-body-best":  # every start of the own-body preset, the best fit kept
-            from gaitdrake.track.presets import preset_starts, track_best
-
             configs = [dataclasses.replace(c, **config_changes) for c in preset_starts("own-body")]
             res = track_best(trial, configs, physics=physics(subject), cycles=1)
             config = configs[res.rollout.meta["start"]]
@@ -170,7 +161,7 @@ def cycle_problem(physics, methods, config_changes: dict, save_dir=None, spec=TR
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", type=Path, help="write the results here")
-    ap.add_argument("--methods", default="gauss-newton,lbfgs,multiple-shooting")
+    ap.add_argument("--methods", default="gauss-newton")
     ap.add_argument("--short-methods", default=None, help="methods of the short problem")
     ap.add_argument("--cycle-methods", default="gauss-newton-windows,gauss-newton", help="methods of the gait cycle")
     ap.add_argument("--skip-short", action="store_true")
@@ -191,8 +182,6 @@ def main(argv=None) -> int:
     ap.add_argument("--corpus-trials", type=int, default=0, metavar="K",
                     help="also track the first trial of the first K built-in corpus subjects")
     args = ap.parse_args(argv)
-    from gaitdrake.physics.bridge import Physics
-
     physics = Physics(workers=args.workers)
     result = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                           "load_avg_start": os.getloadavg(), "workers": args.workers}}
@@ -207,8 +196,6 @@ def main(argv=None) -> int:
         bodies = {}
 
         def physics_for(subject):  # one Physics per body; the reference reuses the short one's
-            from gaitdrake.body.skeleton import Subject
-
             key = (subject.height_m, subject.mass_kg)
             if key == (physics.subject.height_m, physics.subject.mass_kg):
                 return physics

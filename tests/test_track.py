@@ -1,4 +1,4 @@
-"""Tracking (gaitdrake.track.shooting): recovering markers our own simulator produced, and clear errors.
+"""Tracking (gaitdrake.track): recovering markers our own simulator produced, and clear errors.
 
 The known truth is a rollout of the physics itself: a PD-driven squat-and-lift motion from the
 standing pose, torques well inside the limits, so an exact fit exists (zero marker error).
@@ -10,18 +10,22 @@ import numpy as np
 import pytest
 import torch
 
+from gaitdrake.body import scaling
+from gaitdrake.body.skeleton import MARKERS
+from gaitdrake.cli.main import main
 from gaitdrake.errors import ConfigError, DataError
 from gaitdrake.io.records import Rollout, Trial
-from gaitdrake.body.skeleton import MARKERS
+from gaitdrake.physics.bridge import Physics
 from gaitdrake.track import shooting as TR
+from gaitdrake.track.gauss_newton import WindowProblem
+from gaitdrake.track.objective import Scaler
+from gaitdrake.track.presets import preset_starts, track_best
 
 STEPS = 20
 
 
 @pytest.fixture(scope="module")
 def physics():
-    from gaitdrake.physics.bridge import Physics
-
     with Physics(workers=0) as p:
         yield p
 
@@ -87,29 +91,9 @@ def test_recovers_own_rollout_from_perturbed_start(physics, truth):
     assert dq.max() <= config.s0_q_bound + 1e-12
 
 
-def test_lbfgs_through_the_torch_vjp_descends(physics, truth):
-    """The torch path (L-BFGS through Physics.step's VJP) from a perturbed start: the loss falls
-    and the markers get closer (a smaller budget than Gauss-Newton: descent, not the optimum)."""
-    steps = 10
-    short = dataclasses.replace(truth, x=truth.x[:steps + 1], u=truth.u[:steps],
-                                markers=truth.markers[:steps + 1],
-                                contact_force=truth.contact_force[:steps],
-                                contact_point=truth.contact_point[:steps])
-    config = TR.TrackConfig(fit_scaling=False, kp=0.0, iterations=10, window=steps, overlap=0,
-                            optimizer="lbfgs")
-    mask = np.ones(short.markers.shape[:2], bool)
-    res = TR.track_markers(short.markers, mask, MARKERS, physics=physics, config=config,
-                           x_ik=perturbed_guess(short, 0.01))
-    (hist,) = res.history
-    assert hist[-1] < 0.2 * hist[0]
-    assert res.marker_rmse_m < 0.5 * res.initial_rmse_m
-
-
 def test_gauss_newton_jacobian_matches_finite_differences(physics, truth):
     """∂r/∂θ of the Levenberg-Marquardt residuals (markers through the step Jacobians, scaling,
     regularisers, joint limits, s0 prior) against central differences of the double rollout."""
-    from gaitdrake.track.multiple_shooting import _Residuals
-
     W = 3
     sk = physics.skeleton
     config = TR.TrackConfig(w_power=1e-2, w_s0=1.0)
@@ -121,32 +105,35 @@ def test_gauss_newton_jacobian_matches_finite_differences(physics, truth):
     ctx = (None, tuple(torch.from_numpy(a) for a in
                        (truth.markers[W + 1:], truth.x[W + 1:, sk.layout.base_xyz_q],
                         truth.markers[W + 1:], np.ones(truth.markers[W + 1:].shape[:2], bool))))
-    R = _Residuals(physics, config, x0, meas, mask, np.arange(20), TR._Scaler(True), ctx, True,
-                   np.full(15, 3.0))
+
+    def problem(scaler):
+        return WindowProblem(physics, config, x0, meas, mask, np.arange(20), scaler, ctx, True,
+                             np.full(15, 3.0))
+
+    def central_differences(R, theta, eps=1e-6):
+        cols = []
+        for i in range(R.P):
+            e = np.zeros(R.P)
+            e[i] = eps
+            cols.append((R.residuals(R.simulate(theta + e), theta + e)[0]
+                         - R.residuals(R.simulate(theta - e), theta - e)[0]) / (2 * eps))
+        return np.stack(cols, axis=1)
+
+    R = problem(Scaler(True))
     theta = np.random.default_rng(1).normal(0.0, 0.3, R.P)
-    X, U, S = R.sensitivities(theta)
-    r, J = R(X, U, theta, S)
-    Xd, Ud = R.simulate(theta)
+    X, S = R.sensitivities(theta)
+    r, J = R.residuals(X, theta, S)
+    Xd = R.simulate(theta)
     np.testing.assert_allclose(Xd, X, atol=1e-12)
-    np.testing.assert_allclose(R(Xd, Ud, theta)[0], r, atol=1e-14)
-    eps = 1e-6
-    Jfd = np.empty_like(J)
-    for i in range(R.P):
-        e = np.zeros(R.P)
-        e[i] = eps
-        Jfd[:, i] = (R(*R.simulate(theta + e), theta + e)[0]
-                     - R(*R.simulate(theta - e), theta - e)[0]) / (2 * eps)
+    np.testing.assert_allclose(R.residuals(Xd, theta)[0], r, atol=1e-14)
+    Jfd = central_differences(R, theta)
     # scaling is held fixed inside the linearisation (variable projection), so compare the
     # marker rows only with it disabled; every other block must match as is
     n_marker = 3 * int(mask[R.rows].sum())
     np.testing.assert_allclose(J[n_marker:], Jfd[n_marker:], atol=1e-6 * np.abs(Jfd).max())
-    R.scaler = TR._Scaler(False)
-    _, J1 = R(X, U, theta, S)
-    for i in range(R.P):
-        e = np.zeros(R.P)
-        e[i] = eps
-        Jfd[:, i] = (R(*R.simulate(theta + e), theta + e)[0]
-                     - R(*R.simulate(theta - e), theta - e)[0]) / (2 * eps)
+    R = problem(Scaler(False))
+    _, J1 = R.residuals(X, theta, S)
+    Jfd = central_differences(R, theta)
     np.testing.assert_allclose(J1, Jfd, atol=1e-6 * np.abs(Jfd).max())
 
 
@@ -220,8 +207,8 @@ def test_bad_input_is_a_clear_data_error(physics, truth, case, message):
 
 
 def test_config_is_validated():
-    with pytest.raises(ConfigError, match="method"):
-        TR.TrackConfig(method="collocation")
+    with pytest.raises(ConfigError, match="window >= 1"):
+        TR.TrackConfig(window=0)
     with pytest.raises(ConfigError, match="w_torque"):
         TR.TrackConfig(w_torque=-1.0)
     with pytest.raises(dataclasses.FrozenInstanceError):
@@ -236,8 +223,6 @@ def test_track_trial_empty_trial(physics):
 
 
 def test_cli_tracks_a_rollout_file_and_rejects_bad_input(physics, truth, tmp_path, capsys):
-    from gaitdrake.cli.main import main
-
     short = Rollout(x=truth.x[:11], u=truth.u[:10], contact_force=truth.contact_force[:10],
                     contact_point=truth.contact_point[:10], markers=truth.markers[:11],
                     dt=truth.dt, marker_names=MARKERS)
@@ -272,50 +257,10 @@ def test_cli_tracks_a_rollout_file_and_rejects_bad_input(physics, truth, tmp_pat
     assert "junk.npz" in err and "Traceback" not in err
 
 
-def test_multiple_shooting_defect_gradient_matches_finite_differences(physics, truth):
-    """The defect constraint's AutoDiffXd gradient (from Physics.step_jacobians) against central
-    differences of its double evaluation, through a non-identity input gradient."""
-    from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
-    from gaitdrake.track.multiple_shooting import defect_function
-
-    defect = defect_function(physics)
-    z = np.concatenate([truth.x[5], truth.u[5], truth.x[6] + 1e-3])
-    G = np.random.default_rng(2).normal(size=(z.size, 4))  # z = z0 + G s, seeded on s
-    out = defect(InitializeAutoDiff(z, G).ravel())
-    value = ExtractValue(out).ravel()
-    np.testing.assert_allclose(value, defect(z), atol=1e-14)
-    # x_{k+1} enters with weight 1 (q) / dt (v): a known truth for the constant part
-    dt = physics.skeleton.dt
-    np.testing.assert_allclose(value - defect(np.concatenate([z[:57], truth.x[6]])),
-                               np.concatenate([np.full(21, 1e-3), np.full(21, 1e-3 * dt)]),
-                               atol=1e-12)
-    eps = 1e-6
-    fd = np.stack([(defect(z + eps * G[:, j]) - defect(z - eps * G[:, j])) / (2 * eps)
-                   for j in range(G.shape[1])], axis=1)
-    np.testing.assert_allclose(ExtractGradient(out), fd, atol=1e-6 * np.abs(fd).max())
-
-
-def test_multiple_shooting_improves_a_short_window(physics, truth):
-    """SNOPT on the defect-constrained program, 4 steps from a perturbed start: the tracked
-    (re-simulated) markers end closer to the data than the warm start's."""
-    steps = 4
-    config = TR.TrackConfig(method="multiple-shooting", fit_scaling=False, kp=0.0, iterations=3,
-                            window=steps, overlap=0)
-    markers = truth.markers[:steps + 1]
-    res = TR.track_markers(markers, np.ones(markers.shape[:2], bool), MARKERS, physics=physics,
-                           config=config, x_ik=perturbed_guess(truth, 0.01)[:steps + 1])
-    assert res.method == "multiple-shooting"
-    assert res.marker_rmse_m < 0.5 * res.initial_rmse_m
-    again = physics.simulate(res.rollout.x[:1], res.rollout.u[None])[0]
-    np.testing.assert_allclose(again.x, res.rollout.x, atol=1e-12)
-
-
 def test_scaling_fitted_after_the_optimisation(physics, truth):
     """scaling_in_loss=False: the optimiser sees raw markers (its torques differ from the joint
     fit's), and the returned markers, scaling and RMSE are those of a scaling fitted to the
     returned trajectory."""
-    from gaitdrake.body import scaling
-
     p = truth.markers + np.array([0.004, -0.003, 0.002])  # an offset the scaling can absorb
     mask = np.ones(p.shape[:2], bool)
     base = TR.TrackConfig(iterations=3, window=10, overlap=0, refine_iterations=2)
@@ -365,8 +310,6 @@ def test_polish_with_the_scaling_after_a_raw_loss_refinement(physics, truth):
 def test_presets():
     """"generic" is the defaults; "own-body" fits raw markers, then polishes with the scaling,
     from two starts that differ in the refinement's saturation term."""
-    from gaitdrake.track.presets import preset_starts
-
     assert preset_starts("generic") == (TR.TrackConfig(),)
     first, second = preset_starts("own-body")
     for own in (first, second):
@@ -379,8 +322,6 @@ def test_presets():
 def test_track_best_keeps_the_start_that_fits_best(physics, truth):
     """track_best runs every start and keeps the least marker RMSE, whatever the order; the
     rollout records which start won and every start's RMSE."""
-    from gaitdrake.track.presets import track_best
-
     T = 10
     trial = Trial(marker_names=MARKERS, p_WM=truth.markers[:T + 1] + 0.003,
                   mask=np.ones((T + 1, len(MARKERS)), bool), rate_hz=1.0 / truth.dt,

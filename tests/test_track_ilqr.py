@@ -11,10 +11,12 @@ import dataclasses
 import numpy as np
 import pytest
 
-from gaitdrake.track import shooting as TR
-from gaitdrake.track import ilqr as IL
-from gaitdrake.errors import ConfigError
 from gaitdrake.body.skeleton import MARKERS
+from gaitdrake.errors import ConfigError
+from gaitdrake.physics.bridge import Physics
+from gaitdrake.track import ilqr as IL
+from gaitdrake.track import shooting as TR
+from gaitdrake.track.objective import Objective, Scaler
 
 from test_track import pd_motion, perturbed_guess
 
@@ -23,8 +25,6 @@ IDX = np.arange(len(MARKERS))
 
 @pytest.fixture(scope="module")
 def physics():
-    from gaitdrake.physics.bridge import Physics
-
     with Physics(workers=0) as p:
         yield p
 
@@ -39,8 +39,8 @@ def _objective(physics, truth, T, fit_scaling=True, u_before=None, offset=0.002)
     meas = truth.markers[:T + 1] + offset
     mask = np.ones(meas.shape[:2], bool)
     mask[2, 3] = False
-    return IL._Objective(physics, config, truth.x[0], meas, mask, IDX, TR._Scaler(fit_scaling),
-                         u_before)
+    return Objective(physics.skeleton, config, meas, mask, IDX, Scaler(fit_scaling),
+                     u_before=u_before, saturation=True)
 
 
 def test_model_gradient_matches_central_differences(physics, truth):
@@ -55,7 +55,7 @@ def test_model_gradient_matches_central_differences(physics, truth):
     # push one joint past its upper limit so the limit residual is active
     X[2, sk.layout.joint_q[6]] = sk.joint_upper[6] + 0.02
     W[1, 4], W[3, 14] = 6.0, -4.5  # deep in the tanh saturation: the saturation term is active
-    lz, _, lw, _, _ = obj.quadratic_model(X, W)
+    lz, _, lw, _, _ = IL.quadratic_model(obj, X, W)
     # cost ~ 30 (cm-scale marker errors): h = 1e-5 keeps the rounding error of the difference
     # (~1e-16 · 30 / h) well below the tolerance
     h = 1e-5
@@ -74,9 +74,9 @@ def test_model_gradient_matches_central_differences(physics, truth):
         assert 2 * total == pytest.approx(fd, rel=1e-5, abs=1e-8), (k, j)
 
 
-def _residual_vector(obj, W):
-    X, _ = obj.simulate(W)
-    return np.concatenate([v.ravel() for v in obj.residual_parts(X, W).values()])
+def _residual_vector(physics, x0, obj, W):
+    X, _ = IL.rollout(physics, x0, W)
+    return np.concatenate([v.ravel() for v in obj.residuals(X, W).values()])
 
 
 def test_ilqr_step_equals_dense_gauss_newton_step(physics, truth):
@@ -86,21 +86,21 @@ def test_ilqr_step_equals_dense_gauss_newton_step(physics, truth):
     sk = physics.skeleton
     obj = _objective(physics, truth, T, fit_scaling=False)
     W = np.arctanh(np.clip(truth.u[:T] / sk.torque_limit, -0.9, 0.9)) + 0.05
-    X, _ = obj.simulate(W)
-    r = _residual_vector(obj, W)
+    X, _ = IL.rollout(physics, truth.x[0], W)
+    r = _residual_vector(physics, truth.x[0], obj, W)
     h = 1e-6
     J = np.empty((r.size, W.size))
     for p in range(W.size):
         Wp, Wm = W.copy().ravel(), W.copy().ravel()
         Wp[p] += h
         Wm[p] -= h
-        J[:, p] = (_residual_vector(obj, Wp.reshape(W.shape))
-                   - _residual_vector(obj, Wm.reshape(W.shape))) / (2 * h)
+        J[:, p] = (_residual_vector(physics, truth.x[0], obj, Wp.reshape(W.shape))
+                   - _residual_vector(physics, truth.x[0], obj, Wm.reshape(W.shape))) / (2 * h)
     dense = -np.linalg.solve(J.T @ J, J.T @ r)
     _, A, Bu = physics.step_jacobians(X[:-1], sk.torque_limit * np.tanh(W))
     Bw = Bu * (sk.torque_limit * (1 - np.tanh(W) ** 2))[:, None, :]
-    kff, Kfb, _, _ = IL._backward(A, Bw, *obj.quadratic_model(X, W), mu=1e-13)
-    step = IL._linear_step(A, Bw, kff, Kfb, np.zeros(57))  # through the linearised dynamics
+    kff, Kfb, _, _ = IL.backward_pass(A, Bw, *IL.quadratic_model(obj, X, W), mu=1e-13)
+    step = IL.linear_step(A, Bw, kff, Kfb, np.zeros(57))  # through the linearised dynamics
     np.testing.assert_allclose(step.ravel(), dense, rtol=1e-4, atol=1e-6 * np.abs(dense).max())
 
 
@@ -120,7 +120,7 @@ def test_refine_recovers_own_rollout(physics):
                             w_s0=1e-6, ftol=1e-9)
     mask = np.ones(truth.markers.shape[:2], bool)
     X, U, hist, _ = IL.refine(physics, config, guess, u0, truth.markers, mask, IDX,
-                              TR._Scaler(False), iterations=40, x_guess=guess)
+                              Scaler(False), iterations=40, x_guess=guess)
 
     def rmse(xs):
         p = physics.markers(np.asarray(xs)[:, :21]).numpy()
@@ -167,7 +167,7 @@ def test_refine_starts_from_exactly_the_trajectory_handed_in(physics, truth):
     x0[0] += config.s0_q_bound  # on the bound of the initial-state parameterisation
     mask = np.ones((T + 1, len(MARKERS)), bool)
     X, U_out, hist, converged = IL.refine(physics, config, x0, U, truth.markers[:T + 1], mask,
-                                          IDX, TR._Scaler(False), iterations=0, x_guess=guess)
+                                          IDX, Scaler(False), iterations=0, x_guess=guess)
     np.testing.assert_allclose(U_out, U, rtol=1e-14, atol=1e-12)
     np.testing.assert_allclose(X, physics.simulate(x0[None], U[None])[0].x, atol=1e-12)
     assert converged and len(hist) == 1

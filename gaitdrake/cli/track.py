@@ -1,6 +1,5 @@
 """`gaitdrake track FILE [--cycles N] --out DIR [--json] [--preset P] [--single-start]
-[--method M] [--iterations K] [--refine-iterations K] [--polish-iterations K] [--scaling-after]
-[--no-scaling]`.
+[--iterations K] [--refine-iterations K] [--polish-iterations K] [--scaling-after] [--no-scaling]`.
 
 FILE: a motion-capture trial (C3D/TRC, read by gaitdrake.io.mocap) or a gaitdrake rollout `.npz`
 (its simulated markers are tracked, e.g. to check the tracker on our own physics).
@@ -8,13 +7,19 @@ The preset (gaitdrake.track.presets) is "own-body" when the trial records the su
 and mass (the skeleton is scaled to them), "generic" otherwise; options override every one of
 its starts, and the best-fitting start is kept.
 Writes DIR/tracked.npz (Rollout with `measured`), DIR/track.json and DIR/tracked.rrd.
+
+Every `gaitdrake` command registers its parser at start-up, so the modules that load torch and
+Drake (readers, skeleton, tracking, recording) are imported inside the functions that use them.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
 import numpy as np
+
+from gaitdrake.errors import DataError
 
 
 def register(sub) -> None:
@@ -28,8 +33,6 @@ def register(sub) -> None:
                         "mass, else generic; see gaitdrake.track.presets)")
     p.add_argument("--single-start", action="store_true",
                    help="run only the preset's first start (own-body: half the time)")
-    p.add_argument("--method", choices=("shooting", "multiple-shooting"), default=None,
-                   help="optimisation method (default: the TrackConfig default)")
     p.add_argument("--iterations", type=int, default=None,
                    help="optimizer iterations per window (default: the TrackConfig default)")
     p.add_argument("--refine-iterations", type=int, default=None,
@@ -49,7 +52,7 @@ def register(sub) -> None:
 
 def read_input(path: Path):
     """A Trial from a mocap file or from a rollout's simulated markers (.npz)."""
-    from gaitdrake.errors import DataError
+    from gaitdrake.io.mocap import read_trial
     from gaitdrake.io.records import Rollout, Trial
 
     if not path.exists():
@@ -63,8 +66,6 @@ def read_input(path: Path):
                      p_WM=np.where(mask[..., None], ro.markers, np.nan), mask=mask,
                      rate_hz=1.0 / ro.dt, height_m=ro.height_m, mass_kg=ro.mass_kg,
                      source=str(path))
-    from gaitdrake.io.mocap import read_trial
-
     return read_trial(path)
 
 
@@ -78,7 +79,6 @@ def summary(result, trial, cycles: int | None) -> dict:
     frames = ro.x.shape[0]
     return {
         "file": trial.source,
-        "method": result.method,
         "marker_rmse_cm": 100.0 * result.marker_rmse_m,
         "initial_rmse_cm": 100.0 * result.initial_rmse_m,
         "cycles": cycles,
@@ -97,7 +97,6 @@ def summary(result, trial, cycles: int | None) -> dict:
 
 def _count_cycles(trial) -> int | None:
     from gaitdrake.data.cycles import detect_cycles
-    from gaitdrake.errors import DataError
 
     try:
         found = detect_cycles(trial)
@@ -109,16 +108,12 @@ def _count_cycles(trial) -> int | None:
 
 
 def _track(args) -> int:
-    import dataclasses
-
-    from gaitdrake.errors import DataError
     from gaitdrake.track.presets import preset_starts, track_best
+    from gaitdrake.viz.recording import record_rollouts
 
     trial = read_input(args.file)
     preset = args.preset or ("own-body" if trial.height_m and trial.mass_kg else "generic")
     changes = {}
-    if args.method:
-        changes["method"] = args.method
     if args.iterations is not None:
         changes["iterations"] = args.iterations
     if args.refine_iterations is not None:
@@ -140,8 +135,6 @@ def _track(args) -> int:
     info = summary(result, trial, cycles)
     info.update(preset=preset, start=result.rollout.meta["start"],
                 starts_rmse_cm=result.rollout.meta["starts_rmse_cm"])
-    from gaitdrake.viz.recording import record_rollouts
-
     losses = {f"track_loss_window_{i}": np.asarray(h) for i, h in enumerate(result.history)}
     if result.refine_history:
         losses["track_loss_refine"] = np.asarray(result.refine_history)
@@ -153,8 +146,8 @@ def _track(args) -> int:
     if args.json:
         print(json.dumps(info, indent=2))
     else:
-        print(f"tracked {info['frames']} frames ({cycles if cycles is not None else '?'} cycles) "
-              f"with {info['method']}: marker RMSE {info['marker_rmse_cm']:.2f} cm "
+        print(f"tracked {info['frames']} frames ({cycles if cycles is not None else '?'} cycles): "
+              f"marker RMSE {info['marker_rmse_cm']:.2f} cm "
               f"(warm start {info['initial_rmse_cm']:.2f} cm), {info['seconds']:.1f} s, "
               f"converged={info['converged']}")
         print(f"wrote {args.out}/tracked.npz, track.json, tracked.rrd")
