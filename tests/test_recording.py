@@ -449,3 +449,25 @@ def test_stick_figure_png(tmp_path, standing, skeleton):
         stick_figure_png(tmp_path / "x.png", standing, n_frames=N_STEPS + 5)
     with pytest.raises(DataError, match=r"\.png"):
         stick_figure_png(tmp_path / "x.jpg", standing)
+
+
+def test_trial_with_an_all_gap_marker_and_a_long_gap(tmp_path):
+    """A subset trial: one marker never measured, and no marker at all for 0.1 s. The recording
+    has every measured point and only those; the all-gap marker gets no point in any frame."""
+    from gaitdrake.viz.recording import read_recording, record_trial
+
+    base = _trial()
+    mask = base.mask.copy()
+    mask[:, 2] = False  # RHEE in no frame
+    mask[15:25] = False
+    p = np.where(mask[..., None], base.p_WM, np.nan)
+    trial = Trial(marker_names=base.marker_names, p_WM=p, mask=mask, rate_hz=100.0,
+                  mass_kg=70.0, force_plates=base.force_plates, source="memory")
+    ents = read_recording(record_trial(tmp_path / "gap.rrd", trial, name="gap"))
+    pts = ents["world/gap/markers/measured"]
+    assert len(pts.times["sim_time"]) == trial.num_frames
+    labels = pts.columns["Points3D:labels"]
+    assert all("RHEE" not in row for row in labels if row)
+    assert [len(_positions(pts, "Points3D:positions")[k]) for k in (0, 11, 20)] == [2, 1, 0]
+    np.testing.assert_allclose(np.concatenate(_positions(pts, "Points3D:positions")),
+                               p[mask], atol=1e-6)

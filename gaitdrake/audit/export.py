@@ -15,7 +15,10 @@ from typing import Sequence
 
 import numpy as np
 
+from gaitdrake.body.skeleton import BASE_Q, JOINTS
 from gaitdrake.errors import DataError
+from gaitdrake.io.records import Trial
+from gaitdrake.io.trc import write_trc as write_model_trc
 
 R_OW = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # ours -> OpenSim
 
@@ -36,9 +39,6 @@ def write_trc(path, marker_names: Sequence[str], p_WM: np.ndarray, rate_hz: floa
         raise DataError(f"{path}: markers must be [T, {len(marker_names)}, 3], got {p.shape}")
     if not rate_hz > 0:
         raise DataError(f"{path}: rate {rate_hz} Hz is not positive")
-    from gaitdrake.io.records import Trial
-    from gaitdrake.io.trc import write_trc as write_model_trc
-
     p_O = to_opensim(p)  # OpenSim's Y-up axes; the TRC layout itself is gaitdrake.io.trc's
     trial = Trial(marker_names=tuple(marker_names), p_WM=p_O, mask=np.isfinite(p_O).all(axis=2),
                   rate_hz=float(rate_hz), source=str(path))
@@ -70,8 +70,6 @@ def write_ik_mot(path, t: np.ndarray, q: np.ndarray, skeleton) -> Path:
 
 def coordinate_names(layout) -> tuple[str, ...]:
     """[21] names of q in q order: `BASE_Q` (pelvis_rx ... pelvis_z) and `JOINTS` names."""
-    from gaitdrake.body.skeleton import BASE_Q, JOINTS
-
     names = [""] * layout.nq
     for n in BASE_Q + JOINTS:
         names[layout.q_index(n)] = n

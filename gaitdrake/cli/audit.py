@@ -1,7 +1,8 @@
-"""`gaitdrake audit PATH... [--json] [--report DIR] [--mu 0.8] [--strict]`: physics-consistency audit.
+"""`gaitdrake audit PATH... [--json] [--report DIR] [--mu 0.8] [--mapping FILE.toml] [--strict]`.
 
-Exit status: 0 when every input was audited (whatever the verdicts), 1 with --strict when some
-gait's overall verdict is "fail", 2 on unreadable input (one line on stderr, no traceback).
+Physics-consistency audit of rollouts and marker trials. Exit status: 0 when every input was
+audited (whatever the verdicts), 1 with --strict when some gait's overall verdict is "fail", 2 on
+unreadable input (one line on stderr, no traceback).
 """
 from __future__ import annotations
 
@@ -21,6 +22,8 @@ def register(sub) -> None:
     p.add_argument("--report", type=Path, metavar="DIR",
                    help="write report.md, plots and OpenSim exports (.trc, .mot) into DIR")
     p.add_argument("--mu", type=float, default=0.8, help="friction coefficient (default 0.8)")
+    p.add_argument("--mapping", type=Path, metavar="FILE.toml",
+                   help="marker trials: TOML marker mapping (default: the protocol recognised)")
     p.add_argument("--strict", action="store_true",
                    help="exit 1 when any gait's overall verdict is fail (for CI)")
     p.set_defaults(func=_run)
@@ -65,7 +68,8 @@ def _run(args) -> int:
 
     if not args.mu > 0:
         raise ValueError(f"--mu must be positive, got {args.mu}")
-    results = [audit_path(p, mu=args.mu) for p in args.paths]
+    read = {"mapping": args.mapping} if args.mapping is not None else {}
+    results = [audit_path(p, mu=args.mu, **read) for p in args.paths]
     if args.json:
         print(json.dumps([r.to_json() for r in results], indent=2))
     else:

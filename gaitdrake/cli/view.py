@@ -1,4 +1,4 @@
-"""`gaitdrake view PATH [--out FILE.rrd] [--last N] [--png FILE.png] [--spawn]`.
+"""`gaitdrake view PATH [--out FILE.rrd] [--last N] [--png FILE.png] [--mapping FILE.toml] [--spawn]`.
 
 PATH is a motion-capture trial (.c3d/.trc), a rollout (.npz) or a training run folder, whose
 newest `reconstructions/*.npz` (by modification time, then name) are recorded side by side,
@@ -6,12 +6,16 @@ with the run's metrics.jsonl curves as training losses.
 """
 from __future__ import annotations
 
+import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
-
 from gaitdrake.errors import DataError
+
+# The recording library (Rerun, Drake) is imported when the command runs, not when `gaitdrake`
+# builds its parser: every other subcommand would pay for it.
 
 TRIAL_SUFFIXES = (".c3d", ".trc")
 
@@ -27,14 +31,18 @@ def register(sub) -> None:
                    help="run folder: how many of the newest reconstructions to record (default 4)")
     p.add_argument("--png", type=Path, default=None,
                    help="also write a stick-figure sequence of the (first) rollout to this PNG")
+    p.add_argument("--mapping", type=Path, metavar="FILE.toml",
+                   help="trial: TOML marker mapping (default: the protocol recognised)")
     p.add_argument("--spawn", action="store_true",
                    help="open the Rerun viewer on the written file, if it is installed")
     p.set_defaults(func=_view)
 
 
 def _view(args) -> int:
-    from gaitdrake.viz.recording import record_rollouts, record_trial, run_losses
+    from gaitdrake.io.mocap import read_trial
     from gaitdrake.io.records import Rollout
+    from gaitdrake.viz.recording import record_rollouts, record_trial, run_losses
+    from gaitdrake.viz.stickfigure import stick_figure_png
 
     path: Path = args.path
     if not path.exists():
@@ -55,7 +63,7 @@ def _view(args) -> int:
     elif path.suffix.lower() in TRIAL_SUFFIXES:
         if args.png is not None:
             raise DataError(f"{path}: --png draws rollouts; a trial has no skeleton state")
-        trial = _read_trial(path)
+        trial = read_trial(path, **({} if args.mapping is None else {"mapping": args.mapping}))
         out = args.out or path.with_suffix(".rrd")
         record_trial(out, trial, name=path.stem)
         rollouts = []
@@ -65,8 +73,6 @@ def _view(args) -> int:
                         "or a run folder")
     print(f"wrote {out}: {what}")
     if args.png is not None:
-        from gaitdrake.viz.stickfigure import stick_figure_png
-
         print(f"wrote {stick_figure_png(args.png, rollouts[0])}")
     if args.spawn:
         _spawn(out)
@@ -91,20 +97,9 @@ def newest_reconstructions(run_dir: Path, last: int) -> list[Path]:
     return files[-last:]
 
 
-def _read_trial(path: Path):
-    try:
-        from gaitdrake.io.mocap import read_trial
-    except ImportError as e:
-        raise DataError(f"{path}: this install cannot read motion capture ({e})") from None
-    return read_trial(path)
-
-
 def _spawn(out: Path) -> None:
     """Open the Rerun viewer (shipped in the rerun-sdk wheel as rerun_cli) on `out`, detached."""
-    import os
-    import shutil
-
-    try:
+    try:  # the viewer binary ships in the rerun-sdk wheel, but a trimmed install may lack it
         import rerun_cli
         viewer = Path(rerun_cli.__file__).parent / ("rerun.exe" if os.name == "nt" else "rerun")
     except ImportError:

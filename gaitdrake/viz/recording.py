@@ -28,11 +28,16 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+import pyarrow as pa
+import rerun as rr
+import rerun.blueprint as rrb
+from pydrake.geometry import Box, Capsule, Cylinder, Ellipsoid, Role, Sphere
+from pydrake.multibody.tree import BodyIndex
+from scipy.spatial.transform import Rotation
 
+from gaitdrake.body.skeleton import GRAVITY, JOINTS, MARKERS, Subject, load
 from gaitdrake.errors import DataError
-from gaitdrake.io.records import read_metrics
-from gaitdrake.io.records import Rollout, Trial
-from gaitdrake.body.skeleton import GRAVITY
+from gaitdrake.io.records import Rollout, Trial, read_metrics
 
 TIMELINE = "sim_time"
 LOSS_TIMELINE = "iteration"
@@ -104,10 +109,6 @@ def log_rollout(rec, rollout: Rollout, root: str) -> None:
     The skeleton is rebuilt for the rollout's subject (height_m, mass_kg); body poses come from
     forward kinematics of x[:, :nq] with that plant. `root` may contain '/' for nesting.
     """
-    import rerun as rr
-
-    from gaitdrake.body.skeleton import JOINTS, MARKERS
-
     root = _path(root)
     sk = _skeleton_for(rollout, root)
     nq = sk.layout.nq
@@ -145,8 +146,6 @@ def log_rollout(rec, rollout: Rollout, root: str) -> None:
 
 def log_trial(rec, trial: Trial, root: str) -> None:
     """Log a measured trial on `rec` under `world/<root>`, `plots/<root>` and `events/<root>`."""
-    import rerun as rr
-
     root = _path(root)
     world, plots = f"world/{root}", f"plots/{root}"
     t = trial.times()
@@ -183,8 +182,6 @@ def log_losses(rec, losses: dict[str, np.ndarray], root: str = "training") -> No
     losses: {name: values}, values either [N] (iterations 0..N-1) or [N, 2] rows of
     (iteration, value) for curves sampled sparsely (validation once per epoch). '/' in a name nests.
     """
-    import rerun as rr
-
     root = _path(root)
     for key, values in losses.items():
         it, v = _loss_values(key, values)
@@ -200,8 +197,6 @@ def make_blueprint(names: Sequence[str], kinds: Sequence[str] = ("joint_angles",
                    *, losses_root: str | None = None, events: bool = False):
     """The layout: the 3D world on the left, one time-series view per plot kind on the right,
     each holding that kind for every name (`plots/<name>/<kind>/**`)."""
-    import rerun.blueprint as rrb
-
     titles = {"joint_angles": "joint angles (deg)", "joint_torques": "joint torques (N m)",
               "grf": "GRF (body weights)", "grf_n": "GRF (N)", "marker_error": "marker error (cm)",
               "marker_height": "marker height (m)"}
@@ -224,8 +219,6 @@ def body_poses(skeleton, q: np.ndarray) -> tuple[tuple[str, ...], np.ndarray, np
 
     q: [T, nq] -> (body names [B], p_WB [T, B, 3] (m), R_WB [T, B, 3, 3]).
     """
-    from pydrake.multibody.tree import BodyIndex
-
     plant = skeleton.plant
     bodies = [plant.get_body(BodyIndex(i)) for i in range(1, plant.num_bodies())]
     ctx = plant.CreateDefaultContext()
@@ -262,7 +255,6 @@ class RecordedEntity:
     times: {timeline: [N] (s for durations, int for sequences)}, rows sorted by the first one;
     columns: {component: [N] per-row values (pylists)}.
     """
-
     static: dict = field(default_factory=dict)
     times: dict = field(default_factory=dict)
     columns: dict = field(default_factory=dict)
@@ -270,9 +262,6 @@ class RecordedEntity:
 
 def read_recording(path) -> dict[str, RecordedEntity]:
     """Read the first recording store of an .rrd → {entity path without leading '/': entity}."""
-    import pyarrow as pa
-    import rerun as rr
-
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: no such recording file")
@@ -322,8 +311,6 @@ def _check_out_path(path) -> Path:
 def _open(path: Path, application_id: str):
     """An explicit RecordingStream saving to `path`; flushed and closed on exit, and the partial
     file removed if logging fails."""
-    import rerun as rr
-
     rec = rr.RecordingStream(application_id)
     try:
         rec.save(path)
@@ -342,8 +329,6 @@ def _open(path: Path, application_id: str):
 
 def _skeleton_for(rollout: Rollout, root: str):
     """The (cached) skeleton of the rollout's subject, after checking the rollout's shapes."""
-    from gaitdrake.body.skeleton import Subject, load
-
     sk = load(Subject(float(rollout.height_m), float(rollout.mass_kg)))
     _check_rollout(rollout, sk, root)
     return sk
@@ -373,8 +358,6 @@ def _names(names, n: int, default: str, path: Path) -> list[str]:
 
 
 def _part(name: str) -> str:
-    import rerun as rr
-
     return rr.escape_entity_path_part(str(name))
 
 
@@ -384,14 +367,10 @@ def _path(name: str) -> str:
 
 
 def _time(t: np.ndarray):
-    import rerun as rr
-
     return rr.TimeColumn(TIMELINE, duration=np.asarray(t, dtype=float))
 
 
 def _log_series(rec, entity: str, t: np.ndarray, values: np.ndarray) -> None:
-    import rerun as rr
-
     rec.send_columns(entity, indexes=[_time(t)],
                      columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=float)))
 
@@ -402,8 +381,6 @@ def _log_points(rec, entity, t, p, labels, rgb, colors=None, radius=0.012) -> No
     Non-finite points are left out of their frame (they would poison the viewer's bounds); the
     labels then travel with every frame so that a label always names its own marker.
     """
-    import rerun as rr
-
     ok = np.isfinite(p).all(-1)
     cols = {"positions": p[ok]}
     if colors is not None:
@@ -420,8 +397,6 @@ def _log_points(rec, entity, t, p, labels, rgb, colors=None, radius=0.012) -> No
 
 def _log_arrows(rec, entity, t, origins, forces, ok, rgb, labels=None) -> None:
     """origins, forces: [N, K, 3] or [N, 3] (m, N); ok: same leading shape, which to draw."""
-    import rerun as rr
-
     origins, forces, ok = (np.asarray(a) for a in (origins, forces, ok))
     if ok.ndim == 1:
         origins, forces, ok = origins[:, None], forces[:, None], ok[:, None]
@@ -434,8 +409,6 @@ def _log_arrows(rec, entity, t, origins, forces, ok, rgb, labels=None) -> None:
 
 
 def _log_marker_error(rec, world, plots, t, meas, sim, labels) -> None:
-    import rerun as rr
-
     ok = np.isfinite(meas).all(-1) & np.isfinite(sim).all(-1)
     strips = np.stack([meas[ok], sim[ok]], axis=1)
     rec.log(f"{world}/markers/error", rr.LineStrips3D.from_fields(colors=ERROR_RGB, radii=0.003),
@@ -452,8 +425,6 @@ def _log_marker_error(rec, world, plots, t, meas, sim, labels) -> None:
 
 
 def _log_contact(rec, world, plots, sk, rollout: Rollout, tc: np.ndarray) -> None:
-    import rerun as rr
-
     f, p = np.asarray(rollout.contact_force, float), np.asarray(rollout.contact_point, float)
     ok = np.isfinite(p).all(-1)
     sphere_names = np.array([s.name for s in sk.foot_spheres])
@@ -488,10 +459,6 @@ def _log_skeleton_geometry(rec, sk, root: str) -> set[str]:
     """Every body's illustration geometry, static, in its body frame (X_BG), plus the feet's
     contact spheres (wireframe), so the viewer poses them with the body transforms.
     Returns the names of the bodies that got geometry."""
-    import rerun as rr
-    from pydrake.geometry import Box, Capsule, Cylinder, Ellipsoid, Role, Sphere
-    from pydrake.multibody.tree import BodyIndex
-
     plant, inspector = sk.plant, sk.scene_graph.model_inspector()
     drawn = set()
     for i in range(1, plant.num_bodies()):
@@ -546,8 +513,6 @@ def _diffuse(props) -> list[int]:
 
 def _quat_xyzw(R: np.ndarray) -> np.ndarray:
     """R [..., 3, 3] -> unit quaternions [..., 4] in Rerun's (x, y, z, w) order."""
-    from scipy.spatial.transform import Rotation
-
     return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat().reshape(R.shape[:-2] + (4,))
 
 
@@ -555,8 +520,6 @@ def _log_ground(rec, arrays: list[np.ndarray]) -> None:
     """A static ground slab under everything logged: the xy extent of the arrays ([..., 3] m)
     plus a 1 m margin; its top face is 1 mm below the model's ground (z = 0) so that the view's
     grid and the contact points (which sink ~1 mm into the compliant contact) stay visible."""
-    import rerun as rr
-
     xy = np.concatenate([np.asarray(a, float).reshape(-1, 3)[:, :2] for a in arrays])
     xy = xy[np.isfinite(xy).all(1)]
     lo, hi = (xy.min(0) - 1.0, xy.max(0) + 1.0) if len(xy) else (np.full(2, -2.0), np.full(2, 2.0))

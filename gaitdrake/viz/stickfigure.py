@@ -10,9 +10,15 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.patches import Circle
+from pydrake.geometry import Box, Capsule, Cylinder, Role, Sphere
+from pydrake.multibody.tree import JointIndex
 
+from gaitdrake.body.skeleton import Subject, load
 from gaitdrake.errors import DataError
 from gaitdrake.io.records import Rollout
+from gaitdrake.viz.recording import body_poses
 
 PANEL_W_IN, PANEL_H_IN, DPI = 2.0, 4.0, 100  # each panel 200 x 400 px
 _SIDE_COLOR = {"l": "tab:blue", "r": "tab:red", "": "black"}
@@ -23,12 +29,6 @@ def stick_figure_png(path, rollout: Rollout, n_frames: int = 8) -> Path:
 
     The image is n_frames · 200 px wide and 400 px high. Returns the path written.
     """
-    from matplotlib.figure import Figure
-    from matplotlib.patches import Circle
-
-    from gaitdrake.viz.recording import body_poses
-    from gaitdrake.body.skeleton import Subject, load
-
     path = Path(path)
     if path.suffix.lower() != ".png":
         raise DataError(f"{path}: a stick-figure file must end in .png")
@@ -86,9 +86,6 @@ def _side(name: str) -> str:
 
 def _segments(sk, names):
     """[(side, fn(p_WB [B, 3], R_WB [B, 3, 3]) -> points [K, 3])] for one skeleton."""
-    from pydrake.geometry import Box, Capsule, Cylinder, Role
-    from pydrake.multibody.tree import JointIndex
-
     plant, inspector = sk.plant, sk.scene_graph.model_inspector()
     out = []
     for j in range(plant.num_joints()):
@@ -128,8 +125,6 @@ def _segments(sk, names):
 
 def _head(sk, names, p, R):
     """(centre [3] (m), radius (m)) of the first illustration sphere, or None."""
-    from pydrake.geometry import Role, Sphere
-
     plant, inspector = sk.plant, sk.scene_graph.model_inspector()
     for b, name in enumerate(names):
         frame = plant.GetBodyFrameIdOrThrow(plant.GetBodyByName(name).index())
