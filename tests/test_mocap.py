@@ -132,14 +132,17 @@ def raw_c3d(path, labels, xyz_mm, rate=RATE, params=(), analogs=None, analog_rat
     return path
 
 
-def test_force_plate_grf_cop_free_moment_by_hand(tmp_path, walk):
+@pytest.mark.parametrize("channels", ["reaction", "action"])
+def test_force_plate_grf_cop_free_moment_by_hand(tmp_path, walk, channels):
     """A rotated type-2 plate (x along lab +Y, y along lab +X, z down), origin offset (5, -3, -40) mm.
 
-    Force on the plate F_P = (30, -50, 700) N applied at (40, -25) mm from the surface centre (plate
-    axes) with free moment Tz = 2 N m. Hand results, model frame = lab frame here:
-    GRF on subject = -(F on plate in lab) = -(-50, 30, -700) = (50, -30, 700) N;
+    The subject pushes on the plate with F = (30, -50, 700) N (plate axes) at (40, -25) mm from the
+    surface centre with free moment Tz = 2 N m. Vicon-style channels hold the reaction -F, -M
+    ("reaction"); other systems store F, M ("action"), which the gravity check must catch. Hand
+    results either way, model frame = lab frame here:
+    force on the body = -(F in lab) = -(-50, 30, -700) = (50, -30, 700) N;
     COP = centre (800, 100, 0) mm + 40 mm along lab Y - 25 mm along lab X = (0.775, 0.140, 0) m;
-    free moment on the subject about +Z: the plate sees +2 N m about its z = lab -Z, so +2 N m.
+    free moment on the body about +Z: the plate sees +2 N m about its z = lab -Z, so +2 N m.
     """
     p, _ = walk
     ratio = 10
@@ -153,7 +156,8 @@ def test_force_plate_grf_cop_free_moment_by_hand(tmp_path, walk):
     ex, ey = np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 0.0])  # plate x, y in the lab
     corners = np.stack([centre + sx * 300 * ex + sy * 200 * ey
                         for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1))], axis=1)  # [3, 4]
-    analog = np.concatenate([F.T, Mnmm.T])  # [6, Ta]
+    sign = -1.0 if channels == "reaction" else 1.0
+    analog = sign * np.concatenate([F.T, Mnmm.T])  # [6, Ta]
     f = raw_c3d(tmp_path / "fp.c3d", MARKERS, p * 1000.0, analogs=analog, analog_rate=RATE * ratio,
                 analog_params={"LABELS": ["Fx1", "Fy1", "Fz1", "Mx1", "My1", "Mz1"],
                                "SCALE": [1.0, 2.0, 0.5, 1.0, 1.0, 4.0],
@@ -169,7 +173,11 @@ def test_force_plate_grf_cop_free_moment_by_hand(tmp_path, walk):
     np.testing.assert_allclose(fp.cop[0, 100], [0.775, 0.140, 0.0], atol=1e-6)
     np.testing.assert_allclose(fp.free_moment[0, 100], 2.0, atol=1e-5)
     assert np.isnan(fp.cop[0, :50]).all() and np.isfinite(fp.cop[0, 50:]).all()
-    np.testing.assert_allclose(fp.grf[0, :50, 2], 10.0, atol=1e-4)
+    assert not fp.loaded[0, :50].any() and fp.loaded[0, 50:].all()
+    np.testing.assert_array_equal(fp.grf[0, :50], 0.0)  # unloaded samples: no force
+    notes = " | ".join(tr.notes)
+    assert ("force and free moment reversed" in notes) == (channels == "action")
+    assert ("read as the force on the body" in notes) == (channels == "reaction")
 
 
 def test_force_plate_writer_round_trip(tmp_path, walk):
@@ -188,10 +196,11 @@ def test_force_plate_writer_round_trip(tmp_path, walk):
     back = mocap.read_trial(f).force_plates
     import ezc3d  # ezc3d's own type-2 computation is an independent reference for the file
     ref = ezc3d.c3d(str(f), extract_forceplat_data=True)["data"]["platform"][0]
-    np.testing.assert_allclose(-ref["force"].T, grf, atol=1e-3)
+    np.testing.assert_allclose(ref["force"].T[30:], grf[30:], atol=1e-3)  # Vicon's sign convention
     np.testing.assert_allclose(ref["center_of_pressure"].T[30:] / 1000.0, cop[30:], atol=1e-5)
-    np.testing.assert_allclose(-ref["Tz"][2, 30:] / 1000.0, free[30:], atol=1e-3)
-    np.testing.assert_allclose(back.grf, plates.grf, atol=1e-3)
+    np.testing.assert_allclose(ref["Tz"][2, 30:] / 1000.0, free[30:], atol=1e-3)
+    np.testing.assert_allclose(back.grf[0, 30:], grf[30:], atol=1e-3)
+    np.testing.assert_array_equal(back.grf[0, :30], 0.0)  # 5 N: unloaded
     np.testing.assert_allclose(back.cop[0, 30:], cop[30:], atol=1e-5)
     assert np.isnan(back.cop[0, :30]).all()
     np.testing.assert_allclose(back.free_moment[0, 30:], free[30:], atol=1e-3)

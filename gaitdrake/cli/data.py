@@ -4,6 +4,9 @@ from __future__ import annotations
 import json
 import sys
 
+# The readers and the synthetic corpus (Drake, scipy) are imported when the command runs, not
+# when `gaitdrake` builds its parser: every other subcommand would pay for them.
+
 
 def register(sub) -> None:
     p = sub.add_parser("data", help="motion-capture files: inspect them, make the synthetic corpus")
@@ -17,6 +20,8 @@ def register(sub) -> None:
     ins.add_argument("--vertical", help="lab vertical axis, e.g. +Y (default: detected)")
     ins.add_argument("--forward", help="lab walking direction, e.g. -Z (default: detected)")
     ins.add_argument("--belt-speed", type=float, help="treadmill belt speed (m/s); implies treadmill")
+    ins.add_argument("--grf", help="OpenSim ground-reaction .mot for a .trc file (default: "
+                                   "<trial>_grf.mot beside it, if there is one)")
     tm = ins.add_mutually_exclusive_group()
     tm.add_argument("--treadmill", dest="treadmill", action="store_true", default=None,
                     help="treat as a treadmill trial (default: decided from pelvis progression)")
@@ -36,7 +41,7 @@ def _inspect(args) -> int:
     from gaitdrake.data.inspect import inspect
 
     d = inspect(args.path, mapping=args.mapping, vertical=args.vertical, forward=args.forward,
-                belt_speed=args.belt_speed, treadmill=args.treadmill)
+                belt_speed=args.belt_speed, treadmill=args.treadmill, grf=args.grf)
     errors = d.get("errors", [])
     if args.json:
         print(json.dumps(d, indent=2))
@@ -55,7 +60,12 @@ def _print_summary(d: dict) -> None:
                        d["mass_kg"] and f"{d['mass_kg']:.1f} kg") if x]
     if who:
         print("  subject: " + ", ".join(who))
+    proto = d["protocol"]
+    print(f"  protocol: {proto['title']} ({len(proto['mapped'])} mapped, {len(proto['derived'])} "
+          f"derived, {len(proto['missing'])} missing)")
     print(f"  markers ({len(d['markers'])}): {' '.join(d['markers'])}")
+    for m, how in proto["derived"].items():
+        print(f"  derived {m}: {how}")
     if d["missing_markers"]:
         print(f"  missing: {' '.join(d['missing_markers'])}")
     gappy = {m: f for m, f in d["gaps"].items() if f > 0}
@@ -70,6 +80,10 @@ def _print_summary(d: dict) -> None:
           + (f"treadmill, belt {tm['belt_speed_m_s']:.3f} m/s ({tm['belt_speed_source']})"
              if tm["detected"] else "overground"))
     print(f"  force plates: {d['force_plates']}")
+    for p in d["plates"]:
+        bw = "" if p["peak_vertical_bw"] is None else f" = {p['peak_vertical_bw']:.2f} body weights"
+        print(f"  plate {p['plate']}: peak vertical force {p['peak_vertical_n']:.0f} N{bw}, "
+              f"loaded {p['loaded_s']:.2f} s")
     nan = float("nan")
     for c in d["cycles"]:
         print(f"  cycle {c.get('side', '?')} {c.get('start_s', nan):.2f}-{c.get('end_s', nan):.2f} s:"

@@ -1,5 +1,6 @@
-"""`gaitdrake data inspect`: what a recording holds once read (markers, gaps, events, cycles,
-plates, the axes found), as a JSON-ready dictionary."""
+"""`gaitdrake data inspect`: what a recording holds once read (marker protocol, markers, gaps,
+events, cycles, plates with their peak vertical force in body weights, the axes found), as a
+JSON-ready dictionary."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -10,6 +11,7 @@ from gaitdrake.data.cycles import detect_cycles
 from gaitdrake.errors import DataError
 from gaitdrake.io import mocap
 from gaitdrake.io.mocap import Conversion
+from gaitdrake.io.plates import peaks_bw
 from gaitdrake.io.records import Trial
 
 
@@ -39,7 +41,8 @@ def summarize(trial: Trial, conv: Conversion) -> dict:
     events = {"left": {"foot_strike": 0, "foot_off": 0}, "right": {"foot_strike": 0, "foot_off": 0}}
     for e in trial.events:
         events["left" if e.side == "l" else "right"][e.kind] += 1
-    cycles, cycle_note = _cycles(trial)
+    cycles, cycle_note = ([], "static trial: no gait cycles") if conv.static and not trial.events \
+        else _cycles(trial)
     return {
         "path": trial.source, "format": conv.format, "subject": trial.subject,
         "height_m": trial.height_m, "mass_kg": trial.mass_kg,
@@ -53,10 +56,24 @@ def summarize(trial: Trial, conv: Conversion) -> dict:
                       None if conv.belt_speed_m_s is None else round(conv.belt_speed_m_s, 4),
                       "belt_speed_source": conv.belt_speed_source},
         "force_plates": 0 if trial.force_plates is None else int(trial.force_plates.grf.shape[0]),
+        "plates": [] if trial.force_plates is None else peaks_bw(trial.force_plates, trial.mass_kg),
+        "protocol": _protocol(trial, conv),
         "axes": {"vertical": conv.vertical, "forward": conv.forward,
                  "R_model_from_lab": np.round(conv.R_ML, 6).tolist()},
         "notes": list(trial.notes) + ([cycle_note] if cycle_note else []),
     }
+
+
+def _protocol(trial: Trial, conv: Conversion) -> dict:
+    """The marker protocol used: name, title, mapped {model marker: file label(s)}, derived
+    {model marker: how}, placement {model marker: how the model uses the landmark} for the
+    markers the table places differently from Plug-in-Gait (and why missing ones are missing)."""
+    return {"name": conv.protocol, "title": conv.protocol_title,
+            "mapped": {m: conv.sources[m] for m in trial.marker_names if m not in conv.derived},
+            "derived": {m: conv.sources[m] for m in conv.derived},
+            "missing": list(conv.missing_markers),
+            "placement": {m: v for m, v in conv.placement.items()
+                          if m in trial.marker_names or m in conv.missing_markers}}
 
 
 def _cycles(trial: Trial) -> tuple[list[dict], str | None]:

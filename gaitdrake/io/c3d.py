@@ -1,18 +1,14 @@
-"""C3D in and out (ezc3d): markers, gaps, events, subject metadata and type-2/4 force platforms.
+"""C3D in and out (ezc3d): markers, gaps, events, subject metadata and force platforms.
 
 `read_c3d` returns a `LabRecording` in metres in the file's own lab axes; the lab -> model frame
-rotation, the marker mapping and the treadmill conversion happen in gaitdrake.io.mocap.
+rotation, the marker mapping and the treadmill conversion happen in gaitdrake.io.mocap, the EVENT
+group is read by gaitdrake.io.events and the plates (types 1-4) decoded by gaitdrake.io.plates.
 `write_c3d` writes a Trial (model frame) the way Vicon Nexus does: POINT:UNITS mm, labels with a
 subject prefix, gaps as zeros with residual -1, an EVENT group, PROCESSING:Height/Bodymass, and
-type-2 force platforms whose analog channels hold Fx Fy Fz (N) and Mx My Mz (N mm).
-
-Force-platform conventions (C3D User Guide, "TYPE-2"): CORNERS are listed in the plate's quadrant
-order (+x+y, -x+y, -x-y, +x-y) so they fix the plate axes in the lab; ORIGIN is the vector from the
-plate's sensor origin to the centre of its working surface, in plate axes (z < 0 when the sensor
-origin lies below the surface of a z-down plate). Channels are the force and moment the subject
-exerts ON the plate, about the sensor origin, in plate axes. Analog samples come from ezc3d
-already in physical units, (raw - ANALOG:OFFSET) * ANALOG:SCALE * ANALOG:GEN_SCALE; type-4
-plates additionally go through FORCE_PLATFORM:CAL_MATRIX.
+type-2 force platforms (z down) whose analog channels hold Fx Fy Fz (N) and Mx My Mz (N mm) of
+the ground reaction on the subject about the sensor origin, in plate axes, as Nexus writes them.
+Analog samples come from ezc3d already in physical units,
+(raw - ANALOG:OFFSET) * ANALOG:SCALE * ANALOG:GEN_SCALE.
 """
 from __future__ import annotations
 
@@ -20,12 +16,17 @@ import re
 import struct
 from pathlib import Path
 
+import ezc3d
 import numpy as np
+from ezc3d import ezc3d as swig
 
 from gaitdrake.errors import DataError
 from gaitdrake.io.c3d_check import check_c3d
+from gaitdrake.io.events import read_events
 from gaitdrake.io.lab import LabPlates, LabRecording, blank_gaps
-from gaitdrake.io.records import GaitEvent, Trial
+from gaitdrake.io.plates import (CHANNELS, MIN_COP_FORCE_N, SUPPORTED_TYPES, decode_plate,
+                                 orient_origin)
+from gaitdrake.io.records import Trial
 
 LENGTH_UNITS = {"mm": 1e-3, "cm": 1e-2, "dm": 1e-1, "m": 1.0, "in": 0.0254, "inch": 0.0254}
 
@@ -37,7 +38,6 @@ def output_units(path: Path, suffix: str, units: str, trial: Trial) -> tuple[flo
     if units not in ("mm", "m"):
         raise DataError(f"{path}: units must be 'mm' or 'm', not {units!r}")
     return 1.0 / LENGTH_UNITS[units], trial.mask & np.isfinite(trial.p_WM).all(axis=2)
-MIN_COP_FORCE_N = 20.0  # below this |Fz| the COP is numerically meaningless
 
 # Groups in which Vicon and other pipelines list model outputs stored as POINT channels.
 _OUTPUT_GROUPS = {"ANGLES": "angles", "FORCES": "forces", "MOMENTS": "moments", "POWERS": "powers",
@@ -90,8 +90,6 @@ def _strings(value) -> list[str]:
 
 def _add_int(c, group: str, name: str, values, description: str = "") -> None:
     """An INT parameter (ezc3d's add_parameter turns integer lists into FLOAT)."""
-    from ezc3d import ezc3d as swig
-
     a = np.asarray(values, dtype=np.int64)
     param = swig.Parameter(name, description)
     param.set(swig.VecInt([int(v) for v in a.reshape(-1, order="F")]), list(a.shape))
@@ -160,8 +158,6 @@ def _analog_ratio_header(c) -> int:
 
 def read_c3d(path: str | Path) -> LabRecording:
     """Read a C3D file into a LabRecording (lab axes, metres, gaps NaN; see module docstring)."""
-    import ezc3d
-
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: no such file")
@@ -181,6 +177,27 @@ def read_c3d(path: str | Path) -> LabRecording:
         raise DataError(f"{path}: POINT:RATE is {rate} Hz (must be positive)")
     _analog_rate(path, c, rate)  # before the size check: a bad ratio misleads ezc3d
     _check_size(path, c)
+    units, k = _point_units(path, c, notes)
+    labels, xyz = _points(path, c, k)
+    output_labels = {}
+    for group, category in _OUTPUT_GROUPS.items():
+        for lab in _strings(_param(c, "POINT", group)):
+            output_labels[strip_prefix(lab).upper()] = category
+    channel_kind = tuple(classify_channel(lab, output_labels) for lab in labels)
+    t0 = (_first_frame(c) - 1) / rate
+    events = read_events(_param(c, "EVENT", "USED"), _param(c, "EVENT", "TIMES"),
+                         _strings(_param(c, "EVENT", "CONTEXTS")),
+                         _strings(_param(c, "EVENT", "LABELS")), t0, (xyz.shape[0] - 1) / rate, notes)
+    height, mass = _subject_metadata(c, notes)
+    plates = _read_plates(path, c, rate, xyz.shape[0], k, units, notes)
+    return LabRecording(labels=tuple(labels), channel_kind=channel_kind, p_LM=xyz, rate_hz=rate,
+                        units_in_file=units, events=events, plates=plates, height_m=height,
+                        mass_kg=mass, subject=next(iter(_strings(_param(c, "SUBJECTS", "NAMES"))), ""),
+                        source=str(path), notes=tuple(notes), format="c3d")
+
+
+def _point_units(path: Path, c, notes: list[str]) -> tuple[str, float]:
+    """POINT:UNITS -> (unit name, metres per unit); mm assumed (with a note) when missing."""
     units_raw = _strings(_param(c, "POINT", "UNITS"))
     units = units_raw[0].lower() if units_raw and units_raw[0] else ""
     if not units:
@@ -189,7 +206,11 @@ def read_c3d(path: str | Path) -> LabRecording:
     if units not in LENGTH_UNITS:
         raise DataError(f"{path}: POINT:UNITS {units_raw[0]!r} is not a length unit "
                         f"({', '.join(LENGTH_UNITS)})")
-    k = LENGTH_UNITS[units]
+    return units, LENGTH_UNITS[units]
+
+
+def _points(path: Path, c, k: float) -> tuple[list[str], np.ndarray]:
+    """-> (POINT labels, xyz [T, N, 3] (m) with gaps NaN: zeros, non-finite, negative residual)."""
     labels = _strings(_param(c, "POINT", "LABELS"))
     i = 2
     while _param(c, "POINT", f"LABELS{i}") is not None:  # >255 points continue in LABELS2, ...
@@ -204,35 +225,17 @@ def read_c3d(path: str | Path) -> LabRecording:
     blank_gaps(xyz)
     if residual.size:
         xyz[residual[0].T < 0] = np.nan  # a negative residual marks an invalid sample
+    return labels, xyz
 
-    output_labels = {}
-    for group, category in _OUTPUT_GROUPS.items():
-        for lab in _strings(_param(c, "POINT", group)):
-            output_labels[strip_prefix(lab).upper()] = category
-    channel_kind = tuple(classify_channel(lab, output_labels) for lab in labels)
 
+def _first_frame(c) -> int:
+    """1-based capture frame of the trial's first frame (TRIAL:ACTUAL_START_FIELD, two 16-bit
+    words, else the header)."""
     start_field = _param(c, "TRIAL", "ACTUAL_START_FIELD")
     if start_field is not None and len(np.ravel(start_field)) >= 1:
         words = [int(v) for v in np.ravel(start_field)]
-        first = words[0] + (65536 * words[1] if len(words) > 1 else 0)  # two 16-bit words
-    else:
-        first = int(c["header"]["points"]["first_frame"]) + 1
-    t0 = (first - 1) / rate
-    events = _read_events(path, c, t0, (xyz.shape[0] - 1) / rate, notes)
-
-    subject = next(iter(_strings(_param(c, "SUBJECTS", "NAMES"))), "")
-    height = _first_number(c, "PROCESSING", ("Height", "HEIGHT", "height"))
-    mass = _first_number(c, "PROCESSING", ("Bodymass", "BODYMASS", "Mass", "MASS", "Weight"))
-    # C3D stores these as float32: round off the float32 tails (86.69999694 kg -> 86.7 kg).
-    if height is not None:
-        height = round(height_to_m(height), 5)
-    if mass is not None:
-        mass = round(mass, 4)
-    plates = _read_plates(path, c, rate, xyz.shape[0], k, units, notes)
-    return LabRecording(labels=tuple(labels), channel_kind=channel_kind, p_LM=xyz, rate_hz=rate,
-                        units_in_file=units, events=events, plates=plates, height_m=height,
-                        mass_kg=mass, subject=subject, source=str(path), notes=tuple(notes),
-                        format="c3d")
+        return words[0] + (65536 * words[1] if len(words) > 1 else 0)
+    return int(c["header"]["points"]["first_frame"]) + 1
 
 
 def _first_number(c, group: str, names) -> float | None:
@@ -250,40 +253,35 @@ def height_to_m(h: float) -> float:
     return h / 1000.0 if h > 300 else h / 100.0 if h > 3 else h
 
 
-def _read_events(path, c, t0: float, duration: float, notes: list[str]) -> tuple[GaitEvent, ...]:
-    used = _param(c, "EVENT", "USED")
-    if used is None or int(np.ravel(used)[0]) == 0:
-        return ()
-    n = int(np.ravel(used)[0])
-    times = np.asarray(_param(c, "EVENT", "TIMES", []), dtype=float)
-    if times.ndim == 1 and times.size % 2 == 0:  # a flattened [2, n] array
-        times = times.reshape(2, -1, order="F")
-    contexts = _strings(_param(c, "EVENT", "CONTEXTS"))
-    labels = _strings(_param(c, "EVENT", "LABELS"))
-    if times.shape[0] != 2 or times.shape[1] < n or len(contexts) < n or len(labels) < n:
-        raise DataError(f"{path}: EVENT group inconsistent: USED={n}, TIMES {times.shape}, "
-                        f"{len(contexts)} CONTEXTS, {len(labels)} LABELS")
-    out, skipped, outside = [], [], 0
-    for i in range(n):
-        ctx, lab = contexts[i].lower(), labels[i].lower()
-        side = "l" if ctx.startswith("l") else "r" if ctx.startswith("r") else None
-        kind = ("foot_strike" if ("strike" in lab or "contact" in lab) else
-                "foot_off" if "off" in lab else None)
-        if side is None or kind is None:
-            skipped.append(f"{contexts[i]} {labels[i]}")
-            continue
-        t = 60.0 * times[0, i] + times[1, i] - t0
-        if t < -1e-6 or t > duration + 1e-6:
-            outside += 1
-            continue
-        # float32 seconds in the file: 1e-6 s keeps the resolution, drops the tail
-        out.append(GaitEvent(side=side, kind=kind, time_s=round(float(max(t, 0.0)), 6)))
-    if skipped:
-        notes.append(f"EVENT: {len(skipped)} event(s) that are not left/right foot strike/off "
-                     f"ignored: {', '.join(sorted(set(skipped)))}")
-    if outside:
-        notes.append(f"EVENT: {outside} event(s) outside the trial's frames ignored")
-    return tuple(sorted(out, key=lambda e: e.time_s))
+def _subject_group(c) -> tuple[float | None, float | None]:
+    """(height, mass) from a SUBJECT group of LABELS/UNITS/VALUES (e.g. 'weight' kg, 'height' m)."""
+    labels = [s.lower() for s in _strings(_param(c, "SUBJECT", "LABELS"))]
+    units = [s.lower() for s in _strings(_param(c, "SUBJECT", "UNITS"))]
+    values = _param(c, "SUBJECT", "VALUES")
+    values = [] if values is None else [float(v) for v in np.ravel(values)]
+    height = mass = None
+    for i, lab in enumerate(labels[: len(values)]):
+        v, unit = values[i], units[i] if i < len(units) else ""
+        if v > 0 and mass is None and lab in ("weight", "mass", "bodymass", "body mass"):
+            mass = v * (0.45359237 if unit in ("lb", "lbs") else 1.0)
+        if v > 0 and height is None and lab in ("height", "stature"):
+            height = v * LENGTH_UNITS[unit] if unit in LENGTH_UNITS else height_to_m(v)
+    return height, mass
+
+
+def _subject_metadata(c, notes: list[str]) -> tuple[float | None, float | None]:
+    """Subject height (m) and mass (kg): PROCESSING (Vicon: Height mm, Bodymass kg), else the
+    SUBJECT group. C3D stores these as float32: round off the tails (86.69999694 kg -> 86.7)."""
+    height = _first_number(c, "PROCESSING", ("Height", "HEIGHT", "height"))
+    mass = _first_number(c, "PROCESSING", ("Bodymass", "BODYMASS", "Mass", "MASS", "Weight"))
+    height = None if height is None else height_to_m(height)
+    if height is None or mass is None:
+        h2, m2 = _subject_group(c)
+        if (mass is None and m2 is not None) or (height is None and h2 is not None):
+            notes.append("subject height/mass from the SUBJECT group")
+        height = height if height is not None else h2
+        mass = mass if mass is not None else m2
+    return (None if height is None else round(height, 5)), (None if mass is None else round(mass, 4))
 
 
 def _moment_scale(unit: str, length_scale: float) -> tuple[float, bool]:
@@ -296,56 +294,8 @@ def _moment_scale(unit: str, length_scale: float) -> tuple[float, bool]:
     return length_scale, False  # Visual3D's rule: moments in N x POINT:UNITS
 
 
-def plate_axes(corners: np.ndarray) -> np.ndarray:
-    """corners: [4, 3] lab positions in quadrant order -> R_LP [3, 3] (columns = plate x, y, z)."""
-    x = (corners[0] - corners[1]) + (corners[3] - corners[2])
-    y = (corners[1] - corners[2]) + (corners[0] - corners[3])
-    x = x / np.linalg.norm(x)
-    z = np.cross(x, y)
-    z /= np.linalg.norm(z)
-    return np.column_stack([x, np.cross(z, x), z])
-
-
-def plate_to_lab(F_P: np.ndarray, M_P: np.ndarray, corners: np.ndarray, origin: np.ndarray):
-    """Type-2 plate signals -> (grf on the subject [Ta, 3] (N), cop [Ta, 3] (m), free moment on the
-    subject [Ta, 3] (N m)), all in lab axes.
-
-    F_P, M_P: [Ta, 3] force (N) and moment about the sensor origin (N m) exerted on the plate, in
-    plate axes; corners [4, 3] (m, lab); origin [3] (m, plate axes, sensor origin -> surface centre).
-    COP is NaN where |Fz| < MIN_COP_FORCE_N.
-    """
-    R = plate_axes(corners)
-    centre = corners.mean(axis=0)
-    Fx, Fy, Fz = F_P.T
-    Mx, My, Mz = M_P.T
-    oz = origin[2]
-    ok = np.abs(Fz) >= MIN_COP_FORCE_N
-    safe = np.where(ok, Fz, 1.0)
-    # M = r x F + (0, 0, Tz) with r = (x, y, oz) on the working surface, solved for x, y, Tz.
-    x = (oz * Fx - My) / safe
-    y = (Mx + oz * Fy) / safe
-    tz = np.where(ok, Mz - (x * Fy - y * Fx), 0.0)
-    r_P = np.column_stack([x, y, np.full_like(x, oz)])
-    sensor_L = centre - R @ origin
-    cop = sensor_L + r_P @ R.T
-    cop[~ok] = np.nan
-    grf = -(F_P @ R.T)
-    free = -np.outer(tz, R[:, 2])
-    return grf, cop, free
-
-
-def _read_plates(path, c, rate, frames, k, units, notes) -> LabPlates | None:
-    used = _param(c, "FORCE_PLATFORM", "USED")
-    if used is None or int(np.ravel(used)[0]) == 0:
-        return None
-    n = int(np.ravel(used)[0])
-    analog = np.asarray(c["data"]["analogs"], dtype=float)  # [1, A, Ta], scaled by ezc3d
-    arate = _analog_rate(path, c, rate)
-    ratio = arate / rate
-    if analog.shape[2] != frames * int(round(ratio)):
-        raise DataError(f"{path}: ANALOG data has {analog.shape[2]} samples, expected "
-                        f"{frames} frames x {int(round(ratio))} = {frames * int(round(ratio))} "
-                        f"at ANALOG:RATE {arate:g} Hz")
+def _plate_geometry(path, c, n, k):
+    """FORCE_PLATFORM TYPE, CORNERS [3, 4, P] (m), ORIGIN [3, P] (m), CHANNEL [rows, P], CAL_MATRIX."""
     types = [int(v) for v in np.ravel(_param(c, "FORCE_PLATFORM", "TYPE", []))]
     corners = _param(c, "FORCE_PLATFORM", "CORNERS")
     origin = _param(c, "FORCE_PLATFORM", "ORIGIN")
@@ -356,40 +306,58 @@ def _read_plates(path, c, rate, frames, k, units, notes) -> LabPlates | None:
             raise DataError(f"{path}: FORCE_PLATFORM:USED is {n} but FORCE_PLATFORM:{name} is missing")
     corners = np.asarray(corners, dtype=float).reshape(3, 4, -1, order="F") * k
     origin = np.asarray(origin, dtype=float).reshape(3, -1, order="F") * k
-    channel = np.asarray(channel, dtype=int).reshape(channel.shape[0] if np.ndim(channel) == 2
-                                                     else 6, -1, order="F")
+    rows = channel.shape[0] if np.ndim(channel) == 2 else 6
+    channel = np.asarray(channel, dtype=int).reshape(rows, -1, order="F")
     cal = _param(c, "FORCE_PLATFORM", "CAL_MATRIX")
+    cal = None if cal is None or np.size(cal) == 0 else np.asarray(cal, dtype=float).reshape(6, 6, -1, order="F")
+    if corners.shape[2] < n or origin.shape[1] < n or channel.shape[1] < n:
+        raise DataError(f"{path}: FORCE_PLATFORM:CORNERS/ORIGIN/CHANNEL have fewer entries "
+                        f"than FORCE_PLATFORM:USED={n}")
+    return types, corners, origin, channel, cal
+
+
+def _analog_block(path, c, rate, frames) -> tuple[np.ndarray, float]:
+    """-> (analog [A, Ta] in physical units (ezc3d applies OFFSET, SCALE, GEN_SCALE), rate)."""
+    analog = np.asarray(c["data"]["analogs"], dtype=float)  # [1, A, Ta]
+    arate = _analog_rate(path, c, rate)
+    ratio = int(round(arate / rate))
+    if analog.shape[2] != frames * ratio:
+        raise DataError(f"{path}: ANALOG data has {analog.shape[2]} samples, expected "
+                        f"{frames} frames x {ratio} = {frames * ratio} at ANALOG:RATE {arate:g} Hz")
+    return analog[0], arate
+
+
+def _read_plates(path, c, rate, frames, k, units, notes) -> LabPlates | None:
+    used = _param(c, "FORCE_PLATFORM", "USED")
+    if used is None or int(np.ravel(used)[0]) == 0:
+        return None
+    n = int(np.ravel(used)[0])
+    analog, arate = _analog_block(path, c, rate, frames)
+    types, corners, origin, channel, cal = _plate_geometry(path, c, n, k)
     a_units = _strings(_param(c, "ANALOG", "UNITS"))
     grfs, cops, frees = [], [], []
     for p in range(n):
-        if p >= len(types) or types[p] not in (2, 4):
-            notes.append(f"FORCE_PLATFORM {p + 1}: type {types[p] if p < len(types) else '?'} "
-                         "is not supported (types 2 and 4 are): plate ignored")
+        kind = types[p] if p < len(types) else None
+        if kind not in SUPPORTED_TYPES:
+            notes.append(f"FORCE_PLATFORM {p + 1}: type {kind if kind is not None else '?'} is "
+                         "not supported (types 1-4 are): plate ignored")
             continue
-        if corners.shape[2] <= p or origin.shape[1] <= p or channel.shape[1] <= p:
-            raise DataError(f"{path}: FORCE_PLATFORM:CORNERS/ORIGIN/CHANNEL have fewer entries "
-                            f"than FORCE_PLATFORM:USED={n}")
-        ch = channel[:6, p] - 1
-        if ch.min() < 0 or ch.max() >= analog.shape[1]:
-            raise DataError(f"{path}: FORCE_PLATFORM:CHANNEL of plate {p + 1} refers to analog "
-                            f"channel(s) {list(channel[:6, p])}, the file has {analog.shape[1]}")
-        sig = analog[0, ch].T  # [Ta, 6]
-        if types[p] == 4:
-            if cal is None:
-                raise DataError(f"{path}: plate {p + 1} is type 4 but FORCE_PLATFORM:CAL_MATRIX is missing")
-            C = np.asarray(cal, dtype=float).reshape(6, 6, -1, order="F")[:, :, p]
-            sig = sig @ C.T
-        mu = a_units[ch[3]] if len(a_units) > ch[3] else ""
+        ch = channel[: CHANNELS[kind], p] - 1
+        if len(ch) < CHANNELS[kind] or ch.min() < 0 or ch.max() >= analog.shape[0]:
+            raise DataError(f"{path}: FORCE_PLATFORM:CHANNEL of plate {p + 1} (type {kind}) refers "
+                            f"to analog channel(s) {list(ch + 1)}, the file has {analog.shape[0]}")
+        if kind == 4 and cal is None:
+            raise DataError(f"{path}: plate {p + 1} is type 4 but FORCE_PLATFORM:CAL_MATRIX is missing")
+        mu = a_units[ch[5]] if kind in (1, 2, 4) and len(a_units) > ch[5] else ""
         ms, known = _moment_scale(mu, k)
-        if not known:
+        if kind != 3 and not known:
             notes.append(f"FORCE_PLATFORM {p + 1}: moment unit {mu!r} not recognised: assumed "
                          f"N {units} (POINT:UNITS)")
-        o = origin[:, p].copy()
-        if o[2] > 0:
-            o = -o
-            notes.append(f"FORCE_PLATFORM {p + 1}: ORIGIN z > 0, taken as the opposite vector "
-                         "(older AMTI convention)")
-        g, cp, fr = plate_to_lab(sig[:, :3], sig[:, 3:] * ms, corners[:, :, p].T, o)
+        cu = a_units[ch[3]].lower() if kind == 1 and len(a_units) > ch[3] else ""
+        o = orient_origin(origin[:, p].copy(), p + 1, notes) if kind != 1 else origin[:, p]
+        g, cp, fr = decode_plate(kind, analog[ch].T, corners[:, :, p].T, o,
+                                 None if cal is None else cal[:, :, p], ms,
+                                 LENGTH_UNITS.get(cu, k))
         grfs.append(g)
         cops.append(cp)
         frees.append(fr)
@@ -410,10 +378,8 @@ def write_c3d(path: str | Path, trial: Trial, *, subject_prefix: str = "", units
     first_frame: 1-based number of the first frame in the capture (TRIAL:ACTUAL_START_FIELD; event
     times are written relative to the capture start, as Nexus does). Gaps (mask False) are written
     as zeros with residual -1. Force plates, when present, become type-2 platforms whose analog
-    channels are the plate-axis force (N) and moment (N mm or N m) on the plate.
+    channels are the plate-axis ground reaction (N) and its moment (N mm or N m).
     """
-    import ezc3d
-
     path = Path(path)
     k, valid = output_units(path, ".c3d", units, trial)
     T, M = trial.mask.shape
@@ -475,9 +441,9 @@ def _write_plates(path: Path, c, trial: Trial, k: float, units: str) -> None:
         quad = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], dtype=float) * half
         corners.append(np.array([centre + R @ np.array([qx, qy, 0.0]) for qx, qy in quad]))
         origins.append(origin)
-        F_P = -(grf @ R)  # force on the plate, plate axes (R^T = R^-1, rows of grf @ R)
+        F_P = grf @ R  # ground reaction on the subject, plate axes (R^T = R^-1, rows of grf @ R)
         r_P = (np.where(loaded[:, None], cop, centre) - centre) @ R + origin
-        tz_P = -(tz_sub * R[2, 2])  # vertical free moment on the plate about plate z
+        tz_P = tz_sub * R[2, 2]  # the subject's vertical free moment about plate z
         M_P = np.cross(r_P, F_P) + np.outer(np.where(loaded, tz_P, 0.0), [0.0, 0.0, 1.0])
         signals.append(np.column_stack([F_P, M_P * (1000.0 if units == "mm" else 1.0)]))
     labels, analog_units = [], []

@@ -8,8 +8,10 @@ import numpy as np
 
 @dataclass(frozen=True)
 class LabPlates:
-    """Force plates in lab axes: grf [P, Ta, 3] on the subject (N), cop [P, Ta, 3] (m, NaN when
-    unloaded), free_moment [P, Ta, 3] on the subject (N m), rate_hz (analog rate)."""
+    """Force plates in lab axes, sample 0 at the trial's first frame: grf [P, Ta, 3] (N) and
+    free_moment [P, Ta, 3] (N m) as the channels give them (read as the force on the subject; the
+    sign is checked against gravity in the model frame, gaitdrake.io.plates.to_model), 0 where
+    unloaded; cop [P, Ta, 3] (m, NaN where unloaded); rate_hz (analog rate)."""
 
     grf: np.ndarray
     cop: np.ndarray
@@ -29,7 +31,8 @@ def blank_gaps(xyz: np.ndarray) -> None:
 class LabRecording:
     """What a file reader hands over: labels as in the file, p_LM [T, N, 3] (m, lab axes, NaN at
     gaps), channel_kind [N] (None = marker, else 'angles'/'forces'/'virtual'/...), rate_hz,
-    units_in_file, events (s from the first frame), optional plates, subject metadata, notes."""
+    units_in_file, events (s from the first frame), optional plates, subject metadata, notes,
+    start_time_s (the file's time of its first frame, e.g. a TRC Time column's first value)."""
 
     labels: tuple[str, ...]
     channel_kind: tuple[str | None, ...]
@@ -45,3 +48,4 @@ class LabRecording:
     notes: tuple[str, ...] = ()
     format: str = ""
     default_mapping: dict | None = None  # a reader's protocol table (Lencioni: LAMB)
+    start_time_s: float = 0.0

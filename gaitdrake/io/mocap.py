@@ -3,18 +3,23 @@
 The only place where units and lab axes are converted. A file reader (gaitdrake.io.c3d, .trc,
 .lencioni) returns a `LabRecording` (metres, the file's lab axes, the file's labels); this module
 then
-1. maps file labels to the model's markers (Plug-in-Gait by default, a TOML table otherwise),
+1. maps file labels to the model's markers: the built-in protocol (Plug-in-Gait, ISB/CAST
+   anatomical, OpenSim gait2392; gaitdrake.io.protocols) that maps the most measured markers, or
+   a TOML table given by the user,
 2. finds the vertical axis (trunk/pelvis minus feet) and the walking direction (pelvis travel;
    on a treadmill, opposite to the stance foot's motion) unless given, and rotates lab -> model
    (Z up, X forward, Y left, right-handed),
 3. decides treadmill vs overground (pelvis progression < 0.25 m/s) and moves treadmill trials into
    the belt frame (x += v_belt t), with v_belt given or estimated from the stance foot,
+4. brings force plates into the model frame as the force on the body (gaitdrake.io.plates); a
+   TRC trial gets the ground reactions of an OpenSim .mot (given, or found beside it by OpenSim's
+   naming) and the subject's mass from an OpenSim scale setup beside it,
 and records all of it in `Trial.notes` (and, structured, in `inspect`).
 """
 from __future__ import annotations
 
 import contextlib
-import tomllib
+import dataclasses
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,11 +29,14 @@ import numpy as np
 
 from gaitdrake import resources
 from gaitdrake.errors import DataError
-from gaitdrake.io.c3d import read_c3d, strip_prefix
+from gaitdrake.io.c3d import read_c3d
 from gaitdrake.io.lab import LabRecording
 from gaitdrake.io.lencioni import read_lencioni
 from gaitdrake.io.markers import MARKERS, PELVIS_MARKERS
-from gaitdrake.io.records import ForcePlates, Trial
+from gaitdrake.io.mot import grf_beside, read_mot_plates, subject_beside
+from gaitdrake.io.plates import to_model
+from gaitdrake.io.protocols import MarkerSelection, load_protocol, recognise, select_markers
+from gaitdrake.io.records import Trial
 from gaitdrake.io.sanity import mask_impossible
 from gaitdrake.io.trc import read_trc
 
@@ -48,6 +56,10 @@ class Conversion:
 
     R_ML [3, 3]: p_model = R_ML p_lab (before the treadmill shift); vertical/forward: lab
     direction names ("+Z", "-Y" or a vector when not along an axis); belt_speed_m_s: None overground.
+    protocol/protocol_title: the marker table used; sources {model marker: file label(s) or
+    derivation}; derived: model markers computed from others; placement {model marker: how the
+    model uses the protocol's landmark} where the table says; static: a standing trial (no
+    progression, no belt).
     """
 
     R_ML: np.ndarray
@@ -62,6 +74,12 @@ class Conversion:
     all_gap_markers: tuple[str, ...]
     extra_markers: tuple[str, ...]
     excluded_channels: dict = field(default_factory=dict)
+    protocol: str = ""
+    protocol_title: str = ""
+    sources: dict = field(default_factory=dict)
+    derived: tuple[str, ...] = ()
+    placement: dict = field(default_factory=dict)
+    static: bool = False
 
 
 # ----------------------------------------------------------------------------- mapping
@@ -73,62 +91,10 @@ def default_mapping() -> dict[str, list[str]]:
 
 
 def load_mapping(mapping: dict | str | Path) -> dict[str, list[str]]:
-    """A mapping {model marker: "file label" or [alternatives]} from a dict or a TOML file.
-
-    Keys must be model markers (gaitdrake.body.skeleton.MARKERS); matching of file labels is
-    case-insensitive and ignores subject prefixes ("Name:LASI").
-    """
-    source = "mapping"
-    if isinstance(mapping, (str, Path)):
-        source = str(mapping)
-        p = Path(mapping)
-        if not p.is_file():
-            raise DataError(f"{p}: no such mapping file")
-        try:
-            mapping = tomllib.loads(p.read_text())
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-            raise DataError(f"{p}: not a valid TOML mapping ({e})") from None
-        mapping = mapping.get("markers", mapping)
-    out: dict[str, list[str]] = {}
-    for key, val in mapping.items():
-        if key not in MARKERS:
-            raise DataError(f"{source}: {key!r} is not a model marker (known: {' '.join(MARKERS)})")
-        alts = [val] if isinstance(val, str) else list(val) if isinstance(val, (list, tuple)) else None
-        if not alts or not all(isinstance(a, str) and a.strip() for a in alts):
-            raise DataError(f"{source}: {key} must map to a file label or a list of labels, "
-                            f"not {val!r}")
-        out[key] = alts
-    if not out:
-        raise DataError(f"{source}: the mapping is empty")
-    return out
-
-
-def map_markers(labels: Sequence[str], kinds: Sequence[str | None], mapping: dict[str, list[str]],
-                source: str) -> tuple[list[tuple[str, int]], list[str]]:
-    """-> ([(model marker, column in the file)], unmapped marker labels), file order kept.
-
-    Only columns whose kind is None (markers) take part; the first alternative present wins;
-    two columns matching one model marker (e.g. two subjects' prefixes) -> DataError.
-    """
-    by_name: dict[str, list[int]] = {}
-    for j, (lab, kind) in enumerate(zip(labels, kinds)):
-        if kind is None:
-            by_name.setdefault(strip_prefix(lab).upper(), []).append(j)
-    taken: dict[int, str] = {}
-    for model, alts in mapping.items():
-        for alt in alts:
-            cols = by_name.get(strip_prefix(alt).upper())
-            if not cols:
-                continue
-            if len(cols) > 1:
-                raise DataError(f"{source}: marker {model} matches {len(cols)} channels "
-                                f"({', '.join(labels[c] for c in cols)}); keep one subject per "
-                                "file or give an explicit mapping")
-            taken[cols[0]] = model
-            break
-    pairs = sorted(((m, j) for j, m in taken.items()), key=lambda p: p[1])
-    unmapped = [labels[j] for j, k in enumerate(kinds) if k is None and j not in taken]
-    return pairs, unmapped
+    """A mapping {model marker: [file label or "midpoint(A, B)", ...]} from a dict or a TOML file
+    (format: gaitdrake/resources/pig_mapping.toml). Keys must be model markers (MARKERS);
+    matching of file labels ignores case, subject prefixes ("Name:LASI") and separators."""
+    return {k: list(v) for k, v in load_protocol(mapping).markers.items()}
 
 
 # ----------------------------------------------------------------------------- frames
@@ -274,6 +240,59 @@ def rotation_lab_to_model(up: np.ndarray, forward: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------- conversion
 
 
+def select(rec: LabRecording, mapping=None) -> MarkerSelection:
+    """The recording's model markers: a user mapping (dict or TOML file), else the reader's own
+    table (Lencioni: LAMB), else the built-in protocol that fits best."""
+    kinds, src = rec.channel_kind, rec.source
+    if mapping is not None:
+        proto = load_protocol(mapping)
+    elif rec.default_mapping is not None:
+        proto = load_protocol(rec.default_mapping, "lamb" if rec.format == "lencioni-mat" else "reader")
+    else:
+        return recognise(rec.labels, kinds, rec.p_LM, src)
+    sel = select_markers(rec.labels, kinds, rec.p_LM, proto, src)
+    if not sel.names:
+        markers = [lab for lab, k in zip(rec.labels, kinds) if k is None]
+        raise DataError(f"{src}: no marker maps to the model's markers ({' '.join(MARKERS)}) with "
+                        f"the mapping {proto.source}; file markers: "
+                        f"{' '.join(markers[:40]) or '(none)'}{' ...' if len(markers) > 40 else ''}")
+    return sel
+
+
+def _marker_notes(rec: LabRecording, sel: MarkerSelection, notes: list[str]) -> dict[str, int]:
+    """Notes on the protocol, the excluded channels and the unused markers; -> excluded counts."""
+    proto = sel.protocol
+    approx = [m for m in sel.names if m in proto.placement]
+    notes.append(f"marker protocol: {proto.title} ({len(sel.names)} model markers"
+                 + (f"; {len(sel.derived)} derived: {' '.join(sel.derived)}" if sel.derived else "")
+                 + (f"; placed differently from Plug-in-Gait: {' '.join(approx)}" if approx else "")
+                 + ")")
+    notes.extend(sel.notes)
+    excluded: dict[str, int] = {}
+    for k in rec.channel_kind:
+        if k is not None:
+            excluded[k] = excluded.get(k, 0) + 1
+    if excluded:
+        notes.append("excluded non-marker POINT channels: "
+                     + ", ".join(f"{n} {k}" for k, n in sorted(excluded.items())))
+    if sel.unused:
+        notes.append(f"dropped {len(sel.unused)} marker(s) the model does not use: "
+                     f"{' '.join(sel.unused)}")
+    return excluded
+
+
+def _check_required(src: str, required: Sequence[str], missing, all_gap) -> None:
+    unknown_required = [m for m in required if m not in MARKERS]
+    if unknown_required:
+        raise DataError(f"{src}: required marker(s) {' '.join(unknown_required)} are not model markers")
+    bad_required = [m for m in required if m in missing or m in all_gap]
+    if bad_required:
+        unmeasured = [m for m in bad_required if m in all_gap]
+        raise DataError(f"{src}: required marker(s) missing: {' '.join(bad_required)}"
+                        + (f" (present but never measured: {' '.join(unmeasured)})"
+                           if unmeasured else ""))
+
+
 def to_trial(rec: LabRecording, *, mapping=None, vertical: str | None = None,
              forward: str | None = None, belt_speed: float | None = None,
              treadmill: bool | None = None, required: Sequence[str] = ()) -> tuple[Trial, Conversion]:
@@ -282,43 +301,16 @@ def to_trial(rec: LabRecording, *, mapping=None, vertical: str | None = None,
     notes = list(rec.notes)
     if rec.p_LM.shape[0] == 0:
         raise DataError(f"{src}: zero frames")
-    if mapping is not None:
-        table = load_mapping(mapping)
-    elif rec.default_mapping is not None:
-        table = load_mapping(rec.default_mapping)
-    else:
-        table = default_mapping()
-    pairs, unmapped = map_markers(rec.labels, rec.channel_kind, table, src)
-    excluded: dict[str, int] = {}
-    for k in rec.channel_kind:
-        if k is not None:
-            excluded[k] = excluded.get(k, 0) + 1
-    if excluded:
-        notes.append("excluded non-marker POINT channels: "
-                     + ", ".join(f"{n} {k}" for k, n in sorted(excluded.items())))
-    if not pairs:
-        markers = [lab for lab, k in zip(rec.labels, rec.channel_kind) if k is None]
-        raise DataError(f"{src}: no marker maps to the model's markers ({' '.join(MARKERS)}); "
-                        f"file markers: {' '.join(markers[:40]) or '(none)'}"
-                        f"{' ...' if len(markers) > 40 else ''}; give a TOML mapping file")
-    if unmapped:
-        notes.append(f"dropped {len(unmapped)} marker(s) the model does not use: {' '.join(unmapped)}")
-    names = [m for m, _ in pairs]
-    p = rec.p_LM[:, [j for _, j in pairs]].copy()
+    sel = select(rec, mapping)
+    excluded = _marker_notes(rec, sel, notes)
+    names = list(sel.names)
+    p = sel.p.copy()
     notes += mask_impossible(p, rec.rate_hz, names)  # impossible samples -> gaps
     valid = np.isfinite(p).all(axis=2)
     p[~valid] = np.nan
     missing = [m for m in MARKERS if m not in names]
     all_gap = [m for i, m in enumerate(names) if not valid[:, i].any()]
-    bad_required = [m for m in required if m in missing or m in all_gap]
-    unknown_required = [m for m in required if m not in MARKERS]
-    if unknown_required:
-        raise DataError(f"{src}: required marker(s) {' '.join(unknown_required)} are not model markers")
-    if bad_required:
-        unmeasured = [m for m in bad_required if m in all_gap]
-        raise DataError(f"{src}: required marker(s) missing: {' '.join(bad_required)}"
-                        + (f" (present but never measured: {' '.join(unmeasured)})"
-                           if unmeasured else ""))
+    _check_required(src, required, missing, all_gap)
     if missing:
         notes.append(f"model markers not in the file: {' '.join(missing)}")
     if all_gap:
@@ -328,7 +320,7 @@ def to_trial(rec: LabRecording, *, mapping=None, vertical: str | None = None,
         notes.append("masked frames per marker: " + ", ".join(f"{m} {n}" for m, n in gaps))
 
     rate = rec.rate_hz
-    R, belt, belt_src = _frame(p, names, rate, src, notes, vertical=vertical, forward=forward,
+    R, belt, belt_src, static = _frame(p, names, rate, src, notes, vertical=vertical, forward=forward,
                                belt_speed=belt_speed, treadmill=treadmill)
     q = p @ R.T
     units = rec.units_in_file
@@ -336,30 +328,27 @@ def to_trial(rec: LabRecording, *, mapping=None, vertical: str | None = None,
     if belt is not None:
         q[..., 0] += belt * (np.arange(q.shape[0]) / rate)[:, None]
         notes.append(f"treadmill: belt frame, x += {belt:.3f} m/s * t (belt speed {belt_src})")
-    plates = None
-    if rec.plates is not None:
-        lp = rec.plates
-        cop = lp.cop @ R.T
-        if belt is not None:
-            cop[..., 0] += belt * (np.arange(cop.shape[1]) / lp.rate_hz)[None, :]
-        plates = ForcePlates(grf=lp.grf @ R.T, cop=cop, free_moment=(lp.free_moment @ R.T)[..., 2],
-                             rate_hz=lp.rate_hz)
+    plates = None if rec.plates is None else to_model(rec.plates, R, belt, rec.mass_kg, notes)
     trial = Trial(marker_names=tuple(names), p_WM=q, mask=valid, rate_hz=rate,
                   interpolated=np.zeros_like(valid), height_m=rec.height_m, mass_kg=rec.mass_kg,
                   subject=rec.subject, events=tuple(rec.events), force_plates=plates, source=src,
                   notes=tuple(notes))
+    proto = sel.protocol
     conv = Conversion(R_ML=R, vertical=direction_name(R[2]), forward=direction_name(R[0]),
                       treadmill=belt is not None, belt_speed_m_s=belt, belt_speed_source=belt_src,
                       units_in_file=units, format=rec.format, missing_markers=tuple(missing),
-                      all_gap_markers=tuple(all_gap), extra_markers=tuple(unmapped),
-                      excluded_channels=excluded)
+                      all_gap_markers=tuple(all_gap), extra_markers=tuple(sel.unused),
+                      excluded_channels=excluded, protocol=proto.name, protocol_title=proto.title,
+                      sources=dict(sel.sources), derived=sel.derived,
+                      placement={m: v for m, v in proto.placement.items()}, static=static)
     return trial, conv
 
 
 def _frame(p, names, rate, src, notes, *, vertical, forward, belt_speed, treadmill):
     """Lab -> model rotation and treadmill decision for p [T, M, 3] (m, lab); appends to notes.
 
-    -> (R_ML [3, 3], belt speed (m/s) or None when overground/static, "given"/"estimated"/None).
+    -> (R_ML [3, 3], belt speed (m/s) or None when overground/static, "given"/"estimated"/None,
+    static: neither the pelvis nor the stance foot moves).
     """
     up = parse_direction(vertical, "vertical") if vertical else detect_vertical(p, names)
     if up is None:
@@ -377,7 +366,7 @@ def _frame(p, names, rate, src, notes, *, vertical, forward, belt_speed, treadmi
     if fwd_given is not None and abs(fwd_given @ up) > 0.5:
         raise DataError(f"{src}: forward {forward} is the vertical axis {direction_name(up)}")
     is_treadmill = treadmill if treadmill is not None else speed < TREADMILL_MAX_PROGRESSION_M_S
-    belt, belt_src = None, None
+    belt, belt_src, static = None, None, False
     if is_treadmill:
         if fwd_given is not None:
             fwd = fwd_given
@@ -394,6 +383,7 @@ def _frame(p, names, rate, src, notes, *, vertical, forward, belt_speed, treadmi
             belt, belt_src = float(belt_speed), "given"
         elif treadmill is None and abs(est) < STATIC_MAX_BELT_M_S:
             # neither the pelvis nor the stance foot moves: a static trial, not a treadmill
+            static = True
             notes.append(f"pelvis progression {speed:.2f} m/s and stance-foot speed {abs(est):.2f} "
                          "m/s: static trial, no treadmill conversion")
         else:
@@ -410,15 +400,36 @@ def _frame(p, names, rate, src, notes, *, vertical, forward, belt_speed, treadmi
     notes.append(f"walking direction: lab {direction_name(R[0])} "
                  f"({'given' if fwd_given is not None else 'detected'}); pelvis progression "
                  f"{speed:.2f} m/s")
-    return R, belt, belt_src
+    return R, belt, belt_src, static
 
 
-def _recordings(path: Path) -> list[LabRecording]:
+def with_opensim_files(rec: LabRecording, path: Path, grf: str | Path | None) -> LabRecording:
+    """A TRC recording plus its ground reactions (`grf`, else `<stem>_grf.mot` beside it) and,
+    when the TRC has no mass, the subject from an OpenSim scale setup beside it."""
+    notes = list(rec.notes)
+    plates, mass, height = rec.plates, rec.mass_kg, rec.height_m
+    mot = Path(grf) if grf is not None else grf_beside(path)
+    if mot is not None:
+        if grf is None:
+            notes.append(f"{mot.name} found beside the TRC (OpenSim naming): ground reactions attached")
+        plates = read_mot_plates(mot, rec.p_LM.shape[0], rec.rate_hz, rec.start_time_s, notes)
+    if mass is None:
+        found = subject_beside(path)
+        if found is not None:
+            mass, height = found[0], height if height is not None else found[1]
+            notes.append(f"subject mass {mass:g} kg" + (f", height {height:g} m" if height else "")
+                         + f" from {found[2].name} (OpenSim scale setup beside the TRC)")
+    return dataclasses.replace(rec, plates=plates, mass_kg=mass, height_m=height, notes=tuple(notes))
+
+
+def _recordings(path: Path, grf: str | Path | None = None) -> list[LabRecording]:
     ext = path.suffix.lower()
+    if grf is not None and ext != ".trc":
+        raise DataError(f"{path}: --grf (an OpenSim .mot) goes with a .trc file, not {ext or 'this file'}")
     if ext == ".c3d":
         return [read_c3d(path)]
     if ext == ".trc":
-        return [read_trc(path)]
+        return [with_opensim_files(read_trc(path), path, grf)]
     if ext == ".mat":
         return read_lencioni(path)
     raise DataError(f"{path}: unsupported file type {path.suffix or '(no extension)'!r} "
@@ -428,13 +439,14 @@ def _recordings(path: Path) -> list[LabRecording]:
 def read_trial(path: str | Path, *, mapping: dict | str | Path | None = None,
                vertical: str | None = None, forward: str | None = None,
                belt_speed: float | None = None, treadmill: bool | None = None,
-               required: Sequence[str] = ()) -> Trial:
+               required: Sequence[str] = (), grf: str | Path | None = None) -> Trial:
     """Read one .c3d or .trc file -> Trial (m, model frame, model markers only; see notes).
 
-    mapping: {model marker: file label(s)} or a TOML file (default Plug-in-Gait);
-    vertical/forward: lab directions like "+Y" (default: detected); belt_speed (m/s) implies a
-    treadmill; treadmill: force the decision (default: pelvis progression < 0.25 m/s);
-    required: model markers that must be present and measured (DataError listing all missing).
+    mapping: {model marker: file label(s)} or a TOML file (default: the built-in protocol that
+    fits); vertical/forward: lab directions like "+Y" (default: detected); belt_speed (m/s)
+    implies a treadmill; treadmill: force the decision (default: pelvis progression < 0.25 m/s);
+    required: model markers that must be present and measured (DataError listing all missing);
+    grf: an OpenSim ground-reaction .mot for a .trc (default: `<stem>_grf.mot` beside it).
     """
     path = Path(path)
     if path.suffix.lower() not in (".c3d", ".trc"):
@@ -443,7 +455,7 @@ def read_trial(path: str | Path, *, mapping: dict | str | Path | None = None,
                         if path.suffix.lower() == ".mat" else
                         f"{path}: unsupported file type {path.suffix or '(no extension)'!r} "
                         f"(supported: {' '.join(SUPPORTED)})")
-    rec = _recordings(path)[0]
+    rec = _recordings(path, grf)[0]
     return to_trial(rec, mapping=mapping, vertical=vertical, forward=forward,
                     belt_speed=belt_speed, treadmill=treadmill, required=required)[0]
 
@@ -461,8 +473,12 @@ def supported_files(directory: Path) -> list[Path]:
     return files
 
 
-def convert_all(path: Path, **kw) -> list[tuple[Trial, Conversion]]:
+def convert_all(path: Path, grf: str | Path | None = None, **kw) -> list[tuple[Trial, Conversion]]:
+    """(Trial, Conversion) for a file or every supported file of a directory; keywords as
+    read_trial."""
     if path.is_dir():
+        if grf is not None:
+            raise DataError(f"{path}: --grf goes with one .trc file, not a directory")
         files = supported_files(path)
     elif path.exists():
         files = [path]
@@ -470,5 +486,5 @@ def convert_all(path: Path, **kw) -> list[tuple[Trial, Conversion]]:
         raise DataError(f"{path}: no such file or directory")
     out = []
     for f in files:
-        out += [to_trial(rec, **kw) for rec in _recordings(f)]
+        out += [to_trial(rec, **kw) for rec in _recordings(f, grf)]
     return out

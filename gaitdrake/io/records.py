@@ -27,16 +27,24 @@ class GaitEvent:
 
 @dataclass(frozen=True)
 class ForcePlates:
-    """Force-plate data resampled to nothing: at its own rate.
+    """Force plates at their own rate, in the model frame (Z up, X forward); sample 0 is the
+    trial's first frame.
 
-    grf [P, T, 3] force on the subject (N), cop [P, T, 3] centre of pressure (m),
-    free_moment [P, T] vertical free moment (N m), rate_hz. P = number of plates.
+    grf [P, T, 3]: the force ON THE BODY (the ground reaction, vertical component positive while
+    loaded) (N); cop [P, T, 3] centre of pressure (m), NaN where the plate is unloaded;
+    free_moment [P, T] vertical free moment on the body (N m); rate_hz. P = number of plates.
+    Readers set grf and free_moment to 0 where unloaded (|vertical force| < 20 N).
     """
 
     grf: np.ndarray
     cop: np.ndarray
     free_moment: np.ndarray
     rate_hz: float
+
+    @property
+    def loaded(self) -> np.ndarray:
+        """[P, T] bool: samples with a defined centre of pressure."""
+        return np.isfinite(self.cop).all(axis=2)
 
 
 @dataclass(frozen=True)

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gaitdrake.io.c3d import LENGTH_UNITS, output_units
 from gaitdrake.errors import DataError
+from gaitdrake.io.c3d import LENGTH_UNITS, output_units
 from gaitdrake.io.lab import LabRecording, blank_gaps
 from gaitdrake.io.records import Trial
 
@@ -28,10 +28,23 @@ def read_trc(path: str | Path) -> LabRecording:
         raise DataError(f"{path}: not a text TRC file (undecodable bytes)") from None
     if len(lines) < 5 or not lines[0].startswith("PathFileType"):
         raise DataError(f"{path}: not a TRC file (first line must start with 'PathFileType')")
-    keys = [k.strip() for k in lines[1].split("\t")]
-    vals = [v.strip() for v in lines[2].split("\t")]
-    header = dict(zip(keys, vals))
     notes: list[str] = []
+    header = dict(zip((k.strip() for k in lines[1].split("\t")), (v.strip() for v in lines[2].split("\t"))))
+    rate, units = _header_rate_units(path, header, notes)
+    names = _marker_names(path, lines[3], header, notes)
+    data = _rows(path, lines, names)
+    n_declared = _int_or(header.get("NumFrames"), len(data))
+    if n_declared != len(data):
+        notes.append(f"TRC header NumFrames {n_declared} but {len(data)} data rows: rows used")
+    t0 = check_time_column(path, data[:, 1], rate, notes)
+    xyz = data[:, 2:].reshape(len(data), len(names), 3) * LENGTH_UNITS[units]
+    blank_gaps(xyz)
+    return LabRecording(labels=tuple(names), channel_kind=(None,) * len(names), p_LM=xyz,
+                        rate_hz=rate, units_in_file=units, source=str(path), notes=tuple(notes),
+                        format="trc", start_time_s=t0)
+
+
+def _header_rate_units(path: Path, header: dict, notes: list[str]) -> tuple[float, str]:
     try:
         rate = float(header["DataRate"])
     except (KeyError, ValueError):
@@ -44,25 +57,36 @@ def read_trc(path: str | Path) -> LabRecording:
         notes.append(f"TRC CameraRate {float(cam):g} Hz differs from DataRate {rate:g} Hz: "
                      "DataRate used")
     units_raw = header.get("Units", "")
-    units = units_raw.lower()
-    if units not in LENGTH_UNITS:
+    if units_raw.lower() not in LENGTH_UNITS:
         raise DataError(f"{path}: header field Units {units_raw!r} is not a length unit "
                         f"({', '.join(LENGTH_UNITS)})")
-    names_row = lines[3].split("\t")
+    return rate, units_raw.lower()
+
+
+def _int_or(text, default: int) -> int:
+    try:
+        return int(float(text))
+    except (TypeError, ValueError):
+        return default
+
+
+def _marker_names(path: Path, line: str, header: dict, notes: list[str]) -> list[str]:
+    names_row = line.split("\t")
     if len(names_row) < 3 or names_row[0].strip() != "Frame#":
         raise DataError(f"{path}: line 4 must start with 'Frame#\tTime' and list the marker names")
     names = [n.strip() for n in names_row[2:] if n.strip()]
     if not names:
         raise DataError(f"{path}: line 4 lists no marker names")
-    n_markers = len(names)
-    try:
-        declared = int(float(header.get("NumMarkers", n_markers)))
-    except ValueError:
-        declared = n_markers
-    if declared != n_markers:
-        notes.append(f"TRC header NumMarkers {declared} but {n_markers} names listed: names used")
+    declared = _int_or(header.get("NumMarkers"), len(names))
+    if declared != len(names):
+        notes.append(f"TRC header NumMarkers {declared} but {len(names)} names listed: names used")
+    return names
+
+
+def _rows(path: Path, lines: list[str], names: list[str]) -> np.ndarray:
+    """Data rows from line 6 on -> [T, 2 + 3 M] (Frame#, Time, x y z ...), blank fields NaN."""
     rows = []
-    width = 2 + 3 * n_markers
+    width = 2 + 3 * len(names)
     for ln, line in enumerate(lines[5:], start=6):
         if not line.strip():
             continue
@@ -79,25 +103,38 @@ def read_trc(path: str | Path) -> LabRecording:
             raise DataError(f"{path}: line {ln}, field {what}: {fields[bad]!r} is not a number") from None
     if not rows:
         raise DataError(f"{path}: zero frames")
-    data = np.asarray(rows)
-    try:
-        n_declared = int(float(header.get("NumFrames", len(rows))))
-    except ValueError:
-        n_declared = len(rows)
-    if n_declared != len(rows):
-        notes.append(f"TRC header NumFrames {n_declared} but {len(rows)} data rows: rows used")
-    t = data[:, 1]
-    if len(t) > 1 and np.isfinite(t).all():
-        step = float(np.median(np.diff(t)))
-        if not step > 0 or abs(step * rate - 1.0) > 1e-3:
-            raise DataError(f"{path}: header field DataRate {rate:g} Hz is inconsistent with the "
-                            f"Time column (median step {step:.6g} s = "
-                            f"{(1.0 / step if step > 0 else float('nan')):.6g} Hz)")
-    xyz = data[:, 2:].reshape(len(rows), n_markers, 3) * LENGTH_UNITS[units]
-    blank_gaps(xyz)
-    return LabRecording(labels=tuple(names), channel_kind=(None,) * n_markers, p_LM=xyz,
-                        rate_hz=rate, units_in_file=units, source=str(path), notes=tuple(notes),
-                        format="trc")
+    return np.asarray(rows)
+
+
+def time_quantum(t: np.ndarray) -> float:
+    """The coarsest decimal step (1, 0.1, ..., 1e-9 s) all times are multiples of: the rounding
+    of the Time column (OpenSim writes 3 decimals)."""
+    for d in range(10):
+        q = 10.0 ** -d
+        if np.all(np.abs(t / q - np.round(t / q)) < 1e-6):
+            return q
+    return 0.0
+
+
+def check_time_column(path: Path, t: np.ndarray, rate: float, notes: list[str]) -> float:
+    """The Time column must be t0 + k / DataRate up to its rounding; -> t0 (s). A column rounded
+    coarser than 1e-6 s (OpenSim: 3 decimals) is accepted when every time is within half its
+    rounding step of the DataRate grid, with a note; anything else is a DataError."""
+    if len(t) < 2 or not np.isfinite(t).all():
+        return float(t[0]) if len(t) and np.isfinite(t[0]) else 0.0
+    q = time_quantum(t)
+    grid = t[0] + np.arange(len(t)) / rate
+    dev = float(np.max(np.abs(t - grid)))
+    if dev <= 0.5 * q + 1e-6 * max(1.0, abs(t[-1])) + 1e-9:
+        if q > 1e-6 and dev > 1e-6:
+            notes.append(f"TRC Time column rounded to {q:g} s (as OpenSim writes it): DataRate "
+                         f"{rate:g} Hz agrees within the rounding (largest deviation {dev:.4f} s); "
+                         "frame times taken as t0 + k / DataRate")
+        return float(t[0])
+    step = float(np.median(np.diff(t)))
+    raise DataError(f"{path}: header field DataRate {rate:g} Hz is inconsistent with the Time "
+                    f"column (median step {step:.6g} s = {(1.0 / step if step > 0 else float('nan')):.6g}"
+                    f" Hz; times up to {dev:.4g} s off the DataRate grid)")
 
 
 def _is_float(s: str) -> bool:
