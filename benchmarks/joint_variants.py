@@ -18,10 +18,17 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from pydrake.autodiffutils import InitializeAutoDiff  # noqa: E402
+from pydrake.geometry import AddContactMaterial, HalfSpace, ProximityProperties, Sphere  # noqa: E402
+from pydrake.math import RigidTransform  # noqa: E402
+from pydrake.multibody.plant import CoulombFriction  # noqa: E402
+from pydrake.multibody.tree import (BallRpyJoint, FixedOffsetFrame, RevoluteJoint,  # noqa: E402
+                                    RpyFloatingJoint, UniversalJoint)
+
+from gaitdrake.body.skeleton import build_diagram, load  # noqa: E402
+
 
 def build_revolute():
-    from gaitdrake.body.skeleton import load
-
     sk = load()
     return sk.diagram, sk.plant
 
@@ -31,23 +38,23 @@ def build_multidof():
 
     Lumbar and hips are BallRpyJoints, knees revolute, ankle+subtalar a UniversalJoint (their
     axes differ from the revolute model's oblique subtalar axis; timing is what is compared).
+    Built by the skeleton's own diagram builder (same plant configuration); the multi-DoF
+    joints take no JointActuator, so their torques enter as applied generalized force.
     """
-    from pydrake.geometry import HalfSpace, ProximityProperties, AddContactMaterial, Sphere
-    from pydrake.math import RigidTransform
-    from pydrake.multibody.plant import (AddMultibodyPlant, CoulombFriction,
-                                         MultibodyPlantConfig)
-    from pydrake.multibody.tree import (BallRpyJoint, FixedOffsetFrame, RevoluteJoint,
-                                        RpyFloatingJoint, UniversalJoint)
-    from pydrake.systems.framework import DiagramBuilder
+    def add_models(plant):
+        bodies = _merged_bodies(plant)
+        _add_joints(plant, bodies)
+        _add_contact_geometry(plant, bodies)
 
-    from gaitdrake.body.skeleton import load
+    diagram, plant, _ = build_diagram(0.005, add_models, generalized_force_input=True)
+    return diagram, plant
 
+
+def _merged_bodies(plant) -> dict:
+    """name -> (body, X_WB at the reference's default pose), with the revolute model's spatial
+    inertias (talus merged into calcn as the foot)."""
     ref = load().plant
     ctx = ref.CreateDefaultContext()
-    builder = DiagramBuilder()
-    config = MultibodyPlantConfig(time_step=0.005, discrete_contact_approximation="sap",
-                                  contact_model="point", use_sampled_output_ports=False)
-    plant, scene_graph = AddMultibodyPlant(config, builder)
 
     def clone(name, merge=()):
         b = ref.GetBodyByName(name)
@@ -65,7 +72,10 @@ def build_multidof():
                                     "tibia_r")}
     for s in "lr":
         bodies[f"foot_{s}"] = clone(f"calcn_{s}", merge=(f"talus_{s}",))
+    return bodies
 
+
+def _add_joints(plant, bodies: dict) -> None:
     def frames(parent, child):
         pb, X_WP = bodies[parent]
         cb, X_WC = bodies[child]
@@ -83,12 +93,14 @@ def build_multidof():
         plant.AddJointActuator(f"knee_{s}", knee)
         plant.AddJoint(UniversalJoint(f"ankle_{s}", *frames(f"tibia_{s}", f"foot_{s}"),
                                       10.0))
+
+
+def _add_contact_geometry(plant, bodies: dict) -> None:
     props = ProximityProperties()
     AddContactMaterial(friction=CoulombFriction(0.8, 0.8), properties=props)
     props.AddProperty("material", "point_contact_stiffness", 1e6)
     props.AddProperty("material", "relaxation_time", 0.005)
-    sk = load()
-    for sphere in sk.foot_spheres:
+    for sphere in load().foot_spheres:
         body = bodies[f"foot_{sphere.side}"][0]
         # the foot frame is calcn's frame, so the sphere poses carry over unchanged
         plant.RegisterCollisionGeometry(body, RigidTransform(sphere.p_BS), Sphere(sphere.radius),
@@ -99,16 +111,9 @@ def build_multidof():
     ground.AddProperty("material", "relaxation_time", 0.0)
     plant.RegisterCollisionGeometry(plant.world_body(), RigidTransform(), HalfSpace(), "ground",
                                     ground)
-    plant.Finalize()
-    builder.ExportInput(plant.get_actuation_input_port(), "actuation")
-    # multi-DoF joints take no JointActuator: their torques enter as applied generalized force
-    builder.ExportInput(plant.get_applied_generalized_force_input_port(), "tau")
-    return builder.Build(), plant
 
 
 def _standing_x(plant):
-    from gaitdrake.body.skeleton import load
-
     sk = load()
     x = np.zeros(plant.num_positions() + plant.num_velocities())
     base = plant.GetJointByName("pelvis_free")
@@ -117,8 +122,6 @@ def _standing_x(plant):
 
 
 def time_steps(diagram, plant, repeats: int) -> dict:
-    from pydrake.autodiffutils import InitializeAutoDiff
-
     ctx = diagram.CreateDefaultContext()
     pctx = plant.GetMyContextFromRoot(ctx)
     x0 = _standing_x(plant)

@@ -1,6 +1,6 @@
 """Cost of the physics step and of its exact Jacobian, side by side in one run.
 
-Run: python benchmarks/step.py [--quick] --json OUT.json
+Run: python benchmarks/step.py [--quick] [--allocator A] --json OUT.json
 
 All per-step figures are per batch element (ms): medians (and minima) of wall-clock time over
 rounds that run every method once, round-robin, on the same B = 16 states (standing, in
@@ -8,24 +8,32 @@ contact, random velocities, nonzero torques). On a shared machine wall-clock tim
 load of other processes: the JSON records the load average, the minima, the CPU time of this
 process, and a load-independent work efficiency of the worker pool.
 
-Methods: "implicit_*" is the shipped default (gaitdrake.physics.sap_ift: the double step, then the
-implicit function theorem on SAP's optimality conditions); "batch_symmetry_*" / "pool_symmetry_*"
-the earlier AutoDiffXd batch step with symmetry-derived columns; "naive_autodiff" one fully
-seeded AutoDiffXd step per element (DESIGN.md's baseline). "*_2workers" use
-Physics(workers=2), this process and one worker process: per step (step_jacobians) they share
-each batch; in the rollouts (rollout_backward_s_2workers, parallel_efficiency) the Jacobians
-are pipelined (gaitdrake.physics.pipeline: this process takes the double steps, the worker computes the
-Jacobians meanwhile, both finish them in the backward pass), and "*_lockstep" is the same
-rollout with every step split over the two processes instead (pipeline=False). The 1-process
-rollout (rollout_backward_s_1worker) defers its Jacobians to the backward pass too, two steps
-per call; "*_1worker_eager" computes each in its step's forward pass.
+Methods: "implicit_*" is the shipped Jacobian (gaitdrake.physics.sap_ift: the double step, then
+the implicit function theorem on SAP's optimality conditions); "batch_full_*" Drake's fully
+seeded AutoDiffXd batch step (BatchEvalUniquePeriodicDiscreteUpdate, the reference the implicit
+Jacobian is tested against), "pool_full_1worker_<allocator>" the same in one worker process
+started with that allocator; "naive_autodiff" one fully seeded AutoDiffXd step per element
+from Python (DESIGN.md's baseline); "ad_seed_*" AutoDiffXd steps seeded on parts of the input.
+"*_2workers" use Physics(workers=2), this process and one worker process: per step
+(step_jacobians) they share each batch; in the rollouts (rollout_backward_s_2workers,
+parallel_efficiency) the Jacobians are pipelined (gaitdrake.physics.pipeline: this process takes
+the double steps, the worker computes the Jacobians meanwhile, both finish them in the backward
+pass), and "*_lockstep" is the same rollout with every step split over the two processes
+instead (Tuning(pipeline=False)). The 1-process rollout (rollout_backward_s_1worker) defers its
+Jacobians to the backward pass too, two steps per call; "*_1worker_eager" computes each in its
+step's forward pass. "*_blocking": the same two processes blocking in read() at once instead
+of polling first (Tuning(spin_ms=0)).
 jacobian_step_ms is the fastest exact method per element in wall time (2 processes count as one
-method), jacobian_step_ms_1core the shipped method on one core. "*_blocking": the same two
-processes blocking in read() at once instead of polling first (spin_ms=0).
+method), jacobian_step_ms_1core the shipped method on one core.
+
+The script first re-runs itself in the workers' allocator environment (LD_PRELOAD must be set
+when a process starts), so that the in-process figures use the same allocator as the workers:
+the ratios then compare methods, not allocators.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import statistics
@@ -36,6 +44,18 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import torch  # noqa: E402
+from pydrake.autodiffutils import AutoDiffXd, ExtractGradient, InitializeAutoDiff  # noqa: E402
+from pydrake.common import Parallelism  # noqa: E402
+from pydrake.systems.analysis import BatchEvalUniquePeriodicDiscreteUpdate  # noqa: E402
+
+from gaitdrake.body.skeleton import GRAVITY, Subject  # noqa: E402
+from gaitdrake.physics.bridge import Physics, Tuning  # noqa: E402
+from gaitdrake.physics.engine import Engine  # noqa: E402
+from gaitdrake.physics.pool import ALLOCATORS, WorkerPool, worker_environment  # noqa: E402
+
+B = 16
 
 
 def interleaved(fns: dict, rounds: int, pids: dict) -> dict:
@@ -67,8 +87,6 @@ def states(skeleton, B: int, seed: int = 0):
 
 def naive_jacobian(engine, x, u):
     """The DESIGN.md baseline: one Python-level AutoDiffXd step per element, all 57 seeded."""
-    from pydrake.autodiffutils import ExtractGradient, InitializeAutoDiff
-
     port = engine.diagram_ad.get_input_port(0)
     ctx = engine.context_ad
     out = []
@@ -85,10 +103,6 @@ def ad_eval(engine, x, u, seeded: list[int], others_empty: bool):
     """One AutoDiffXd batch step with unit derivatives on the `seeded` entries of [x, u]; the
     other entries get empty derivative vectors (others_empty) or zero vectors of the same size.
     Shows what the q-dependence costs under AutoDiffXd."""
-    from pydrake.autodiffutils import AutoDiffXd
-    from pydrake.common import Parallelism
-    from pydrake.systems.analysis import BatchEvalUniquePeriodicDiscreteUpdate
-
     z = np.concatenate([x, u], axis=1)
     k = len(seeded)
     eye = np.eye(k)
@@ -137,8 +151,6 @@ def process_cpu_s(pids: list[int]) -> float:
 def rollout_backward(physics, B: int, T: int, seed: int = 1) -> tuple[float, float]:
     """(wall s, CPU s of this process and the workers) for a differentiable B x T rollout (held
     by joint PD plus noise) and its backward."""
-    import torch
-
     sk = physics.skeleton
     L = sk.layout
     x0 = torch.tensor(np.tile(sk.standing_x(), (B, 1)), requires_grad=True)
@@ -157,172 +169,162 @@ def rollout_backward(physics, B: int, T: int, seed: int = 1) -> tuple[float, flo
     return time.perf_counter() - start, process_cpu_s(physics.worker_pids) - cpu
 
 
-def main(argv=None) -> int:
-    from gaitdrake.physics.pool import ALLOCATORS, WorkerPool, worker_environment  # no torch, no pydrake
-
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="fewer repetitions, T = 20")
-    parser.add_argument("--json", type=Path, required=True)
-    parser.add_argument("--allocator", choices=ALLOCATORS,
-                        default="mimalloc", help="this process's and the workers' malloc "
-                        "(gaitdrake.physics.pool.ALLOCATORS); the 1-worker pools compare all three")
-    args = parser.parse_args(argv)
-
-    # Re-run this script in the workers' environment, so that the in-process figures (naive
-    # included) and the 1-worker rollout use the same allocator as the workers: the ratios then
-    # compare methods, not allocators.
-    env, allocator = worker_environment(args.allocator)
-    if os.environ.get("GAITDRAKE_BENCH_ALLOCATOR") != allocator:
+def rerun_in_allocator(allocator: str, argv) -> str:
+    """The allocator actually used (after any fallback); re-executes this script in the workers'
+    environment for it unless already running there."""
+    env, used = worker_environment(allocator)
+    if os.environ.get("GAITDRAKE_BENCH_ALLOCATOR") != used:
         rest = sys.argv[1:] if argv is None else list(argv)
         os.execve(sys.executable, [sys.executable, str(Path(__file__).resolve()), *rest],
-                  {**env, "GAITDRAKE_BENCH_ALLOCATOR": allocator})
-    from gaitdrake.physics.bridge import Physics
+                  {**env, "GAITDRAKE_BENCH_ALLOCATOR": used})
+    return used
 
-    rounds = 3 if args.quick else 9
-    B = 16
-    T = 20 if args.quick else 200
-    res: dict = {"B": B, "cores": os.cpu_count(), "load_average_start": os.getloadavg()[0],
-                 "allocator": allocator, "GLIBC_TUNABLES": os.environ.get("GLIBC_TUNABLES", ""),
-                 "LD_PRELOAD": os.environ.get("LD_PRELOAD", ""),
-                 "MIMALLOC_PURGE_DELAY": os.environ.get("MIMALLOC_PURGE_DELAY", "")}
-    engine_args = (1.75, 75.0, 0.005, 9.81, "symmetry", 1)
-    single = {a: WorkerPool(1, engine_args, a) for a in ALLOCATORS}
-    with Physics(workers=0) as ph, Physics(workers=0, seeding="full") as ph_full, \
-            Physics(workers=0, seeding="symmetry") as ph_sym, \
-            Physics(workers=0, seeding="symmetry", threads=2) as ph_threads, \
-            Physics(workers=2) as ph2, Physics(workers=2, seeding="symmetry") as ph2_sym, \
-            Physics(workers=2, spin_ms=0) as ph2_block, \
-            Physics(workers=2, pipeline=False) as ph2_lockstep, \
-            Physics(workers=0, seeding="reduced") as ph_reduced, \
-            Physics(workers=0, pipeline=False) as ph_eager:
-        eng = ph._local
-        x, u = states(ph.skeleton, B)
-        nfd = 2
-        L = ph.skeleton.layout
-        x_flight = x.copy()
-        x_flight[:, L.base_xyz_q[2]] += 1.0
-        vu = list(range(L.nq, L.nx + L.nu))
-        per_element = {"double_step": B, "naive_autodiff": B, "fd_jacobian": nfd,
-                       "implicit_1thread": B, "implicit_1thread_in_flight": B,
-                       "pool_implicit_2workers": B, "pool_implicit_2workers_blocking": B,
-                       "batch_full_1thread": B, "batch_symmetry_1thread": B,
-                       "batch_symmetry_2threads": B, "batch_reduced_1thread": B,
-                       "pool_symmetry_2workers": B,
-                       "batch_symmetry_1thread_in_flight": B, "ad_seed_nothing": B,
-                       "ad_seed_v_u_with_empty_q": B, "ad_seed_v_u_with_zero_q": B,
-                       "ad_seed_one_q": B,
-                       **{f"pool_symmetry_1worker_{a}": 3 * B for a in ALLOCATORS}}
-        # The allocator comparison runs 3B elements per call: a worker's CPU time is read in
-        # clock ticks (10 ms), too coarse for one 16-element call (~60 ms).
-        x3, u3 = np.tile(x, (3, 1)), np.tile(u, (3, 1))
-        t = interleaved({
-            "implicit_1thread": lambda: ph.step_jacobians(x, u),
-            "implicit_1thread_in_flight": lambda: ph.step_jacobians(x_flight, u),
-            "pool_implicit_2workers": lambda: ph2.step_jacobians(x, u),
-            "pool_implicit_2workers_blocking": lambda: ph2_block.step_jacobians(x, u),
-            "batch_symmetry_1thread_in_flight": lambda: ph_sym.step_jacobians(x_flight, u),
-            "ad_seed_nothing": lambda: ad_eval(eng, x, u, [], True),
-            "ad_seed_v_u_with_empty_q": lambda: ad_eval(eng, x, u, vu, True),
-            "ad_seed_v_u_with_zero_q": lambda: ad_eval(eng, x, u, vu, False),
-            "ad_seed_one_q": lambda: ad_eval(eng, x, u, [int(L.base_xyz_q[2])], False),
-            "double_step": lambda: eng.step(x, u),
-            "naive_autodiff": lambda: naive_jacobian(eng, x, u),
-            "fd_jacobian": lambda: [fd_jacobian(eng, x[b], u[b]) for b in range(nfd)],
-            "batch_full_1thread": lambda: ph_full.step_jacobians(x, u),
-            "batch_symmetry_1thread": lambda: ph_sym.step_jacobians(x, u),
-            "batch_symmetry_2threads": lambda: ph_threads.step_jacobians(x, u),
-            "batch_reduced_1thread": lambda: ph_reduced.step_jacobians(x, u),
-            "pool_symmetry_2workers": lambda: ph2_sym.step_jacobians(x, u),
-            **{f"pool_symmetry_1worker_{a}": (lambda pool=pool: pool.map("jacobians", [(x3, u3, 0, 0)]))
-               for a, pool in single.items()},
-        }, rounds, {"pool_symmetry_2workers": ph2_sym.worker_pids,
-                    "pool_implicit_2workers": ph2.worker_pids,
-                    "pool_implicit_2workers_blocking": ph2_block.worker_pids,
-                    **{f"pool_symmetry_1worker_{a}": pool.pids for a, pool in single.items()}})
-        ms = {k: {"median_ms": 1e3 * v[0] / per_element[k], "min_ms": 1e3 * v[1] / per_element[k],
-                  "cpu_ms": 1e3 * v[2] / per_element[k]} for k, v in t.items()}
-        res["double_step_ms"] = ms["double_step"]["median_ms"]
-        res["naive_autodiff_step_ms"] = ms["naive_autodiff"]["median_ms"]
-        res["fd_jacobian_ms"] = ms["fd_jacobian"]["median_ms"]
-        variants = {k: ms[k] for k in ("implicit_1thread", "pool_implicit_2workers",
-                                       "batch_full_1thread", "batch_symmetry_1thread",
-                                       "batch_reduced_1thread",
-                                       "batch_symmetry_2threads", "pool_symmetry_2workers",
-                                       f"pool_symmetry_1worker_{allocator}")}
 
-        # Accuracy of the shipped method (default "implicit") vs central differences.
-        _, A, Bu = ph.step_jacobians(x[:4], u[:4])
-        errs = []
-        for b in range(4):
-            J = np.concatenate([A[b], Bu[b]], axis=1)
-            J_fd = fd_jacobian(eng, x[b], u[b], h=1e-6, central=True)
-            errs.append(float(np.linalg.norm(J - J_fd) / np.linalg.norm(J_fd)))
-        res["jacobian_fd_rel_error"] = max(errs)
-        naive_J = naive_jacobian(eng, x[:4], u[:4])
-        res["implicit_elements"] = dict(eng.implicit.stats)  # implicit / fell back to AutoDiffXd
-        res["naive_vs_shipped_rel_diff"] = max(
-            float(np.linalg.norm(np.concatenate([A[b], Bu[b]], 1) - naive_J[b]) / np.linalg.norm(naive_J[b]))
-            for b in range(4))
-        # In A B C D D C B A order, twice (once with --quick), so that a load drifting during
-        # the runs hits all alike; a single run's time moves ±10 % with the machine.
-        # 2: the default, Jacobians pipelined (gaitdrake.physics.pipeline); "2b": the same with both
-        # processes blocking in read() at once instead of polling first (spin_ms=0); "2l":
-        # every step split over the two processes in lock-step (pipeline=False).
-        # "1e": one process computing each step's Jacobian in its forward pass (pipeline=False).
-        configs = {1: ph, "1e": ph_eager, 2: ph2, "2b": ph2_block, "2l": ph2_lockstep}
-        runs = {n: [] for n in configs}
-        local0, workers0 = ph2._pipeline.stats["local"], ph2._pipeline.stats["workers"]
-        for n in (1, "1e", 2, "2b", "2l", "2l", "2b", 2, "1e", 1) * (1 if args.quick else 2):
-            runs[n].append(rollout_backward(configs[n], B, T))
-        wall = {n: statistics.mean(w for w, _ in r) for n, r in runs.items()}
-        cpu = {n: statistics.mean(c for _, c in r) for n, r in runs.items()}
-        res["rollout_backward_s_1worker"] = wall[1]
-        res["rollout_backward_s_1worker_eager"] = wall["1e"]
-        res["rollout_backward_s_2workers"] = wall[2]
-        res["rollout_backward_s_2workers_blocking"] = wall["2b"]
-        res["rollout_backward_s_2workers_lockstep"] = wall["2l"]
-        res["rollout_runs_s"] = {"1worker": [w for w, _ in runs[1]], "2workers": [w for w, _ in runs[2]],
-                                 "2workers_blocking": [w for w, _ in runs["2b"]],
-                                 "2workers_lockstep": [w for w, _ in runs["2l"]],
-                                 "1worker_eager": [w for w, _ in runs["1e"]]}
-        # Share of the pipelined rollouts' Jacobian elements computed by this process.
-        done_here = ph2._pipeline.stats["local"] - local0
-        res["pipelined_share_here"] = done_here / (done_here + ph2._pipeline.stats["workers"] - workers0)
-        res["rollout_ms_per_element_step_2workers"] = 1e3 * wall[2] / (B * T)
-        cpu1, cpu2, cpu2b = cpu[1], cpu[2], cpu["2b"]
-    for pool in single.values():
-        pool.close()
-    res["T"] = T
-    if args.quick:
-        res["note"] = f"--quick: T = {T} instead of 200, {rounds} rounds"
-    res["parallel_efficiency"] = res["rollout_backward_s_1worker"] / (2 * res["rollout_backward_s_2workers"])
-    res["parallel_efficiency_blocking"] = (res["rollout_backward_s_1worker"]
-                                           / (2 * res["rollout_backward_s_2workers_blocking"]))
-    res["parallel_efficiency_lockstep"] = (res["rollout_backward_s_1worker"]
-                                           / (2 * res["rollout_backward_s_2workers_lockstep"]))
+def per_step(p: dict, eng: Engine, eng_full: Engine, single: dict, rounds: int) -> dict:
+    """{method: {median_ms, min_ms, cpu_ms}} per batch element, all methods interleaved."""
+    x, u = states(eng.skeleton, B)
+    L = eng.layout
+    x_flight = x.copy()
+    x_flight[:, L.base_xyz_q[2]] += 1.0
+    vu = list(range(L.nq, L.nx + L.nu))
+    nfd = 2
+    # The allocator comparison runs 3B elements per call: a worker's CPU time is read in
+    # clock ticks (10 ms), too coarse for one 16-element call.
+    x3, u3 = np.tile(x, (3, 1)), np.tile(u, (3, 1))
+    fns = {
+        "implicit_1thread": lambda: p[1].step_jacobians(x, u),
+        "implicit_1thread_in_flight": lambda: p[1].step_jacobians(x_flight, u),
+        "pool_implicit_2workers": lambda: p[2].step_jacobians(x, u),
+        "pool_implicit_2workers_blocking": lambda: p["2b"].step_jacobians(x, u),
+        "ad_seed_nothing": lambda: ad_eval(eng, x, u, [], True),
+        "ad_seed_v_u_with_empty_q": lambda: ad_eval(eng, x, u, vu, True),
+        "ad_seed_v_u_with_zero_q": lambda: ad_eval(eng, x, u, vu, False),
+        "ad_seed_one_q": lambda: ad_eval(eng, x, u, [int(L.base_xyz_q[2])], False),
+        "double_step": lambda: eng.step(x, u),
+        "naive_autodiff": lambda: naive_jacobian(eng, x, u),
+        "fd_jacobian": lambda: [fd_jacobian(eng, x[b], u[b]) for b in range(nfd)],
+        "batch_full_1thread": lambda: eng_full.jacobians(x, u),
+        "batch_full_1thread_in_flight": lambda: eng_full.jacobians(x_flight, u),
+        **{f"pool_full_1worker_{a}": (lambda pool=pool: pool.map("jacobians", [(x3, u3, 0, 0)]))
+           for a, pool in single.items()},
+    }
+    pids = {"pool_implicit_2workers": p[2].worker_pids,
+            "pool_implicit_2workers_blocking": p["2b"].worker_pids,
+            **{f"pool_full_1worker_{a}": pool.pids for a, pool in single.items()}}
+    elements = {k: (3 * B if k.startswith("pool_full_1worker") else nfd if k == "fd_jacobian"
+                    else B) for k in fns}
+    t = interleaved(fns, rounds, pids)
+    return {k: {"median_ms": 1e3 * v[0] / elements[k], "min_ms": 1e3 * v[1] / elements[k],
+                "cpu_ms": 1e3 * v[2] / elements[k]} for k, v in t.items()}
+
+
+def accuracy(eng: Engine, eng_full: Engine) -> dict:
+    """The shipped Jacobian against central differences and the naive AutoDiffXd step, and how
+    many of the benchmark's elements it covered (the rest fell back to AutoDiffXd)."""
+    x, u = states(eng.skeleton, B)
+    x_flight = x.copy()
+    x_flight[:, eng.layout.base_xyz_q[2]] += 1.0
+    eng.jacobians(x_flight, u)
+    _, A, Bu = eng.jacobians(x, u)
+    J = np.concatenate([A, Bu], axis=2)
+    naive_J = naive_jacobian(eng_full, x[:4], u[:4])
+    rel = lambda a, b: float(np.linalg.norm(a - b) / np.linalg.norm(b))  # noqa: E731
+    return {
+        "jacobian_fd_rel_error": max(rel(J[b], fd_jacobian(eng, x[b], u[b], h=1e-6, central=True))
+                                     for b in range(4)),
+        "implicit_elements": dict(eng.implicit.stats),
+        "naive_vs_shipped_rel_diff": max(rel(J[b], naive_J[b]) for b in range(4)),
+    }
+
+
+def rollouts(p: dict, T: int, quick: bool) -> dict:
+    """Wall and CPU time of B x T rollouts + backward of each configuration, in A B C ... C B A
+    order (twice without --quick) so that a load drifting during the runs hits all alike."""
+    runs = {n: [] for n in p}
+    before = p[2].stats()
+    for n in (1, "1e", 2, "2b", "2l", "2l", "2b", 2, "1e", 1) * (1 if quick else 2):
+        runs[n].append(rollout_backward(p[n], B, T))
+    after = p[2].stats()
+    wall = {n: statistics.mean(w for w, _ in r) for n, r in runs.items()}
+    cpu = {n: statistics.mean(c for _, c in r) for n, r in runs.items()}
+    here = after["computed_here"] - before["computed_here"]
+    there = after["computed_by_workers"] - before["computed_by_workers"]
+    names = {1: "1worker", "1e": "1worker_eager", 2: "2workers", "2b": "2workers_blocking",
+             "2l": "2workers_lockstep"}
+    res = {f"rollout_backward_s_{names[n]}": wall[n] for n in names}
+    res["rollout_runs_s"] = {names[n]: [w for w, _ in runs[n]] for n in names}
+    res["pipelined_share_here"] = here / (here + there)  # of the pipelined Jacobian elements
+    res["rollout_ms_per_element_step_2workers"] = 1e3 * wall[2] / (B * T)
+    res["parallel_efficiency"] = wall[1] / (2 * wall[2])
+    res["parallel_efficiency_blocking"] = wall[1] / (2 * wall["2b"])
+    res["parallel_efficiency_lockstep"] = wall[1] / (2 * wall["2l"])
     # Load-independent part of the efficiency: CPU seconds of the 1-worker run over those of the
     # 2-worker run (parent + workers); 1.0 = splitting the batch adds no work. The wall-clock
     # efficiency is at most this, times the share of the two cores that other processes leave.
     # Taken from the blocking pool: the polling pool's CPU time also counts its polling.
-    res["rollout_cpu_s_1worker"], res["rollout_cpu_s_2workers"] = cpu1, cpu2
-    res["rollout_cpu_s_2workers_blocking"] = cpu2b
-    res["parallel_work_efficiency"] = cpu1 / cpu2b
-    res["per_step_ms"] = ms
+    res["rollout_cpu_s_1worker"], res["rollout_cpu_s_2workers"] = cpu[1], cpu[2]
+    res["rollout_cpu_s_2workers_blocking"] = cpu["2b"]
+    res["parallel_work_efficiency"] = cpu[1] / cpu["2b"]
+    return res
+
+
+def summary(ms: dict, allocator: str) -> dict:
+    """The headline figures from the per-step ones."""
+    variants = {k: ms[k] for k in ("implicit_1thread", "pool_implicit_2workers",
+                                   "batch_full_1thread", f"pool_full_1worker_{allocator}")}
     best = min(variants, key=lambda k: variants[k]["median_ms"])
-    res["jacobian_step_ms"] = variants[best]["median_ms"]
-    res["jacobian_method"] = best
-    res["jacobian_step_ms_1core"] = variants["implicit_1thread"]["median_ms"]
-    res["jacobian_over_naive"] = res["jacobian_step_ms"] / res["naive_autodiff_step_ms"]
-    res["jacobian_over_naive_1core"] = res["jacobian_step_ms_1core"] / res["naive_autodiff_step_ms"]
+    naive = ms["naive_autodiff"]
+    res = {"double_step_ms": ms["double_step"]["median_ms"],
+           "naive_autodiff_step_ms": naive["median_ms"],
+           "fd_jacobian_ms": ms["fd_jacobian"]["median_ms"],
+           "jacobian_step_ms": variants[best]["median_ms"], "jacobian_method": best,
+           "jacobian_step_ms_1core": ms["implicit_1thread"]["median_ms"]}
+    res["jacobian_over_naive"] = res["jacobian_step_ms"] / naive["median_ms"]
+    res["jacobian_over_naive_1core"] = res["jacobian_step_ms_1core"] / naive["median_ms"]
     # CPU saved per AutoDiffXd step by each allocator against plain glibc (1-worker pools).
     res["allocator_cpu_saving_vs_glibc"] = {
-        a: 1 - ms[f"pool_symmetry_1worker_{a}"]["cpu_ms"] / ms["pool_symmetry_1worker_glibc"]["cpu_ms"]
+        a: 1 - ms[f"pool_full_1worker_{a}"]["cpu_ms"] / ms["pool_full_1worker_glibc"]["cpu_ms"]
         for a in ALLOCATORS}
     # The same comparisons in CPU time (this process + its workers), which other processes on
     # a shared machine disturb far less than wall time.
     res["jacobian_step_cpu_ms_1core"] = ms["implicit_1thread"]["cpu_ms"]
-    res["naive_autodiff_step_cpu_ms"] = ms["naive_autodiff"]["cpu_ms"]
-    res["jacobian_over_naive_cpu"] = res["jacobian_step_cpu_ms_1core"] / res["naive_autodiff_step_cpu_ms"]
+    res["naive_autodiff_step_cpu_ms"] = naive["cpu_ms"]
+    res["jacobian_over_naive_cpu"] = res["jacobian_step_cpu_ms_1core"] / naive["cpu_ms"]
+    return res
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer repetitions, T = 20")
+    parser.add_argument("--json", type=Path, required=True)
+    parser.add_argument("--allocator", choices=ALLOCATORS, default="mimalloc",
+                        help="this process's and the workers' malloc "
+                        "(gaitdrake.physics.pool.ALLOCATORS); the 1-worker pools compare all three")
+    args = parser.parse_args(argv)
+    allocator = rerun_in_allocator(args.allocator, argv)
+    rounds, T = (3, 20) if args.quick else (9, 200)
+    res: dict = {"B": B, "cores": os.cpu_count(), "load_average_start": os.getloadavg()[0],
+                 "allocator": allocator, "GLIBC_TUNABLES": os.environ.get("GLIBC_TUNABLES", ""),
+                 "LD_PRELOAD": os.environ.get("LD_PRELOAD", ""),
+                 "MIMALLOC_PURGE_DELAY": os.environ.get("MIMALLOC_PURGE_DELAY", "")}
+    eng, eng_full = Engine(), Engine(seeding="full")
+    with contextlib.ExitStack() as stack:
+        single = {a: WorkerPool(1, (Subject(), 0.005, GRAVITY, "full"), a) for a in ALLOCATORS}
+        for pool in single.values():
+            stack.callback(pool.close)
+        tunings = {1: Tuning(allocator=allocator), "1e": Tuning(allocator=allocator, pipeline=False),
+                   2: Tuning(allocator=allocator), "2b": Tuning(allocator=allocator, spin_ms=0.0),
+                   "2l": Tuning(allocator=allocator, pipeline=False)}
+        p = {n: stack.enter_context(Physics.tuned(tuning, workers=0 if n in (1, "1e") else 2))
+             for n, tuning in tunings.items()}
+        ms = per_step(p, eng, eng_full, single, rounds)
+        res |= accuracy(eng, eng_full)
+        res |= rollouts(p, T, args.quick)
+    res["T"] = T
+    if args.quick:
+        res["note"] = f"--quick: T = {T} instead of 200, {rounds} rounds"
+    res["per_step_ms"] = ms
+    res |= summary(ms, allocator)
     res["nimble_jacobian_ms"] = None
     res["nimble_fd_rel_error"] = None
     res["nimble_reason"] = ("nimblephysics is not installed in this environment (it needs numpy < 2 "

@@ -1,6 +1,7 @@
 """The Drake↔torch bridge against independent references: central differences, gradcheck,
 analytic free fall, momentum conservation, static equilibrium, the friction cone, worker pools."""
 import gc
+import inspect
 import os
 import signal
 import subprocess
@@ -13,11 +14,16 @@ import numpy as np
 import pytest
 import torch
 
+from gaitdrake.body.skeleton import GRAVITY, MarkerKinematics, center_of_mass
 from gaitdrake.errors import DivergenceError
-from gaitdrake.physics.bridge import Physics
-from gaitdrake.body.skeleton import GRAVITY, MarkerKinematics
+from gaitdrake.physics.bridge import Physics, Tuning, chunk_sizes
+from gaitdrake.physics.engine import Engine
+from gaitdrake.vae.loss import vgrf_bw
 
 MU = 0.8
+# Bounds on waiting for processes to start or stop: they only bound a hang (a busy machine may
+# take long), never a measured duration.
+HANG_S = 300.0
 
 
 @pytest.fixture(scope="module")
@@ -46,8 +52,8 @@ def central_difference_jacobian(ph, x, u, h=1e-6):
         zp, zm = z.copy(), z.copy()
         zp[i] += h
         zm[i] -= h
-        fp = ph._local.step(zp[None, :nx], zp[None, nx:])[0]
-        fm = ph._local.step(zm[None, :nx], zm[None, nx:])[0]
+        fp = ph.step_array(zp[None, :nx], zp[None, nx:])[0]
+        fm = ph.step_array(zm[None, :nx], zm[None, nx:])[0]
         J[:, i] = (fp - fm) / (2 * h)
     return J
 
@@ -61,26 +67,11 @@ def test_jacobians_match_central_differences_in_contact(physics):
         J = np.concatenate([A[b], Bu[b]], axis=1)
         J_fd = central_difference_jacobian(physics, x[b], u[b])
         assert np.linalg.norm(J - J_fd) / np.linalg.norm(J_fd) < 1e-5
-        # The derived pelvis x, y, yaw columns on their own (not drowned by the big blocks).
+        # The pelvis x, y, yaw columns on their own (small: the ground is flat and isotropic;
+        # not drowned by the big blocks).
         L = physics.skeleton.layout
         for i in (L.q_index("pelvis_x"), L.q_index("pelvis_y"), L.q_index("pelvis_rz")):
             assert np.linalg.norm(J[:, i] - J_fd[:, i]) <= 1e-5 * np.linalg.norm(J_fd[:, i]) + 1e-7
-
-
-def test_derived_columns_equal_full_seeding(physics):
-    """The "symmetry" and "reduced" Jacobians against AutoDiffXd seeded on everything."""
-    x, u = perturbed_standing(physics, 3, seed=1)
-    with Physics(workers=0, seeding="full") as full, Physics(workers=0, seeding="reduced") as red, \
-            Physics(workers=0, seeding="symmetry") as sym:
-        _, A, Bu = sym.step_jacobians(x, u)
-        _, A_full, Bu_full = full.step_jacobians(x, u)
-        _, A_red, Bu_red = red.step_jacobians(x, u)
-    assert np.array_equal(Bu, Bu_full)  # seeded in both
-    for b in range(3):
-        # SAP's solver tolerance, not the derivation, limits the symmetry columns' agreement.
-        assert np.linalg.norm(A[b] - A_full[b]) / np.linalg.norm(A_full[b]) < 1e-6
-        assert np.linalg.norm(A_red[b] - A_full[b]) / np.linalg.norm(A_full[b]) < 1e-6
-        assert np.linalg.norm(Bu_red[b] - Bu_full[b]) / np.linalg.norm(Bu_full[b]) < 1e-12
 
 
 def test_gradcheck_three_step_rollout_in_contact(physics):
@@ -124,12 +115,12 @@ def test_flight_without_gravity_conserves_momentum():
     with dt (gravity would change P by m g T = 147 N s, ~3 |P0| here)."""
     drift = {}
     for dt in (0.005, 0.0025):
-        with Physics(dt=dt, workers=0, gravity_m_s2=0.0) as ph:
+        with Physics.tuned(Tuning(gravity_m_s2=0.0), dt=dt, workers=0) as ph:
             L = ph.skeleton.layout
             x = ph.skeleton.standing_x()
             x[L.base_xyz_q[2]] += 1.0
             x[L.nq:] = np.random.default_rng(3).normal(0.0, 1.0, L.nv)
-            plant = ph._local.plant
+            plant = ph.skeleton.plant  # momentum does not depend on gravity
             ctx = plant.CreateDefaultContext()
 
             def momentum(x):
@@ -146,11 +137,11 @@ def test_flight_without_gravity_conserves_momentum():
             drift[dt] = (np.linalg.norm(P - P0) / np.linalg.norm(P0),
                          np.linalg.norm(H - H0) / np.linalg.norm(H0))
             assert np.linalg.norm(xs[0, L.nq:].numpy() - x[L.nq:]) > 0.1  # the joints did move
-            # The ground still pushes back on a plant of its own (own geometry ids).
+            # The ground still pushes back on the zero-gravity plant (own geometry ids).
             _, f, _ = ph.step_with_contacts(torch.tensor(ph.skeleton.standing_x()[None]),
                                             torch.zeros(1, 15))
             assert f[0, :, 2].sum() > 0
-    for i in range(2):  # measured: P 1.49e-2 -> 7.5e-3, H 2.75e-3 -> 1.37e-3
+    for i in range(2):
         assert drift[0.005][i] < 0.02
         # first-order integration error: halving dt halves the drift
         assert drift[0.005][i] / drift[0.0025][i] == pytest.approx(2.0, abs=0.2)
@@ -190,10 +181,20 @@ def test_contact_forces_lie_in_friction_cone(physics):
     assert np.max(ratios[0]) > 0.79  # sliding happened, so the cone bound was exercised
 
 
+def test_public_constructor_takes_subject_dt_workers_only():
+    assert list(inspect.signature(Physics).parameters) == ["subject", "dt", "workers"]
+    with pytest.raises(ValueError, match="spin_ms must be >= 0"):
+        Tuning(spin_ms=-1.0)
+    with pytest.raises(ValueError, match="allocator must be one of"):
+        Tuning(allocator="jemalloc")
+    with pytest.raises(ValueError, match="workers must be None or >= 0"):
+        Physics(workers=-1)
+
+
 def test_one_and_three_processes_identical_and_no_orphans(physics):
     """This process and two workers share each batch, in chunks that follow the measured
     speeds: results equal the in-process ones bit for bit, also across allocators (this
-    process runs glibc's malloc, the workers mimalloc) and for any split."""
+    process runs glibc's malloc, the workers mimalloc)."""
     x, u = perturbed_standing(physics, 5, seed=5)
     us = np.random.default_rng(6).normal(0, 10, (5, 4, 15))
     with Physics(workers=3) as two:
@@ -202,8 +203,9 @@ def test_one_and_three_processes_identical_and_no_orphans(physics):
         assert two.allocator == "mimalloc"  # cmeel-mimalloc is a dependency on Linux
         for pid in pids:
             assert "libmimalloc" in Path(f"/proc/{pid}/maps").read_text()
-        for a, b in zip(physics.step_jacobians(x, u), two.step_jacobians(x, u)):
-            assert np.array_equal(a, b)
+        for _ in range(3):  # the split follows the measured speeds, which change from call to call
+            for a, b in zip(physics.step_jacobians(x, u), two.step_jacobians(x, u)):
+                assert np.array_equal(a, b)
         assert np.array_equal(physics.step(torch.tensor(x), torch.tensor(u)).numpy(),
                               two.step(torch.tensor(x), torch.tensor(u)).numpy())
         for r1, r2 in zip(physics.simulate(x, us), two.simulate(x, us)):
@@ -216,29 +218,45 @@ def test_one_and_three_processes_identical_and_no_orphans(physics):
             ph.step(ph.step(x0, ut), ut, t=1).square().sum().backward()
             grads.append((x0.grad, ut.grad))
         assert torch.equal(grads[0][0], grads[1][0]) and torch.equal(grads[0][1], grads[1][1])
-        for cost in ([1.0, 3.0, 0.5], [5.0, 1.0, 1.0]):  # uneven splits: 1 / 1 / 3, 1 / 2 / 2
-            two._cost = np.array(cost)
-            assert two._split(5).sum() == 5 and two._split(5).min() >= 1
-            for a, b in zip(physics.step_jacobians(x, u), two.step_jacobians(x, u)):
-                assert np.array_equal(a, b)
         L = physics.skeleton.layout
-        for b in (0, 3):  # in this process's chunk, and in a worker's
-            two._cost = np.ones(3)
+        # Three processes split 5 elements with at least one each: element 0 is always in this
+        # process's chunk, element 3 always in a worker's.
+        for b in (0, 3):
             with pytest.raises(DivergenceError, match=f"batch element {b}"):
                 bad = x.copy()
                 bad[b, L.nq + L.v_index("knee_flexion_r")] = np.nan
                 two.step(torch.tensor(bad), torch.tensor(u), t=2)
             two.step(torch.tensor(x), torch.tensor(u))  # still usable after a divergence
-    for pid in pids:
-        with pytest.raises(ProcessLookupError):
-            os.kill(pid, 0)
+    assert wait_gone(pids)
+
+
+def test_chunks_follow_speed_and_results_do_not_depend_on_them(physics):
+    """chunk_sizes: at least one element each, summing to B, more for the faster; and an
+    engine's results for a batch equal those of any contiguous chunks of it, bit for bit."""
+    assert list(chunk_sizes(5, np.ones(3))) == [2, 2, 1]
+    assert list(chunk_sizes(5, np.array([1.0, 3.0, 0.5]))) == [1, 1, 3]
+    assert list(chunk_sizes(5, np.array([5.0, 1.0, 1.0]))) == [1, 2, 2]
+    assert list(chunk_sizes(2, np.ones(3))) == [1, 1]
+    for B in range(1, 9):
+        sizes = chunk_sizes(B, np.random.default_rng(B).uniform(0.1, 10.0, 4))
+        assert sizes.sum() == B and sizes.min() >= 1 and len(sizes) == min(4, B)
+    x, u = perturbed_standing(physics, 5, seed=5)
+    engine = Engine()
+    whole = engine.jacobians(x, u, 0, True)
+    for sizes in ([1, 1, 3], [1, 2, 2], [4, 1]):
+        bounds = np.concatenate([[0], np.cumsum(sizes)])
+        parts = [engine.jacobians(x[lo:hi], u[lo:hi], 0, True, int(lo))
+                 for lo, hi in zip(bounds[:-1], bounds[1:])]
+        for k, a in enumerate(whole):
+            assert np.array_equal(a, np.concatenate([p[k] for p in parts]), equal_nan=True)
 
 
 def test_idle_workers_stop_polling(physics):
     """Workers poll for their next message for spin_ms, then block: an idle pool burns no CPU,
     and polling or not, the results are the same."""
     x, u = perturbed_standing(physics, 3, seed=3)
-    with Physics(workers=2, spin_ms=20.0) as ph, Physics(workers=2, spin_ms=0.0) as blocking:
+    with Physics.tuned(Tuning(spin_ms=20.0), workers=2) as ph, \
+            Physics.tuned(Tuning(spin_ms=0.0), workers=2) as blocking:
         for a, b in zip(ph.step_jacobians(x, u), blocking.step_jacobians(x, u)):
             assert np.array_equal(a, b)
         stat = Path(f"/proc/{ph.worker_pids[0]}/stat")
@@ -250,21 +268,19 @@ def test_idle_workers_stop_polling(physics):
 
         before = cpu_s()
         time.sleep(1.0)
-        assert cpu_s() - before < 0.2  # 20 ms of polling, then asleep (clock ticks of 10 ms)
-    with pytest.raises(ValueError, match="spin_s must be >= 0"):
-        Physics(workers=2, spin_ms=-1.0)
+        # At most 20 ms of polling, then asleep; a worker that kept polling would use a good
+        # part of the second (clock ticks of 10 ms), however busy the machine.
+        assert cpu_s() - before < 0.2
 
 
 def test_glibc_workers_equal_mimalloc_workers(physics):
     x, u = perturbed_standing(physics, 4, seed=11)
-    with Physics(workers=2, allocator="glibc") as plain, Physics(workers=2) as mim:
+    with Physics.tuned(Tuning(allocator="glibc"), workers=2) as plain, Physics(workers=2) as mim:
         assert plain.allocator == "glibc"
         for pid in plain.worker_pids:
             assert "libmimalloc" not in Path(f"/proc/{pid}/maps").read_text()
         for a, b in zip(plain.step_jacobians(x, u), mim.step_jacobians(x, u)):
             assert np.array_equal(a, b)
-    with pytest.raises(ValueError, match="allocator must be one of"):
-        Physics(workers=0, allocator="jemalloc")
 
 
 def test_divergence_names_step_and_element(physics):
@@ -302,8 +318,6 @@ def test_markers_equal_marker_kinematics_and_gradcheck(physics):
 
 
 def test_centre_of_mass_equals_drake_and_gradcheck(physics):
-    from gaitdrake.body.skeleton import center_of_mass
-
     sk = physics.skeleton
     rng = np.random.default_rng(8)
     q = np.tile(sk.standing_q(), (3, 1)) + rng.normal(0, 0.2, (3, 21))
@@ -318,8 +332,6 @@ def test_centre_of_mass_equals_drake_and_gradcheck(physics):
 def test_vertical_grf_from_the_centre_of_mass_equals_contact_forces(physics):
     """A 3 cm drop onto both feet with damped joints: the landing's peak is several body
     weights; the loss's COM estimate must follow the simulator's summed normal forces."""
-    from gaitdrake.vae.loss import vgrf_bw
-
     sk = physics.skeleton
     L = sk.layout
     x0 = sk.standing_x()
@@ -333,7 +345,7 @@ def test_vertical_grf_from_the_centre_of_mass_equals_contact_forces(physics):
     assert np.abs(est - fz[1:]).max() < 0.005 * fz.max()
 
 
-def wait_gone(pids, timeout=10.0):
+def wait_gone(pids, timeout=HANG_S):
     """True once none of pids exists (reaped or never a child of ours)."""
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -373,7 +385,7 @@ def test_workers_stop_on_garbage_collection_and_on_a_dead_worker():
     pids = ph.worker_pids
     x = np.tile(ph.skeleton.standing_x(), (3, 1))
     os.kill(pids[0], signal.SIGKILL)
-    ph._pool._procs[0].wait(timeout=10)  # dead (and reaped) before we write: the send fails
+    wait_dead(pids[0])  # dead before we write: the send fails
     with pytest.raises(RuntimeError, match="died unexpectedly"):
         ph.step_jacobians(x, np.zeros((3, 15)))
     assert wait_gone(pids)  # the surviving worker was shut down too
@@ -381,6 +393,11 @@ def test_workers_stop_on_garbage_collection_and_on_a_dead_worker():
         ph.step_jacobians(x, np.zeros((3, 15)))
     ph.close()
     ph.close()  # idempotent
+
+
+def wait_dead(pid):
+    """Block until child process pid has exited, leaving it for its owner to reap."""
+    os.waitid(os.P_PID, pid, os.WEXITED | os.WNOWAIT)
 
 
 def test_ctrl_c_leaves_no_worker_behind(tmp_path):
@@ -391,6 +408,8 @@ def test_ctrl_c_leaves_no_worker_behind(tmp_path):
         ph = Physics(workers=3)
         print(*ph.worker_pids, flush=True)
         x = torch.tensor(np.tile(ph.skeleton.standing_x(), (4, 1)), requires_grad=True)
+        ph.step(x, torch.zeros(4, 15))
+        print("stepping", flush=True)
         while True:
             ph.step(x, torch.zeros(4, 15))
     """))
@@ -400,9 +419,9 @@ def test_ctrl_c_leaves_no_worker_behind(tmp_path):
     try:
         pids = [int(p) for p in proc.stdout.readline().split()]
         assert len(pids) == 2
-        time.sleep(0.5)  # inside the stepping loop
+        assert proc.stdout.readline().strip() == "stepping"  # inside the stepping loop
         os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole group
-        assert proc.wait(timeout=30) != 0
+        assert proc.wait(timeout=HANG_S) != 0
         assert wait_gone(pids)
     finally:
         if proc.poll() is None:
@@ -436,7 +455,7 @@ def test_interpreter_exit_without_close_leaves_no_worker_behind(tmp_path):
     """))
     root = Path(__file__).resolve().parent.parent
     out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, cwd=root,
-                         timeout=60)
+                         timeout=HANG_S)
     assert out.returncode == 0, out.stderr
     pids = [int(p) for p in out.stdout.split()]
     assert len(pids) == 2 and wait_gone(pids)
@@ -448,10 +467,10 @@ def test_foot_on_foot_contact_is_not_a_ground_reaction(physics):
     x = sk.standing_x()
     x[L.base_xyz_q[2]] += 0.3  # off the ground
     x[L.q_index("hip_adduction_l")] = x[L.q_index("hip_adduction_r")] = 0.06  # feet overlap
-    eng = physics._local
-    eng.context.SetDiscreteState(x)
-    eng.port.FixValue(eng.context, np.zeros(15))
-    results = eng.plant.get_contact_results_output_port().Eval(eng.plant_context)
+    context = sk.diagram.CreateDefaultContext()
+    context.SetDiscreteState(x)
+    sk.diagram.get_input_port(0).FixValue(context, np.zeros(15))
+    results = sk.plant.get_contact_results_output_port().Eval(sk.plant.GetMyContextFromRoot(context))
     assert results.num_point_pair_contacts() >= 1  # Drake sees the feet touching
     _, f, p = physics.step_with_contacts(torch.tensor(x[None]), torch.zeros(1, 15))
     assert torch.all(f == 0) and torch.all(torch.isnan(p))

@@ -3,9 +3,12 @@ against Drake's AutoDiffXd: its rigid-body pieces one by one, and the whole Jaco
 near joint limits, in flight, at 5 and 20 ms, and where it must fall back."""
 import numpy as np
 import pytest
+from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
+from pydrake.multibody.tree import JacobianWrtVariable
 
-from gaitdrake.physics.engine import Engine
 from gaitdrake.body.skeleton import BASE_JOINT, Subject
+from gaitdrake.physics.engine import Engine
+from gaitdrake.physics.sap_ift import project_cones
 from gaitdrake.physics.tree_derivatives import TreeDerivatives, rpy_maps
 
 S = Subject()
@@ -24,14 +27,12 @@ def states(sk, B, seed, q_sd=0.0):
 
 @pytest.fixture(scope="module")
 def engines():
-    return {(s, dt): Engine(S.height_m, S.mass_kg, dt, 9.81, seeding=s)
+    return {(s, dt): Engine(S, dt, seeding=s)
             for s in ("implicit", "full") for dt in (0.005, 0.02)}
 
 
 def autodiff(engine, q, v=None):
     """Drake's AutoDiffXd plant context at q (seeded, 21 directions) and v (unseeded)."""
-    from pydrake.autodiffutils import InitializeAutoDiff
-
     v = np.zeros_like(q) if v is None else v
     ctx = engine.plant_ad.CreateDefaultContext()
     engine.plant_ad.SetPositionsAndVelocities(ctx, np.concatenate([
@@ -40,9 +41,6 @@ def autodiff(engine, q, v=None):
 
 
 def test_tree_derivatives_equal_autodiff(engines):
-    from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
-    from pydrake.multibody.tree import JacobianWrtVariable
-
     e = engines[("full", 0.005)]
     plant, ctx, pad = e.plant, e.kin_context, e.plant_ad
     tree = TreeDerivatives(plant, BASE_JOINT)
@@ -94,8 +92,6 @@ def test_tree_derivatives_equal_autodiff(engines):
 
 
 def test_rpy_maps_equal_drake(engines):
-    from pydrake.autodiffutils import ExtractGradient, InitializeAutoDiff
-
     e = engines[("full", 0.005)]
     x, _ = states(e.skeleton, 4, seed=1)
     L = e.layout
@@ -185,8 +181,6 @@ def test_foot_on_foot_contact_falls_back_to_autodiff(engines):
 def test_cone_projection_derivatives_equal_central_differences():
     """project_cones in each region (stiction, sliding, separation): γ against the closed form
     of the R-norm projection, ∂γ/∂y and ∂γ/∂μ̂ against central differences."""
-    from gaitdrake.physics.sap_ift import project_cones
-
     mu = np.full(3, 0.8)
     Rt, Rn = np.full(3, 2e-4), np.full(3, 2e-2)
     y = np.array([[10.0, -5.0, 40.0],      # stiction: ‖y_t‖ < μ y_n

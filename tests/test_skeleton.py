@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from gaitdrake.body import skeleton as S
+from gaitdrake.cli.demo import simulate_hold
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -103,8 +104,6 @@ def test_marker_jacobian_matches_central_differences(skeleton):
 
 
 def test_standing_pose_held_by_joint_pd_for_two_seconds(skeleton):
-    from gaitdrake.cli.demo import simulate_hold
-
     run = simulate_hold(skeleton, 2.0, kp=3000.0)
     L = skeleton.layout
     x = run["x"]
@@ -116,8 +115,6 @@ def test_standing_pose_held_by_joint_pd_for_two_seconds(skeleton):
 
 
 def test_passive_model_collapses(skeleton):
-    from gaitdrake.cli.demo import simulate_hold
-
     run = simulate_hold(skeleton, 1.5, kp=0.0)
     z = skeleton.layout.base_xyz_q[2]
     assert run["x"][0, z] - run["x"][-1, z] > 0.2  # without torques the body folds

@@ -18,9 +18,14 @@ import logging
 import math
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
+from pydrake.geometry import AddContactMaterial, HalfSpace, ProximityProperties
+from pydrake.math import RigidTransform
+from pydrake.multibody.parsing import Parser
+from pydrake.multibody.plant import AddMultibodyPlant, CoulombFriction, MultibodyPlantConfig
+from pydrake.multibody.tree import JacobianWrtVariable, JointIndex, RpyFloatingJoint
+from pydrake.systems.framework import DiagramBuilder
 
 from gaitdrake import resources
 from gaitdrake.io.markers import MARKERS, PELVIS_MARKERS  # noqa: F401 (part of the skeleton's API)
@@ -168,12 +173,6 @@ def add_skeleton(plant, subject: Subject, *, ground: bool = True):
     order with infinite effort limits: the policy bounds its torques itself (tanh), so the
     plant never clips and gradients stay exact.
     """
-    from pydrake.geometry import HalfSpace, ProximityProperties, AddContactMaterial
-    from pydrake.math import RigidTransform
-    from pydrake.multibody.parsing import Parser
-    from pydrake.multibody.plant import CoulombFriction
-    from pydrake.multibody.tree import RpyFloatingJoint
-
     parser = Parser(plant)
     (model,) = parser.AddModelsFromString(scaled_sdf(subject), "sdf")
     pelvis = plant.GetBodyByName("pelvis", model)
@@ -208,7 +207,8 @@ def make_layout(plant) -> StateLayout:
 
 @dataclass(frozen=True)
 class Skeleton:
-    """A finalized double plant (with its diagram) for one subject, plus what the model knows.
+    """A finalized double plant (with its diagram, from build_diagram) for one subject, plus
+    what the model knows.
 
     plant: MultibodyPlant[float] (discrete, SAP, time step `dt` in s).
     joint_lower/upper: [15] position limits (rad), JOINTS order. torque_limit: [15] (N m).
@@ -225,6 +225,7 @@ class Skeleton:
     torque_limit: np.ndarray
     marker_frames: tuple
     foot_spheres: tuple  # [8] FootSphere, FEET x FOOT_SPHERES order
+    gravity_m_s2: float = GRAVITY  # the plant's gravity (m/s², along −z)
 
     @property
     def mass_kg(self) -> float:
@@ -232,6 +233,7 @@ class Skeleton:
 
     @property
     def weight_n(self) -> float:
+        """Body weight under standard gravity (N), the unit of ground reaction forces in BW."""
         return self.subject.mass_kg * GRAVITY
 
     def standing_q(self, lean_deg: float = 2.0) -> np.ndarray:
@@ -270,8 +272,6 @@ class Skeleton:
     def damping_v(self) -> np.ndarray:
         """[21] viscous damping of each generalized velocity (N m s/rad or N s/m) from the SDF's
         joint dynamics (the plant applies it implicitly); 0 for the floating base."""
-        from pydrake.multibody.tree import JointIndex
-
         d = np.zeros(self.layout.nv)
         for i in range(self.plant.num_joints()):
             j = self.plant.get_joint(JointIndex(i))
@@ -284,38 +284,51 @@ class Skeleton:
         return np.concatenate([self.standing_q(), np.zeros(self.layout.nv)])
 
 
-@functools.lru_cache(maxsize=8)
-def load(subject: Subject = Subject(), dt: float = 0.005) -> Skeleton:
-    """Build (and cache) the double-precision skeleton plant for `subject` with time step dt (s)."""
-    from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
-    from pydrake.systems.framework import DiagramBuilder
+def build_diagram(dt: float, add_models, *, gravity_m_s2: float = GRAVITY,
+                  generalized_force_input: bool = False):
+    """The one builder of the simulated diagram: a discrete MultibodyPlant (time step dt in s,
+    SAP, point contact) and its SceneGraph, populated by add_models(plant) (e.g. add_skeleton),
+    gravity_m_s2 (m/s²) along −z, finalized, with the actuation exported as input port 0
+    (and, with generalized_force_input, the applied generalized force as port 1, for models
+    whose joints have no JointActuator). Returns (diagram, plant, scene_graph)."""
+    builder = DiagramBuilder()
+    config = MultibodyPlantConfig(time_step=dt, discrete_contact_approximation="sap",
+                                  contact_model="point", use_sampled_output_ports=False)
+    plant, scene_graph = AddMultibodyPlant(config, builder)
+    add_models(plant)
+    plant.mutable_gravity_field().set_gravity_vector([0.0, 0.0, -gravity_m_s2])
+    plant.Finalize()
+    builder.ExportInput(plant.get_actuation_input_port(), "actuation")
+    if generalized_force_input:
+        builder.ExportInput(plant.get_applied_generalized_force_input_port(), "tau")
+    return builder.Build(), plant, scene_graph
 
+
+def load(subject: Subject = Subject(), dt: float = 0.005, gravity_m_s2: float = GRAVITY) -> Skeleton:
+    """Build (and cache) the double-precision skeleton plant for `subject` with time step dt (s)
+    and gravity of gravity_m_s2 (m/s², along −z; tests of conservation laws set 0)."""
+    return _load(subject, float(dt), float(gravity_m_s2))
+
+
+@functools.lru_cache(maxsize=8)
+def _load(subject: Subject, dt: float, gravity_m_s2: float) -> Skeleton:
     if not (1e-4 <= dt <= 0.05):
         raise ValueError(f"time step dt={dt} s is outside 1e-4..0.05 s")
     # Drake warns once per plant that a rigid half space takes no part in deformable contact;
     # there is no deformable body here, so that line is noise for our users.
     logging.getLogger("drake").setLevel(logging.ERROR)
-    builder = DiagramBuilder()
-    config = MultibodyPlantConfig(time_step=dt, discrete_contact_approximation="sap",
-                                  contact_model="point", use_sampled_output_ports=False)
-    plant, scene_graph = AddMultibodyPlant(config, builder)
-    add_skeleton(plant, subject)
-    plant.Finalize()
-    builder.ExportInput(plant.get_actuation_input_port(), "actuation")
-    diagram = builder.Build()
-    layout = make_layout(plant)
+    diagram, plant, scene_graph = build_diagram(dt, lambda p: add_skeleton(p, subject),
+                                                gravity_m_s2=gravity_m_s2)
     joints = [plant.GetJointByName(n) for n in JOINTS]
     generic = [n.rsplit("_", 1)[0] if n.endswith(("_l", "_r")) else n for n in JOINTS]
     torque = np.array([TORQUE_LIMITS_NM[g] for g in generic]) * subject.mass_scale * subject.length_scale
-    frames = tuple(plant.GetFrameByName(m) for m in MARKERS)
-    spheres = _foot_spheres(plant, scene_graph)
     return Skeleton(
         subject=subject, dt=dt, diagram=diagram, plant=plant, scene_graph=scene_graph,
-        layout=layout,
+        layout=make_layout(plant),
         joint_lower=np.array([j.position_lower_limits()[0] for j in joints]),
         joint_upper=np.array([j.position_upper_limits()[0] for j in joints]),
-        torque_limit=torque, marker_frames=frames,
-        foot_spheres=spheres,
+        torque_limit=torque, marker_frames=tuple(plant.GetFrameByName(m) for m in MARKERS),
+        foot_spheres=find_foot_spheres(plant, scene_graph), gravity_m_s2=gravity_m_s2,
     )
 
 
@@ -331,7 +344,9 @@ class FootSphere:
     geometry_id: object
 
 
-def _foot_spheres(plant, scene_graph) -> tuple[FootSphere, ...]:
+def find_foot_spheres(plant, scene_graph) -> tuple[FootSphere, ...]:
+    """The [8] foot contact spheres of a finalized skeleton plant, FEET x FOOT_SPHERES order
+    (geometry ids are those of this plant's scene graph)."""
     inspector = scene_graph.model_inspector()
     out = []
     for side, body_name in FEET.items():
@@ -375,8 +390,6 @@ class MarkerKinematics:
 
         The Jacobian is w.r.t. q̇ (JacobianWrtVariable.kQDot), which is ∂p/∂q exactly.
         """
-        from pydrake.multibody.tree import JacobianWrtVariable
-
         self.plant.SetPositions(self.context, q)
         world = self.plant.world_frame()
         n = len(self.frames) + int(com)

@@ -3,6 +3,9 @@ from __future__ import annotations
 
 import json
 
+# The skeleton (Drake) is imported when the command runs, not when `gaitdrake` builds its
+# parser: every other subcommand would pay for it.
+
 
 def register(sub) -> None:
     p = sub.add_parser("model", help="the skeleton model")

@@ -6,27 +6,21 @@ vector-Jacobian product gᵀ[A, Bu] with A = ∂x_next/∂x, Bu = ∂x_next/∂u
 gradient is needed (otherwise the cheaper double path runs), and by default after the step has
 returned (pipelined, below).
 
-How the exact Jacobian is obtained (seeding, benchmarks/step.py for the costs):
-- "implicit" (default, gaitdrake.physics.sap_ift): Drake takes the step in double; the Jacobian then
-  follows from SAP's optimality conditions by the implicit function theorem, with SAP's contact
-  and joint-limit model reproduced and checked against Drake's own impulses every step.
-  AutoDiffXd differentiates only the inverse dynamics; the contact-Jacobian and mass-matrix
-  derivatives are closed-form (gaitdrake.physics.tree_derivatives). Equal to the fully seeded
-  AutoDiffXd Jacobian to ~1e-11; an element it does not model (two feet touching) falls back to
-  AutoDiffXd.
-- "symmetry": Drake's AutoDiffXd step for a whole chunk in one C++ call
-  (BatchEvalUniquePeriodicDiscreteUpdate), with the pelvis x, y and yaw columns derived from
-  the flat, isotropic ground's symmetries (gaitdrake.physics.engine.Engine._complete_jacobian; exact up
-  to SAP's solver tolerance). "reduced" also derives the torque columns; "full" seeds all 57
-  inputs (the naive baseline).
+How the exact Jacobian is obtained (benchmarks/step.py for the costs):
+- Drake takes the step in double; the Jacobian then follows from SAP's optimality conditions by
+  the implicit function theorem (gaitdrake.physics.sap_ift), with SAP's contact and joint-limit
+  model reproduced and checked against Drake's own impulses every step. AutoDiffXd
+  differentiates only the inverse dynamics; the contact-Jacobian and mass-matrix derivatives
+  are closed-form (gaitdrake.physics.tree_derivatives). It equals Drake's fully seeded
+  AutoDiffXd Jacobian (tests/test_sap_ift.py); an element it does not model (two feet touching)
+  falls back to that AutoDiffXd step.
 - The work is shared by this process and persistent worker processes
   (gaitdrake.physics.pool.WorkerPool), one process per core, the workers started with mimalloc
   preloaded (AutoDiffXd allocates per operation). Differentiable steps are pipelined
   (gaitdrake.physics.pipeline): this process takes the double steps and the workers compute their
   Jacobians meanwhile, which the backward pass collects (alone, this process computes them in
-  the backward pass, several steps per call). Other calls split the batch, this
-  process computing its share while the workers compute theirs (waiting idle instead, plus a
-  second worker's pipe round trip, cost a rollout ~15 % of its parallel speed-up).
+  the backward pass, several steps per call). Other calls split the batch, this process
+  computing its share while the workers compute theirs rather than waiting idle.
 
 Divergence (non-finite values, penetration > 5 cm, joint rates > 50 rad/s, pelvis speed
 > 20 m/s or pelvis angular speed > 50 rad/s) raises DivergenceError("step t, batch element b:
@@ -38,6 +32,7 @@ from __future__ import annotations
 
 import os
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -49,11 +44,11 @@ from gaitdrake.io.records import Rollout
 from gaitdrake.body.skeleton import GRAVITY, MARKERS, Subject, load
 
 
-# Pipelined, this process takes every double step (~0.4 of the ~1.2 ms an element's step and
-# Jacobian cost on one core), so a rollout takes at least B x 0.4 ms a step whatever the number
-# of workers; split in lock-step, ~1.2 ms x B / n + 1.3 ms / n + a reply. Up to 3 processes
-# the pipeline is ahead (measured on 2: 2.4-2.5 s against 3.0-3.6 s for a B = 16, T = 200
-# rollout); from 4 on, by this estimate, lock-step is.
+# Pipelined, this process takes every double step (about a third of an element's step and
+# Jacobian on one core), so a rollout takes at least B double steps a step whatever the number
+# of workers; split in lock-step, a step costs about (step + Jacobian) x B / n plus a reply.
+# By the per-element costs of benchmarks/step.py the pipeline is ahead up to 3 processes and
+# lock-step from 4 on.
 PIPELINE_MAX_PROCESSES = 3
 
 
@@ -62,7 +57,7 @@ class _LinearizedStep(torch.autograd.Function):
     its Jacobians A [B, 42, 42] and Bu [B, 42, 15]: backward is gᵀA, gᵀBu.
 
     The products run in numpy's single-threaded einsum: torch's batched matmul would wake its
-    intra-op thread pool, whose spinning threads took ~15 % of the cores from the workers."""
+    intra-op thread pool, whose spinning threads take cores from the workers."""
 
     @staticmethod
     def forward(ctx, x, u, x_next, A, Bu):
@@ -118,70 +113,151 @@ def _as_batch(a, width: int, name: str) -> np.ndarray:
     return np.ascontiguousarray(a)
 
 
+@dataclass(frozen=True)
+class Tuning:
+    """Settings of a Physics that only tests and benchmarks change (Physics.tuned); the defaults
+    are what Physics(subject, dt, workers) uses.
+
+    gravity_m_s2: magnitude of gravity along −z (m/s²; tests of conservation laws set 0). The
+    Physics's `skeleton` keeps standard gravity.
+    allocator: the worker processes' malloc, one of gaitdrake.physics.pool.ALLOCATORS
+    ("mimalloc" falls back to "glibc-tuned" when not installed); results are bit-identical
+    whichever it is.
+    spin_ms: how long (ms) this process and each worker poll for their next message before
+    blocking in a read (gaitdrake.physics.pool.SPIN_S); 0 blocks at once.
+    pipeline: True defers differentiable steps' Jacobians (gaitdrake.physics.pipeline): the
+    workers compute them meanwhile and this process in the backward pass (alone: this process in
+    the backward pass, several steps per call). False computes each step's Jacobian in its
+    forward pass, split over the processes. None: True up to PIPELINE_MAX_PROCESSES processes.
+    """
+
+    gravity_m_s2: float = GRAVITY
+    allocator: str = "mimalloc"
+    spin_ms: float = 1e3 * SPIN_S
+    pipeline: bool | None = None
+
+    def __post_init__(self):
+        check_allocator(self.allocator)
+        if not self.spin_ms >= 0:
+            raise ValueError(f"spin_ms must be >= 0 (ms), got {self.spin_ms}")
+
+
+def chunk_sizes(B: int, cost: np.ndarray) -> np.ndarray:
+    """Sizes [min(len(cost), B)] of contiguous chunks of a batch of B elements, summing to B,
+    in proportion to each process's speed 1 / cost (cost: seconds per element of each process,
+    this one first), at least one element each."""
+    n = min(len(cost), B)
+    share = (1.0 / cost[:n]) / (1.0 / cost[:n]).sum() * B
+    sizes = np.maximum(np.floor(share).astype(int), 1)
+    while sizes.sum() > B:
+        sizes[np.argmax(sizes)] -= 1
+    while sizes.sum() < B:
+        sizes[np.argmax(share - sizes)] += 1
+    return sizes
+
+
 class Physics:
     """Drake discrete SAP plant of one subject as torch ops (float64).
 
     subject, dt (s): the simulated body and time step. workers: how many processes share the
     work, this one and workers − 1 worker processes (None = one per core; 0 or 1 = this
     process alone, no subprocesses); a batch that is split goes in proportion to each
-    process's measured speed (see pipeline for differentiable steps). gravity_m_s2: magnitude
-    of gravity along −z (default Drake's 9.81; tests of conservation laws set 0). seeding: how the exact Jacobian is
-    obtained, "implicit" (default: implicit function theorem on SAP's optimality conditions),
-    "symmetry" (AutoDiffXd, pelvis x, y, yaw columns from the ground's symmetries), "reduced"
-    (also the torque columns derived) or "full" (AutoDiffXd seeded on all 57 inputs, the naive
-    baseline); see the module docstring and gaitdrake.physics.engine.Engine.
-    threads: C++ threads per process for the AutoDiffXd batch (BatchEvalUniquePeriodicDiscreteUpdate).
-    allocator: the worker processes' malloc, "mimalloc" (default; falls back to "glibc-tuned"
-    when not installed), "glibc-tuned" or "glibc" (gaitdrake.physics.pool.ALLOCATORS; `self.allocator`
-    tells which is in use, "in-process" without workers: then it is the process's own).
-    Results are bit-identical whichever it is. spin_ms: how long (ms) this process and each
-    worker poll for their next message before blocking in a read (gaitdrake.physics.pool.SPIN_S: an
-    idle core's vCPU halts, and waking it slowed a 2-process step by up to ~10 %); 0 blocks at
-    once. pipeline: with seeding "implicit", differentiable steps return after the double step
-    and their Jacobians are computed later (gaitdrake.physics.pipeline; True): by the workers meanwhile
-    and by this process in the backward pass, or by this process alone in the backward pass,
-    several steps per call. False computes each step's Jacobian in its forward pass, split
-    over the processes. None (default): True up to PIPELINE_MAX_PROCESSES processes. A failure
-    while computing a pipelined Jacobian (e.g. a dead worker) is raised by the backward pass.
-    `skeleton` is the double-precision skeleton (gaitdrake.body.skeleton.load(subject, dt)); it always
-    has standard gravity.
+    process's measured speed. Differentiable steps return after the double step and their
+    Jacobians are computed meanwhile by the workers, or in the backward pass (up to
+    PIPELINE_MAX_PROCESSES processes; beyond, each step's Jacobian is split over the processes
+    in its forward pass). A failure while computing a deferred Jacobian (e.g. a dead worker) is
+    raised by the backward pass. Physics.tuned(Tuning(...), ...) builds one with the settings
+    only tests and benchmarks change.
+    `skeleton` is the double-precision skeleton (gaitdrake.body.skeleton.load(subject, dt)),
+    with standard gravity.
     Use as a context manager or call close(); workers also stop at garbage collection and exit.
     An interrupt (Ctrl-C) or a dead worker stops the whole pool: later calls raise RuntimeError,
     make a new Physics. A DivergenceError leaves the pool usable.
     """
 
-    def __init__(self, subject: Subject = Subject(), dt: float = 0.005, workers: int | None = None,
-                 *, gravity_m_s2: float = GRAVITY, seeding: str = "implicit", threads: int = 1,
-                 allocator: str = "mimalloc", spin_ms: float = 1e3 * SPIN_S,
-                 pipeline: bool | None = None):
-        self.skeleton = load(subject, dt)
-        self.subject, self.dt = subject, dt
+    def __init__(self, subject: Subject = Subject(), dt: float = 0.005, workers: int | None = None):
+        self._start(subject, dt, workers, Tuning())
+
+    @classmethod
+    def tuned(cls, tuning: Tuning, subject: Subject = Subject(), dt: float = 0.005,
+              workers: int | None = None) -> "Physics":
+        """A Physics(subject, dt, workers) with the test and benchmark settings `tuning`."""
+        physics = cls.__new__(cls)
+        physics._start(subject, dt, workers, tuning)
+        return physics
+
+    def _start(self, subject: Subject, dt: float, workers: int | None, tuning: Tuning) -> None:
         n = (os.cpu_count() or 1) if workers is None else int(workers)
         if n < 0:
             raise ValueError(f"workers must be None or >= 0, got {workers}")
-        check_allocator(allocator)  # also when in-process, where no pool would check it
-        args = (subject.height_m, subject.mass_kg, dt, float(gravity_m_s2), seeding, int(threads))
+        self._skeleton = load(subject, dt)
+        self._subject, self._dt = subject, dt
+        args = (subject, dt, float(tuning.gravity_m_s2))
         self._local = Engine(*args)  # in-process: markers, its share of the batch, or all of it
         # n processes share a batch: this one and n - 1 workers (the caller would only wait).
-        self._pool = WorkerPool(n - 1, args, allocator, 1e-3 * spin_ms) if n > 1 else None
-        self.allocator = self._pool.allocator if self._pool is not None else "in-process"
-        self.workers = n if n > 1 else 1
+        self._pool = (WorkerPool(n - 1, args, tuning.allocator, 1e-3 * tuning.spin_ms)
+                      if n > 1 else None)
+        self._allocator = self._pool.allocator if self._pool is not None else "in-process"
+        self._workers = n if n > 1 else 1
         # Seconds per batch element of each process (this one first), smoothed: the batch is
         # split in proportion to speed, e.g. when this process's malloc is slower than the
         # workers' mimalloc. Results do not depend on the split.
-        self._cost = np.ones(self.workers)
+        self._cost = np.ones(self._workers)
+        pipeline = tuning.pipeline
         if pipeline is None:
-            pipeline = self.workers <= PIPELINE_MAX_PROCESSES
-        self._pipeline = (JacobianPipeline(self._pool, self._local)
-                          if pipeline and seeding == "implicit" else None)
+            pipeline = self._workers <= PIPELINE_MAX_PROCESSES
+        self._pipeline = JacobianPipeline(self._pool, self._local) if pipeline else None
         self._closed = False
 
-    # ------------------------------------------------------------------ lifecycle
+    # ------------------------------------------------------------------ read-only views
+    @property
+    def subject(self) -> Subject:
+        return self._subject
+
+    @property
+    def dt(self) -> float:
+        """Time step (s)."""
+        return self._dt
+
+    @property
+    def skeleton(self):
+        """The gaitdrake.body.skeleton.Skeleton of subject and dt (standard gravity)."""
+        return self._skeleton
+
+    @property
+    def workers(self) -> int:
+        """Processes sharing the work, this one included (1 when in-process)."""
+        return self._workers
+
+    @property
+    def allocator(self) -> str:
+        """The worker processes' malloc (gaitdrake.physics.pool.ALLOCATORS), "in-process" without
+        workers (then it is the process's own)."""
+        return self._allocator
+
     @property
     def worker_pids(self) -> list[int]:
-        """PIDs of the worker processes ([] when in-process)."""
+        """PIDs of the worker processes ([] when in-process or closed)."""
         return list(self._pool.pids) if self._pool is not None else []
 
+    @property
+    def pipelined(self) -> bool:
+        """Whether differentiable steps defer their Jacobians (gaitdrake.physics.pipeline)."""
+        return self._pipeline is not None
+
+    def stats(self) -> dict[str, int]:
+        """Counts of the deferred Jacobians (all 0 when not pipelined): batch elements computed
+        by this process ("computed_here") and by the workers ("computed_by_workers"), steps
+        whose Jacobians are queued or in flight ("pending"), and entries kept beyond those
+        ("retained": computed but not yet used by a backward pass, or replies of dropped jobs
+        still to come)."""
+        p = self._pipeline
+        if p is None:
+            return {"computed_here": 0, "computed_by_workers": 0, "pending": 0, "retained": 0}
+        return {"computed_here": p.stats["local"], "computed_by_workers": p.stats["workers"],
+                "pending": p.pending, "retained": p.retained}
+
+    # ------------------------------------------------------------------ lifecycle
     def close(self) -> None:
         """Stop the worker processes (idempotent)."""
         if self._pool is not None:
@@ -215,7 +291,7 @@ class Physics:
             return getattr(self._local, method)(x, u, *args, 0)
         if self._pipeline is not None:
             self._pipeline.drain()  # the pipes must be free of pipelined replies
-        bounds = np.concatenate([[0], np.cumsum(self._split(B))])
+        bounds = np.concatenate([[0], np.cumsum(chunk_sizes(B, self._cost))])
         chunks = [(x[lo:hi], u[lo:hi], *args, int(lo)) for lo, hi in zip(bounds[:-1], bounds[1:])]
         start = time.perf_counter()
         parts = self._pool.map(method, chunks[1:],
@@ -229,18 +305,6 @@ class Physics:
         if isinstance(parts[0], tuple):
             return tuple(np.concatenate([p[i] for p in parts]) for i in range(len(parts[0])))
         return np.concatenate(parts)
-
-    def _split(self, B: int) -> np.ndarray:
-        """Chunk sizes [min(workers, B)] summing to B, in proportion to each process's speed
-        (this one first), at least one element each."""
-        n = min(self.workers, B)
-        share = (1.0 / self._cost[:n]) / (1.0 / self._cost[:n]).sum() * B
-        sizes = np.maximum(np.floor(share).astype(int), 1)
-        while sizes.sum() > B:
-            sizes[np.argmax(sizes)] -= 1
-        while sizes.sum() < B:
-            sizes[np.argmax(share - sizes)] += 1
-        return sizes
 
     def _tensors(self, x, u):
         x = torch.as_tensor(x, dtype=torch.float64)
@@ -256,9 +320,9 @@ class Physics:
     def step(self, x: torch.Tensor, u: torch.Tensor, *, t: int = 0) -> torch.Tensor:
         """x: [B, 42] state, u: [B, 15] torques (N m) -> x_next [B, 42] (float64).
 
-        Differentiable: backward is the exact VJP from AutoDiffXd Jacobians (computed in forward
-        only when grad is needed; the gradient-free double path otherwise; the two agree to
-        ~1e-13). Inputs of another float dtype are cast to float64. Raises DivergenceError
+        Differentiable: backward is the exact VJP gᵀ[A, Bu] (the Jacobians are computed only
+        when grad is needed; the gradient-free double path otherwise, whose x_next agrees to
+        rounding). Inputs of another float dtype are cast to float64. Raises DivergenceError
         naming step t and element b."""
         return self._step(x, u, t, contacts=False)
 

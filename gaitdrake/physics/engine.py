@@ -1,11 +1,11 @@
 """The Drake side of the physics bridge: a per-process `Engine` (one subject's plant, its
 double and AutoDiffXd diagrams and contexts) that steps batches and computes their Jacobians.
 
-This module imports neither torch nor (at import time) pydrake, so worker processes start fast.
-An `Engine` owns one double diagram and one AutoDiffXd diagram of the skeleton (plant + scene
-graph, actuation exported as input port 0) and their contexts, built once and reused; every
-batch element is computed by the same code whatever the batch, so results are bit-identical
-for any split over worker processes (gaitdrake.physics.pool).
+This module does not import torch: worker processes (gaitdrake.physics.pool) load only Drake.
+An `Engine` owns the double diagram of the skeleton (gaitdrake.body.skeleton.build_diagram:
+plant + scene graph, actuation as input port 0), its AutoDiffXd copy and their contexts, built
+once and reused; every batch element is computed by the same code whatever the batch, so
+results are bit-identical for any split over worker processes.
 
 Divergence bounds (all checked on every next state; finiteness and the speed bounds also on the
 input state x, finiteness on the torques u):
@@ -22,87 +22,54 @@ from __future__ import annotations
 import gc
 
 import numpy as np
+from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
+from pydrake.common import Parallelism
+from pydrake.systems.analysis import BatchEvalUniquePeriodicDiscreteUpdate
 
+from gaitdrake.body.skeleton import GRAVITY, MarkerKinematics, Subject, load
 from gaitdrake.errors import DivergenceError
+from gaitdrake.physics.sap_ift import SapImplicitJacobian
 
 MAX_PENETRATION_M = 0.05
 MAX_JOINT_RATE_RAD_S = 50.0
 MAX_PELVIS_SPEED_M_S = 20.0
 MAX_PELVIS_RATE_RAD_S = 50.0
-SEEDINGS = ("implicit", "reduced", "symmetry", "full")
-
-
-def build_diagram(subject, dt: float, gravity_m_s2: float):
-    """A fresh double diagram like `skeleton.load`'s, with gravity (m/s², along −z) set.
-
-    Returns (diagram, plant, scene_graph)."""
-    from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
-    from pydrake.systems.framework import DiagramBuilder
-
-    from gaitdrake.body.skeleton import add_skeleton
-
-    builder = DiagramBuilder()
-    config = MultibodyPlantConfig(time_step=dt, discrete_contact_approximation="sap",
-                                  contact_model="point", use_sampled_output_ports=False)
-    plant, scene_graph = AddMultibodyPlant(config, builder)
-    add_skeleton(plant, subject)
-    plant.mutable_gravity_field().set_gravity_vector([0.0, 0.0, -gravity_m_s2])
-    plant.Finalize()
-    builder.ExportInput(plant.get_actuation_input_port(), "actuation")
-    return builder.Build(), plant, scene_graph
+SEEDINGS = ("implicit", "full")
 
 
 class Engine:
-    """One process's Drake plant(s) and contexts for a subject; not thread-safe.
+    """One process's Drake plant and contexts for a subject; not thread-safe.
 
-    seeding: how the exact Jacobian is obtained:
+    subject, dt (s): the body and time step; gravity_m_s2: magnitude of gravity along −z
+    (m/s²). seeding: how the exact Jacobian is obtained:
         "implicit" (default) the double step, then the implicit function theorem on SAP's
-                   optimality conditions (gaitdrake.physics.sap_ift); AutoDiffXd ("full") for the
-                   elements it does not model.
-        "symmetry" AutoDiffXd seeded on all but pelvis x, y, yaw (54 directions); those three
-                   columns follow from the ground's symmetries (see `_complete_jacobian`).
-        "reduced"  also leaves u unseeded (39 directions) and derives the u columns from the
-                   v columns (u and v enter SAP only through v*). Equally exact (1e-14), but
-                   no cheaper: the AutoDiffXd step saves ~0.5 ms, ∂(Cv)/∂v costs ~0.35 ms.
-        "full"     seeded on all 42 + 15 inputs (the naive baseline).
-    threads: C++ threads of BatchEvalUniquePeriodicDiscreteUpdate for the AutoDiffXd batch
-    (not used by "implicit", whose AutoDiffXd work is per element).
+                   optimality conditions (gaitdrake.physics.sap_ift); AutoDiffXd ("full") for
+                   the elements it does not model.
+        "full"     Drake's AutoDiffXd step seeded on all 42 + 15 inputs: the reference the
+                   implicit Jacobian is tested and benchmarked against.
     """
 
-    def __init__(self, height_m: float, mass_kg: float, dt: float, gravity_m_s2: float,
-                 seeding: str = "implicit", threads: int = 1):
-        from gaitdrake.body.skeleton import GRAVITY, MarkerKinematics, Subject, _foot_spheres, load, make_layout
-
+    def __init__(self, subject: Subject = Subject(), dt: float = 0.005,
+                 gravity_m_s2: float = GRAVITY, seeding: str = "implicit"):
         if seeding not in SEEDINGS:
             raise ValueError(f"seeding must be one of {SEEDINGS}, not {seeding!r}")
-        subject = Subject(height_m, mass_kg)
-        self.skeleton = load(subject, dt)
-        if gravity_m_s2 == GRAVITY:
-            self.diagram, self.plant = self.skeleton.diagram, self.skeleton.plant
-            scene_graph = self.skeleton.scene_graph
-        else:
-            self.diagram, self.plant, scene_graph = build_diagram(subject, dt, gravity_m_s2)
-        # Geometry ids are unique per scene graph: a plant of our own has its own spheres.
-        self.scene_graph = scene_graph
-        self.foot_spheres = _foot_spheres(self.plant, scene_graph)
-        self.layout = make_layout(self.plant)
+        # Geometry ids are unique per scene graph: the spheres are those of this plant.
+        self.skeleton = sk = load(subject, dt, gravity_m_s2)
+        self.diagram, self.plant, self.scene_graph = sk.diagram, sk.plant, sk.scene_graph
+        self.foot_spheres, self.layout = sk.foot_spheres, sk.layout
         self.dt = dt
         self.seeding = seeding
-        self.threads = threads
         self.context = self.diagram.CreateDefaultContext()
         self.plant_context = self.plant.GetMyContextFromRoot(self.context)
         self.port = self.diagram.get_input_port(0)
         self.kin_context = self.plant.CreateDefaultContext()
-        self._mk = MarkerKinematics(self.skeleton)  # markers of the standard-gravity skeleton
+        self._mk = MarkerKinematics(sk)
         self.diagram_ad = self.diagram.ToAutoDiffXd()
         self.context_ad = self.diagram_ad.CreateDefaultContext()
         self.port.FixValue(self.context, np.zeros(self.layout.nu))
         self._setup_contacts()
-        self._setup_seeding()
-        self.implicit = None
-        if seeding == "implicit":
-            from gaitdrake.physics.sap_ift import SapImplicitJacobian
-            self.implicit = SapImplicitJacobian(self)
+        self._setup_autodiff()
+        self.implicit = SapImplicitJacobian(self) if seeding == "implicit" else None
 
     # ----------------------------------------------------------------- set-up
     def _setup_contacts(self):
@@ -118,31 +85,14 @@ class Engine:
         self.joint_v = L.joint_v
         self.base_w_v, self.base_v_v = L.base_w_v, L.base_v_v
 
-    def _setup_seeding(self):
-        from pydrake.autodiffutils import InitializeAutoDiff  # noqa: F401 (fails early if absent)
-
+    def _setup_autodiff(self):
         L = self.layout
-        nz = L.nx + L.nu
-        derived = [L.base_xyz_q[0], L.base_xyz_q[1], L.base_rpy_q[2]]
-        if self.seeding in ("full", "implicit"):
-            self.seeded = np.arange(nz)
-        elif self.seeding == "symmetry":
-            self.seeded = np.setdiff1d(np.arange(nz), derived)
-        else:
-            self.seeded = np.setdiff1d(np.arange(L.nx), derived)
-        self.seed_matrix = np.eye(nz)[:, self.seeded]  # [57, k]
+        self.seed_matrix = np.eye(L.nx + L.nu)  # [57, 57]: every input seeded
         self.actuation = self.plant.MakeActuationMatrix()  # [21, 15] B: τ = B u
         for system in self.diagram_ad.GetSystems():
             if system.get_name() == self.plant.get_name():
                 self.plant_ad = system
         self.plant_ad_context = self.plant_ad.CreateDefaultContext()
-        # K: the infinitesimal yaw rotation acting on v (world-frame ω and pelvis velocity).
-        ez = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
-        self.K = np.zeros((L.nv, L.nv))
-        self.K_w = np.zeros((L.nv, L.nv))
-        self.K[np.ix_(L.base_w_v, L.base_w_v)] = ez
-        self.K[np.ix_(L.base_v_v, L.base_v_v)] = ez
-        self.K_w[np.ix_(L.base_w_v, L.base_w_v)] = ez
 
     # ----------------------------------------------------------------- checks
     def check_inputs(self, x: np.ndarray, u: np.ndarray, t: int, offset: int):
@@ -268,21 +218,14 @@ class Engine:
         """x [B, 42], u [B, 15] -> x_next [B, 42], A = ∂x_next/∂x [B, 42, 42],
         Bu = ∂x_next/∂u [B, 42, 15] (+ contact force/point [B, 8, 3] when `contacts`)."""
         L = self.layout
-        B = x.shape[0]
         force = point = None
         if self.implicit is not None:
             x_next, force, point, ground_only = self.forward(x, u, t, offset)
             J = self.implicit_jacobians(x, u, x_next, force, point, ground_only, t, offset)
         else:
             self.check_inputs(x, u, t, offset)
-            x_next, G = self._autodiff_columns(x, u, t, offset)
-            if self.seeding == "full":
-                J = G  # every column computed
-            else:
-                J = np.empty((B, L.nx, L.nx + L.nu))
-                for b in range(B):
-                    J[b] = self._complete_jacobian(x[b], x_next[b], G[b])
-            for b in range(B):
+            x_next, J = self._autodiff_jacobians(x, u, t, offset)
+            for b in range(x.shape[0]):
                 self.check_next(x_next[b], t, b + offset)
         out = (x_next, J[:, :, :L.nx].copy(), J[:, :, L.nx:].copy())
         if contacts:
@@ -325,7 +268,7 @@ class Engine:
         impulses = [{s: force[b, s] * self.dt for s in np.flatnonzero(touching[b])}
                     if ground_only[b] else None for b in range(B)]
         gc_was_enabled = gc.isenabled()
-        gc.disable()  # as in _autodiff_columns: the AutoDiffXd objects form no cycles
+        gc.disable()  # as in _autodiff_jacobians: the AutoDiffXd objects form no cycles
         try:
             G, ok = self.implicit.columns(x, u, x_next, impulses)
         finally:
@@ -336,38 +279,31 @@ class Engine:
             steps = np.broadcast_to(t, (B,))
             where = offset + np.arange(B) if np.ndim(offset) == 0 else offset
             for b in todo:
-                _, G[b:b + 1] = self._autodiff_columns(x[b:b + 1], u[b:b + 1], int(steps[b]),
+                _, G[b:b + 1] = self._autodiff_jacobians(x[b:b + 1], u[b:b + 1], int(steps[b]),
                                                        int(where[b]))
         return G
 
-    def _autodiff_columns(self, x, u, t, offset):
-        """x [B, 42], u [B, 15] -> x_next [B, 42], seeded columns G [B, 42, k] from one
-        AutoDiffXd batch (Drake's BatchEvalUniquePeriodicDiscreteUpdate)."""
-        from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
-        from pydrake.common import Parallelism
-        from pydrake.systems.analysis import BatchEvalUniquePeriodicDiscreteUpdate
-
+    def _autodiff_jacobians(self, x, u, t, offset):
+        """x [B, 42], u [B, 15] -> x_next [B, 42], ∂x_next/∂[x, u] [B, 42, 57] from one
+        fully seeded AutoDiffXd batch (Drake's BatchEvalUniquePeriodicDiscreteUpdate)."""
         L = self.layout
         B = x.shape[0]
         z = np.concatenate([x, u], axis=1)
         x_next = np.empty_like(x)
-        G = np.empty((B, L.nx, len(self.seeded)))
-        # Thousands of short-lived AutoDiffXd objects would trigger full garbage collections
-        # (measured ~5 % of the step in a process holding torch); none of them forms a cycle.
+        G = np.empty((B, L.nx, z.shape[1]))
+        # Thousands of short-lived AutoDiffXd objects would trigger full garbage collections,
+        # costly in a process holding torch's many objects; none of them forms a cycle.
         gc_was_enabled = gc.isenabled()
         gc.disable()
         try:
             z_ad = np.empty((z.shape[1], B), dtype=object)
             for b in range(B):
                 z_ad[:, b] = InitializeAutoDiff(z[b][:, None], self.seed_matrix)[:, 0]
-                if self.seeding == "reduced":
-                    # Empty, not zero, derivative vectors: Drake's AutoDiffXd then skips them.
-                    z_ad[L.nx:, b] = InitializeAutoDiff(u[b][:, None], np.zeros((L.nu, 0)))[:, 0]
             try:
                 r = BatchEvalUniquePeriodicDiscreteUpdate(
                     self.diagram_ad, self.context_ad, np.zeros((1, B)),
                     np.asfortranarray(z_ad[:L.nx]), np.asfortranarray(z_ad[L.nx:]),
-                    parallelize=Parallelism(self.threads))
+                    parallelize=Parallelism(1))
             except RuntimeError as e:
                 # Batch evaluation does not say which element failed: the double path may.
                 self.step(x, u, t, False, offset)
@@ -381,53 +317,6 @@ class Engine:
             if gc_was_enabled:
                 gc.enable()
         return x_next, G
-
-    def _complete_jacobian(self, x, x_next, G):
-        """x, x_next [42]; G [42, k] seeded columns -> ∂x_next/∂[x, u] [42, 57].
-
-        Pelvis x, y, yaw: the flat, isotropic ground makes v_next = f(q, v, u) invariant to
-        pelvis x, y: ∂v_next/∂(x, y) = 0, and equivariant to yaw about world z:
-        f(R q, R v) = R f(q, v) for the world-frame base velocities, so
-        ∂v_next/∂yaw = K v_next − (∂v_next/∂v) K v.
-        Torques ("reduced"): SAP solves for v_next given the free-motion velocity v*, defined by
-        (M + dt D)(v* − v) = dt (B u − C(q, v) v − D v + τ_g(q)), and u and v enter only through
-        v*. Hence ∂v_next/∂u = (∂v_next/∂v)(∂v*/∂v)⁻¹ ∂v*/∂u
-                             = dt (∂v_next/∂v)(M − dt ∂(Cv)/∂v)⁻¹ B.
-        q rows: SAP's update q_next = q + dt N(q) v_next, with N(q) K_w = −∂N/∂yaw on the RPY
-        block (N(p, y + δ) = N(p, y) Rz(−δ))."""
-        L = self.layout
-        nq, nx = L.nq, L.nx
-        J = np.zeros((nx, nx + L.nu))
-        J[:, self.seeded] = G
-        plant, ctx = self.plant, self.kin_context
-        plant.SetPositionsAndVelocities(ctx, x)
-        ix, iy = L.base_xyz_q[0], L.base_xyz_q[1]
-        iyaw = L.base_rpy_q[2]
-        J[ix, ix] = J[iy, iy] = 1.0
-        v, v_next = x[nq:], x_next[nq:]
-        dv_dv = J[nq:, nq:nx]
-        dv_dyaw = self.K @ v_next - dv_dv @ (self.K @ v)
-        J[nq:, iyaw] = dv_dyaw
-        J[:nq, iyaw] = self.dt * plant.MapVelocityToQDot(ctx, dv_dyaw - self.K_w @ v_next)
-        J[iyaw, iyaw] += 1.0
-        if self.seeding == "reduced":
-            M = plant.CalcMassMatrix(ctx)
-            dv_du = self.dt * dv_dv @ np.linalg.solve(M - self.dt * self._coriolis_jacobian(x),
-                                                      self.actuation)
-            J[nq:, nx:] = dv_du
-            J[:nq, nx:] = self.dt * (plant.MakeVelocityToQDotMap(ctx) @ dv_du)
-        return J
-
-    def _coriolis_jacobian(self, x: np.ndarray) -> np.ndarray:
-        """x [42] -> ∂(C(q, v) v)/∂v [21, 21], by AutoDiffXd on v only (q carries no
-        derivatives, so this costs about as much as a double evaluation)."""
-        from pydrake.autodiffutils import ExtractGradient, InitializeAutoDiff
-
-        nq = self.layout.nq
-        x_ad = np.concatenate([InitializeAutoDiff(x[:nq][:, None], np.zeros((nq, 0)))[:, 0],
-                               InitializeAutoDiff(x[nq:][:, None])[:, 0]])
-        self.plant_ad.SetPositionsAndVelocities(self.plant_ad_context, x_ad)
-        return ExtractGradient(self.plant_ad.CalcBiasTerm(self.plant_ad_context))
 
     def markers(self, q: np.ndarray, jacobian: bool, com: bool = False):
         """q [B, 21] -> p_WM [B, 20, 3] (m) (+ ∂p_WM/∂q [B, 20, 3, 21]); with com, the centre

@@ -1,13 +1,12 @@
 """Pipelined step Jacobians: a rollout runs ahead on double steps while the worker processes
 compute the exact Jacobians of the steps already taken; the backward pass collects them.
 
-Why: a differentiable step's value needs only Drake's double step (~0.4 ms per element); its
-Jacobian (the implicit function theorem on SAP's optimality conditions, ~0.8 ms per element
-plus ~1.3 ms per call) is needed only by the backward pass. Split step by step over processes
-(gaitdrake.physics.bridge.Physics(pipeline=False)), every step waits for the slower of the processes
-and then for a reply: on this noisy 2-core VM such rollouts took 1.17-1.5x as long as
-pipelined ones, side by side (benchmarks/step.py). Pipelined, nobody waits for anybody until
-the backward pass:
+Why: a differentiable step's value needs only Drake's double step, about a third of the cost
+of step and Jacobian; its Jacobian (the implicit function theorem on SAP's optimality
+conditions, with a fixed cost per call) is needed only by the backward pass. Split step by
+step over processes (gaitdrake.physics.bridge.Tuning(pipeline=False)), every step waits for the
+slower of the processes and then for a reply (benchmarks/step.py compares the two).
+Pipelined, nobody waits for anybody until the backward pass:
   - this process takes every double step (the rollout's critical path) and queues a job per
     step: its x, u and what the double step found (x_next, contact forces and points);
   - each worker is kept `depth` batches ahead, the oldest queued jobs first, several steps per
@@ -29,10 +28,8 @@ import numpy as np
 from gaitdrake.errors import DivergenceError
 
 # Elements per batch, sent to a worker or computed here in the backward pass (2 steps of a
-# B = 16 rollout): larger batches spread the ~1.2 ms per call; smaller ones let this process
-# service the workers sooner. In one process a B = 16, T = 200 rollout + backward took 4.60 /
-# 4.45 s with batches of 16 / 32 elements against 4.81 s computing each step's Jacobian in
-# its forward pass (three alternating runs each).
+# B = 16 rollout): larger batches spread the fixed cost of a call; smaller ones let this process
+# service the workers sooner.
 BATCH_ELEMENTS = 32
 DEPTH = 2  # batches in flight per worker: one computing, one waiting in its pipe
 
@@ -74,7 +71,7 @@ class JacobianPipeline:
         self._dropped: set[int] = set()                      # in flight, reply to discard
         self._discards: list[int] = []                       # from Ticket.__del__, reaped later
         self._next_id = 0
-        # Elements computed by this process and by the workers (for tests and benchmarks).
+        # Elements computed by this process and by the workers (Physics.stats()).
         self.stats = {"local": 0, "workers": 0}
 
     # ------------------------------------------------------------------ public
@@ -134,6 +131,14 @@ class JacobianPipeline:
     def pending(self) -> int:
         """Jobs queued or in flight."""
         return len(self._queued) + sum(len(b) for sent in self._sent for b in sent)
+
+    @property
+    def retained(self) -> int:
+        """Entries kept beyond the pending jobs: Jacobians computed but not yet taken by their
+        tickets, and in-flight jobs whose replies are to be discarded. 0 once every ticket has
+        been used or dropped and drain() has run."""
+        self._reap()
+        return len(self._done) + len(self._dropped)
 
     # ------------------------------------------------------------------ internals
     def _reap(self) -> None:

@@ -1,6 +1,7 @@
 """Worker processes for the physics bridge: a persistent pool, one `Engine` per process.
 
-This module imports neither torch nor (at import time) pydrake, so worker processes start fast.
+This module imports neither torch nor (at import time) pydrake: a worker process imports it
+first and reports any failure to build its Engine (an import error included) to the parent.
 A `WorkerPool` runs one gaitdrake.physics.engine.Engine per worker process (fresh interpreters talking
 pickles over pipes) and is handed contiguous chunks of the batch; every batch element is
 computed by exactly the same code whatever the chunking, so results are bit-identical for any
@@ -8,14 +9,19 @@ number of workers.
 """
 from __future__ import annotations
 
+import fcntl
 import gc
+import json
 import os
 import select
 import signal
 import subprocess
+import sys
 import time
 import traceback
 import weakref
+from importlib import metadata
+from multiprocessing.connection import Connection
 
 from gaitdrake.errors import DivergenceError
 
@@ -27,23 +33,17 @@ _WORKER_CODE = ("import sys, json; sys.path[:0] = json.loads(sys.argv[1]); "
                 "from gaitdrake.physics.pool import _serve; _serve(int(sys.argv[2]), int(sys.argv[3]))")
 
 
-# AutoDiffXd allocates a derivative vector for nearly every scalar operation: malloc, free and
-# the copies between them were ~25 % of a step's samples in perf. Workers are fresh processes, so
-# their allocator can be chosen at start (never a computed value changes: a test checks results
-# are bit-identical):
-#   "mimalloc"     LD_PRELOAD of mimalloc (wheel cmeel-mimalloc). CPU per element of a
-#                  1-worker Jacobian call (B = 48, 25-40 interleaved rounds, 2 cores): 3.49 /
-#                  4.52 / 5.15 ms for mimalloc / glibc-tuned / glibc in one run, 3.79 / 4.22 /
-#                  4.27 ms in another; with 2 workers (B = 16) 4.47 against 5.09 ms; a B = 16,
-#                  T = 100 rollout + backward with 2 workers 0.905x the wall time of glibc-tuned.
-#                  Falls back to "glibc-tuned" when the library is not installed or the
-#                  platform has no LD_PRELOAD. Freed memory is kept for reuse
-#                  (MIMALLOC_PURGE_DELAY=-1, unless set): with mimalloc's default (purge after
-#                  10 ms) the implicit Jacobian's numpy temporaries page-faulted back in
-#                  whenever other work ran between two steps, 2.02 against 1.51 ms per element
-#                  in benchmarks/step.py's interleaved rounds.
+# AutoDiffXd allocates a derivative vector for nearly every scalar operation, so malloc and free
+# are a large share of a step. Workers are fresh processes, so their allocator can be chosen at
+# start (never a computed value changes: a test checks results are bit-identical); the costs
+# are measured by benchmarks/step.py (allocator_cpu_saving_vs_glibc):
+#   "mimalloc"     LD_PRELOAD of mimalloc (wheel cmeel-mimalloc), the fastest. Falls back to
+#                  "glibc-tuned" when the library is not installed or the platform has no
+#                  LD_PRELOAD. Freed memory is kept for reuse (MIMALLOC_PURGE_DELAY=-1, unless
+#                  set): with mimalloc's default purge the implicit Jacobian's numpy temporaries
+#                  page-fault back in whenever other work runs between two steps.
 #   "glibc-tuned"  glibc with a deeper per-thread cache (MALLOC_TUNABLE; glibc keeps only 7 free
-#                  blocks per size class by default): +6 MB per worker.
+#                  blocks per size class by default), a few MB more per worker.
 #   "glibc"        plain glibc: the environment without our MALLOC_TUNABLE or mimalloc.
 # An in-process Physics uses whatever allocator its process was started with.
 MALLOC_TUNABLE = "glibc.malloc.tcache_count=65535"
@@ -59,9 +59,6 @@ def check_allocator(allocator: str) -> str:
 
 def mimalloc_library() -> str | None:
     """Path of libmimalloc.so from the cmeel-mimalloc wheel, or None when it is not installed."""
-    import sys
-    from importlib import metadata
-
     if not sys.platform.startswith("linux"):
         return None
     try:
@@ -77,7 +74,7 @@ def mimalloc_library() -> str | None:
 def worker_environment(allocator: str = "mimalloc") -> tuple[dict, str]:
     """(environment, allocator actually used) for worker processes: ours plus the allocator's
     settings (see ALLOCATORS), and single-threaded BLAS/OpenMP (a worker is one core's worth of
-    work; idle BLAS threads spin, 2.9 % of an in-process step's samples in perf)."""
+    work, and idle BLAS threads spin)."""
     check_allocator(allocator)
     env = dict(os.environ)
     for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -103,31 +100,25 @@ def worker_environment(allocator: str = "mimalloc") -> tuple[dict, str]:
 
 # A reply (a chunk's Jacobians, ~150 KB for 8 elements) larger than the pipe (64 KB by default)
 # would hold the worker in its write until the parent, still computing its own share, reads.
-# A pipe as large as Linux allows unprivileged (1 MB) takes it in one write: measured, the
-# worker's send then returns 0.2 ms after its compute, the parent has the reply 0.4-0.5 ms
-# after it (pickling 0.12 ms, the write 0.08 ms, the read and unpickling).
+# A pipe as large as Linux allows unprivileged (1 MB) takes it in one write, and the worker is
+# free as soon as it has pickled its reply.
 PIPE_BYTES = 1 << 20
 
 
 def _widen_pipe(fd: int) -> None:
     """Grow pipe fd's buffer to PIPE_BYTES where the platform allows it (else leave it)."""
-    import fcntl
-
     try:
         fcntl.fcntl(fd, getattr(fcntl, "F_SETPIPE_SZ", 1031), PIPE_BYTES)
     except (OSError, ValueError):  # not Linux, or over /proc/sys/fs/pipe-max-size
         pass
 
 
-# Blocking in read() lets an idle core halt; under a hypervisor (KVM here) waking the halted
-# vCPU, and computing on its cooled caches, cost a 2-process step up to ~10 %: in lock-step
-# B = 16 Jacobian calls (0.5 ms apart) the reply arrived 14.5-15.2 ms after the request with
-# blocking reads and 12.7-13.4 ms with polling first, three alternating runs each; rollouts
-# gained less on this noisy machine (B = 16 + backward: 3.07 against 3.14 s over eight T = 200
-# runs, 0.89 against 0.96 s over 20 alternating T = 50 runs). So each side polls
-# for its next message for up to SPIN_S before it blocks: between the steps of a rollout the
-# worker waits well under 1 ms; in longer pauses (a backward pass, an optimizer step) it then
-# blocks, after SPIN_S of spent CPU. Polling yields the core to any other runnable process.
+# Blocking in read() lets an idle core halt; under a hypervisor waking the halted vCPU, and
+# computing on its cooled caches, slows the next step (benchmarks/step.py's "*_blocking"
+# figures). So each side polls for its next message for up to SPIN_S before it blocks: between
+# the steps of a rollout the worker waits well under 1 ms; in longer pauses (a backward pass,
+# an optimizer step) it then blocks, after SPIN_S of spent CPU. Polling yields the core to any
+# other runnable process.
 SPIN_S = 0.005
 
 
@@ -151,12 +142,12 @@ def _poll_then_wait(poller, seconds: float) -> None:
 def _serve(read_fd: int, write_fd: int):
     """Worker process main loop: build an Engine, then answer (method, args) until told to stop
     (None) or until the parent is gone (end of file on the pipe)."""
-    from multiprocessing.connection import Connection
-
     # Ctrl-C reaches the whole process group: the parent handles it and shuts us down.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     inbox, outbox = Connection(read_fd, writable=False), Connection(write_fd, readable=False)
     try:
+        # Imported here, not at module level: a failure (pydrake missing or broken) is then
+        # reported to the parent like any other construction error.
         from gaitdrake.physics.engine import Engine
 
         engine_args, spin_s = inbox.recv()
@@ -238,10 +229,6 @@ class WorkerPool:
 
     def __init__(self, n: int, engine_args: tuple, allocator: str = "mimalloc",
                  spin_s: float = SPIN_S):
-        import json
-        import sys
-        from multiprocessing.connection import Connection
-
         if not spin_s >= 0:
             raise ValueError(f"spin_s must be >= 0 (s), got {spin_s}")
         self.spin_s = float(spin_s)

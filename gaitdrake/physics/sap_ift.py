@@ -29,16 +29,18 @@ Every derivative of these, R's through w(q) included, enters ∂F/∂q. AutoDiff
 for the inverse dynamics M(q) a + C(q, v) v (seeded on the 18 q it depends on and the 21 v);
 the contact Jacobians' and diag(M)'s q-derivatives are closed-form (gaitdrake.physics.tree_derivatives),
 N(q)'s too (tree_derivatives.rpy_maps). All Drake calls are per element; the rest is numpy
-batched over the elements (a call has ~1.3 ms of fixed cost, so larger batches pay less).
+batched over the elements (a call has a fixed cost, so larger batches pay less per element).
 
-Tested against Drake's fully seeded AutoDiffXd step (tests/test_sap_ift.py: equal to 1e-9 in
-contact, at joint limits and in flight, at dt = 5 and 20 ms; ~1e-11 measured).
+Tested against Drake's fully seeded AutoDiffXd step (tests/test_sap_ift.py: in contact, at
+joint limits and in flight, at dt = 5 and 20 ms).
 """
 from __future__ import annotations
 
 import math
 
 import numpy as np
+from pydrake.autodiffutils import AutoDiffXd, ExtractGradient, InitializeAutoDiff
+from pydrake.multibody.tree import JointIndex, MultibodyForces_
 
 from gaitdrake.body.skeleton import BASE_JOINT
 from gaitdrake.physics.tree_derivatives import TreeDerivatives, rpy_maps
@@ -49,7 +51,8 @@ LIMIT_BETA = 0.1          # SapDriver::AddLimitConstraints: near-rigid parameter
 LIMIT_STIFFNESS = 1.0e12  # ... stiffness (N m/rad), dissipation time scale = dt
 LIMIT_WINDOW = 2.0        # ... window factor
 GAMMA_RTOL = 1e-8         # our γ against Drake's reported impulses
-RESIDUAL_RTOL = 1e-4      # the momentum residual at Drake's v, relative (measured <= 9e-7 in rollouts)
+RESIDUAL_RTOL = 1e-4      # the momentum residual at Drake's v, relative: far above SAP's
+                          # solver tolerance, far below any constraint left out of the model
 
 
 def _material(inspector, gid, name: str, default=None):
@@ -102,9 +105,6 @@ class SapImplicitJacobian:
     """
 
     def __init__(self, engine):
-        from pydrake.autodiffutils import AutoDiffXd
-        from pydrake.multibody.tree import JointIndex, MultibodyForces_
-
         e = self.engine = engine
         L = e.layout
         self.nq, self.nv, self.nu = L.nq, L.nv, L.nu
@@ -112,12 +112,8 @@ class SapImplicitJacobian:
         plant = e.plant
         self.damping = e.skeleton.damping_v()
         self.actuation = e.actuation
-        # The Jacobian has every column computed (none derived from the ground's symmetries as
-        # with seeding "symmetry": those hold only to SAP's solver tolerance, 3.7e-6 relative
-        # at dt = 20 ms). The inverse dynamics do not depend on the pelvis position at all, so
-        # AutoDiffXd is seeded on the other 18 q and the 21 v.
-        if not np.array_equal(np.arange(L.nx + L.nu), e.seeded):
-            raise ValueError("SapImplicitJacobian needs all of the engine's columns seeded")
+        # The inverse dynamics do not depend on the pelvis position at all, so AutoDiffXd is
+        # seeded on the other 18 q and the 21 v.
         self.nq_seeded = np.setdiff1d(np.arange(L.nq), L.base_xyz_q)
         k = len(self.nq_seeded) + L.nv
         seed = np.zeros((L.nx, k))
@@ -167,8 +163,6 @@ class SapImplicitJacobian:
     def _autodiff_inverse_dynamics(self, x: np.ndarray, a: np.ndarray, out: np.ndarray):
         """out [21, 42] = ∂ID/∂[q, v] of the inverse dynamics M(q) a + C(q, v) v at x [42] and
         vdot = a [21], by AutoDiffXd (no force elements; the pelvis-position columns are 0)."""
-        from pydrake.autodiffutils import ExtractGradient, InitializeAutoDiff
-
         pad, cad = self.pad, self.cad
         pad.SetPositionsAndVelocities(cad, InitializeAutoDiff(x[:, None], self.seed)[:, 0])
         a_ad = InitializeAutoDiff(a[:, None], self.no_seed)[:, 0]

@@ -2,8 +2,8 @@
 Jacobians and the mass matrix diagonal, in double precision.
 
 The implicit-function Jacobian of a SAP step (gaitdrake.physics.sap_ift) needs ∂J/∂q of each contact
-Jacobian and ∂diag(M)/∂q (through SAP's Delassus estimate). AutoDiffXd gives both, at ~0.12 ms
-per contact and ~0.8 ms for the mass matrix; here they follow from rigid-body motion alone:
+Jacobian and ∂diag(M)/∂q (through SAP's Delassus estimate). AutoDiffXd gives both, but at the
+cost of a derivative vector per scalar operation; here they follow from rigid-body motion alone:
 
 Every coordinate q_k moves the bodies of its subtree (all bodies for the floating base) rigidly:
     revolute joint k: a rotation about its world axis â_k through its origin o_k,
@@ -18,14 +18,17 @@ M_dd = Σ_b∈sub(d) [u_dᵀ X_b u_d + m_b ‖u_d × (c_b − o_d)‖²] (X_b th
 about its centre of mass c_b, world) gives ∂M_dd/∂q; M_dd is unchanged by any motion that
 carries the axis of d with its subtree.
 
-Checked against Drake's AutoDiffXd to 1e-12 (tests/test_physics.py).
+Checked against Drake's AutoDiffXd (tests/test_sap_ift.py).
 """
 from __future__ import annotations
 
 import numpy as np
+from pydrake.multibody.tree import BodyIndex, JointIndex
+
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a × b over the last axis, broadcast (np.cross costs ~15 µs of axis shuffling a call)."""
+    """a × b over the last axis, broadcast (np.cross's axis handling dominates on these small
+    arrays)."""
     a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
     b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
     return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
@@ -64,22 +67,32 @@ class TreeDerivatives:
     update(poses, N_rpy) sets the configurations of a batch; the other methods use them."""
 
     def __init__(self, plant, base_joint_name: str):
-        from pydrake.multibody.tree import BodyIndex, JointIndex
-
         self.plant = plant
         nq, nv = plant.num_positions(), plant.num_velocities()
         if nq != nv:
             raise ValueError("TreeDerivatives needs as many positions as velocities")
         self.n = nv
         self.bodies = [plant.get_body(BodyIndex(i)) for i in range(1, plant.num_bodies())]
-        index = {b.index(): i for i, b in enumerate(self.bodies)}
-        nb = len(self.bodies)
-        parent = {}
-        self.revolute = []  # (q index, v index, child body i, X_BM of its child frame, axis_M)
+        self.index = {b.index(): i for i, b in enumerate(self.bodies)}
+        parent = self._read_joints(base_joint_name)
+        self._motion_masks(parent)
+        si = [b.CalcSpatialInertiaInBodyFrame(plant.CreateDefaultContext()) for b in self.bodies]
+        self.mass = np.array([s.get_mass() for s in si])
+        self.com_B = np.array([s.get_com() for s in si])
+        self.I_com_B = np.array([s.Shift(s.get_com()).CalcRotationalInertia().CopyToFullMatrix3()
+                                 for s in si])
+        self._per_call_constants()
+
+    def _read_joints(self, base_joint_name: str) -> dict[int, int]:
+        """self.pelvis and self.revolute, (q index, v index, child body i, X_BM of its child
+        frame, axis_M) per revolute joint; returns each child body's parent body (indices
+        into self.bodies)."""
+        plant, index = self.plant, self.index
         base = plant.GetJointByName(base_joint_name)
         if base.position_start() != 0 or base.velocity_start() != 0:
             raise ValueError("the floating base must come first in q and v")
         self.pelvis = index[base.child_body().index()]
+        parent, self.revolute = {}, []
         for j in (plant.get_joint(JointIndex(i)) for i in range(plant.num_joints())):
             if j.index() == base.index():
                 continue
@@ -90,6 +103,12 @@ class TreeDerivatives:
             self.revolute.append((j.position_start(), j.velocity_start(), c,
                                   j.frame_on_child().GetFixedPoseInBodyFrame(),
                                   np.asarray(j.revolute_axis(), dtype=float)))
+        return parent
+
+    def _motion_masks(self, parent: dict[int, int]) -> None:
+        """Which coordinate moves which body, axis and point (self.moved, axis_moves,
+        point_moves, is_rot_v) and the nonzero pattern of ∂M_dd/∂q_k (self.mass_pairs)."""
+        nv, nb = self.n, len(self.bodies)
         # moved[k, b]: coordinate k (q or v, same index) moves body b.
         moved = np.zeros((nv, nb), dtype=bool)
         moved[:6] = True
@@ -124,12 +143,10 @@ class TreeDerivatives:
         # point_moves[k, d]: q_k moves the origin o_d of dof d (the pelvis origin for the base).
         self.point_moves = self.axis_moves.copy()
         self.point_moves[3:6, 0:3] = True
-        si = [b.CalcSpatialInertiaInBodyFrame(plant.CreateDefaultContext()) for b in self.bodies]
-        self.mass = np.array([s.get_mass() for s in si])
-        self.com_B = np.array([s.get_com() for s in si])
-        self.I_com_B = np.array([s.Shift(s.get_com()).CalcRotationalInertia().CopyToFullMatrix3()
-                                 for s in si])
-        self.index = index
+
+    def _per_call_constants(self) -> None:
+        """Constants of update, chains, contact_jacobians and mass_diagonal_derivative."""
+        nv, moved, nb = self.n, self.moved, len(self.bodies)
         self._base_u = np.concatenate([np.eye(3), np.eye(3)])
         self._trans_dir = np.zeros((nv, 3))  # the direction of each translational coordinate
         self._trans_dir[3:6] = np.eye(3)
@@ -142,9 +159,8 @@ class TreeDerivatives:
         self._rev_child = np.array([c for _, _, c, _, _ in self.revolute])
         self._rev_axis_B = np.array([X.rotation().matrix() @ ax for _, _, _, X, ax in self.revolute])
         self._rev_p_B = np.array([X.translation() for _, _, _, X, _ in self.revolute])
-        # Per-call constants of contact_jacobians and mass_diagonal_derivative: q_k turns the
-        # axis of d (k rotational and carrying d's axis); which bodies each coordinate moves,
-        # and the mass it moves.
+        # q_k turns the axis of d (k rotational and carrying d's axis); which bodies each
+        # coordinate moves, and the mass it moves.
         self._axis_turns = self.axis_moves & self.is_rot_v[:, None]
         self._moved_f = moved.astype(float)
         self._subtree_mass = self._moved_f @ self.mass
@@ -256,8 +272,8 @@ class TreeDerivatives:
 
 class JacobianDerivative:
     """∂J/∂q of c point Jacobians, ∂J[c, :, d]/∂q_k = on[c, d] (∂u_d × r_cd + u_d × ∂p_c − u_d × ∂o_d),
-    kept in factors: the three products the implicit Jacobian needs are contracted directly
-    (forming the [c, 3, m, m] tensor costs ~4x more). Arrays (d, k over one body's chain of m
+    kept in factors: the three products the implicit Jacobian needs are contracted directly,
+    cheaper than forming the [c, 3, m, m] tensor. Arrays (d, k over one body's chain of m
     coordinates): du, u_do [c, k, d, 3], u, r [c, d, 3], dpT [c, k, 3], on [c, d]."""
 
     def __init__(self, du, u_do, u, r, dpT, on):
