@@ -4,11 +4,15 @@ The known truth is a rollout of the physics itself: a PD-driven squat-and-lift m
 standing pose, torques well inside the limits, so an exact fit exists (zero marker error).
 """
 import dataclasses
+import importlib
 import json
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from pydrake.autodiffutils import ExtractGradient, ExtractValue, InitializeAutoDiff
 
 from gaitdrake.body import scaling
 from gaitdrake.body.skeleton import MARKERS
@@ -341,3 +345,53 @@ def test_track_best_keeps_the_start_that_fits_best(physics, truth):
         np.testing.assert_array_equal(res.rollout.u, singles[int(np.argmin(rmse_cm))].rollout.u)
     with pytest.raises(ConfigError, match="no configs"):
         track_best(trial, [], physics=physics)
+
+
+# ------------------------------------------- studies/multiple_shooting.py (a rejected method)
+
+STUDIES = str(Path(__file__).resolve().parent.parent / "studies")
+
+
+def _study():
+    if STUDIES not in sys.path:
+        sys.path.insert(0, STUDIES)
+    return importlib.import_module("multiple_shooting")
+
+
+def test_multiple_shooting_defect_gradient_matches_finite_differences(physics, truth):
+    """The defect constraint's AutoDiffXd gradient (from Physics.step_jacobians) against central
+    differences of its double evaluation, through a non-identity input gradient."""
+    defect = _study().defect_function(physics)
+    z = np.concatenate([truth.x[5], truth.u[5], truth.x[6] + 1e-3])
+    G = np.random.default_rng(2).normal(size=(z.size, 4))  # z = z0 + G s, seeded on s
+    out = defect(InitializeAutoDiff(z, G).ravel())
+    value = ExtractValue(out).ravel()
+    np.testing.assert_allclose(value, defect(z), atol=1e-14)
+    # x_{k+1} enters with weight 1 (q) / dt (v): a known truth for the constant part
+    dt = physics.skeleton.dt
+    np.testing.assert_allclose(value - defect(np.concatenate([z[:57], truth.x[6]])),
+                               np.concatenate([np.full(21, 1e-3), np.full(21, 1e-3 * dt)]),
+                               atol=1e-12)
+    eps = 1e-6
+    fd = np.stack([(defect(z + eps * G[:, j]) - defect(z - eps * G[:, j])) / (2 * eps)
+                   for j in range(G.shape[1])], axis=1)
+    np.testing.assert_allclose(ExtractGradient(out), fd, atol=1e-6 * np.abs(fd).max())
+
+
+def test_multiple_shooting_improves_a_short_window(physics, truth):
+    """SNOPT on the defect-constrained program, 4 steps from a perturbed start: the tracked
+    (re-simulated) markers end closer to the data than the warm start's."""
+    steps = 4
+    config = TR.TrackConfig(fit_scaling=False, kp=0.0, iterations=3, window=steps, overlap=0)
+    markers = truth.markers[:steps + 1]
+    mask = np.ones(markers.shape[:2], bool)
+    guess = perturbed_guess(truth, 0.01)[:steps + 1]
+    u_init = TR.pd_warm_start(physics, guess[0], guess, config.kp)
+    X, U, _ = _study().multiple_shooting_window(physics, config, guess[0], u_init, markers, mask,
+                                                np.arange(len(MARKERS)))
+
+    def rmse(x):
+        return TR.marker_rmse(physics.markers(torch.from_numpy(x[:, :21])).numpy(), markers, mask)
+
+    assert rmse(X) < 0.5 * rmse(physics.simulate(guess[:1], u_init[None])[0].x)
+    np.testing.assert_allclose(physics.simulate(X[:1], U[None])[0].x, X, atol=1e-12)

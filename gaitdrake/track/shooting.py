@@ -302,7 +302,7 @@ def track_shooting(physics, p_WM: np.ndarray, mask: np.ndarray, marker_names,
     converged = converged if refined is None else refined
     u = U[skip:skip + n]
     meas, mask = meas[skip:skip + n + 1], mask[skip:skip + n + 1]
-    rollout, rmse, scale = finish(physics, X[skip], u, meas, mask, marker_names, scaler, {})
+    rollout, rmse, scale = finish(physics, X[skip], u, meas, mask, marker_names, scaler)
     pd_x = physics.simulate(x_ik[0][None], u_pd[:skip + n][None])[0].x[skip:]
     init_rmse = marker_rmse(_scaled(physics, pd_x, idx, meas, mask, scaler)[0], meas, mask)
     return TrackResult(rollout=rollout, marker_rmse_m=rmse, converged=bool(converged),
@@ -326,7 +326,7 @@ def _scaled(physics, x: np.ndarray, idx, meas, mask, scaler):
     return x_hat.numpy(), tuple(np.asarray(v, dtype=np.float64).copy() for v in abg)
 
 
-def finish(physics, x0: np.ndarray, u: np.ndarray, meas, mask, marker_names, scaler, meta):
+def finish(physics, x0: np.ndarray, u: np.ndarray, meas, mask, marker_names, scaler):
     """Re-simulate (x0 [42], u [T, 15]) from scratch and build the tracked Rollout.
 
     Re-simulating guarantees the returned trajectory is exactly what the physics produces from
@@ -343,7 +343,7 @@ def finish(physics, x0: np.ndarray, u: np.ndarray, meas, mask, marker_names, sca
     rollout = Rollout(x=ro.x, u=ro.u, contact_force=ro.contact_force,
                       contact_point=ro.contact_point, markers=x_hat, dt=sk.dt,
                       height_m=sk.subject.height_m, mass_kg=sk.subject.mass_kg,
-                      marker_names=tuple(marker_names), measured=measured, meta=dict(meta))
+                      marker_names=tuple(marker_names), measured=measured, meta={})
     return rollout, marker_rmse(x_hat, meas, mask), abg
 
 
