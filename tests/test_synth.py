@@ -8,6 +8,7 @@ import pytest
 
 from gaitdrake.data import synth as Y
 from gaitdrake.data.cycles import detect_cycles
+from gaitdrake.io.plates import MIN_COP_FORCE_N
 from gaitdrake.body.skeleton import FEET, MARKERS, MarkerKinematics, Subject, load
 
 SMALL = Y.SynthSubject("Small", 1.52, 52.0, asymmetry=-0.08, style_seed=11)
@@ -227,10 +228,18 @@ def test_generate_corpus_writes_c3d_that_reads_back(tmp_path):
     back = mocap.read_trial(paths[0])
     assert back.subject == item["subject"].name and back.marker_names == MARKERS
     assert np.array_equal(back.mask, truth.mask)
-    assert np.allclose(back.p_WM[back.mask], truth.p_WM[truth.mask], atol=1e-5)  # float32 mm
+    # C3D stores float32 mm: one rounding, at most eps32 / 2 of the largest coordinate
+    err = np.abs(back.p_WM[back.mask] - truth.p_WM[truth.mask]).max()
+    assert err <= np.finfo(np.float32).eps * np.abs(truth.p_WM[truth.mask]).max()
     assert len(back.events) == len(truth.events)
     assert back.force_plates is not None and back.force_plates.grf.shape[0] == 2
-    assert np.allclose(back.force_plates.grf, truth.force_plates.grf, atol=0.5)
+    # the reader zeroes unloaded samples (|Fz| under MIN_COP_FORCE_N); a band of 0.5 N around
+    # the threshold is left out, where float32 storage may move a sample across it
+    g, fz = back.force_plates.grf, np.abs(truth.force_plates.grf[..., 2])
+    loaded, unloaded = fz >= MIN_COP_FORCE_N + 0.5, fz < MIN_COP_FORCE_N - 0.5
+    assert loaded.any() and unloaded.any()
+    assert np.allclose(g[loaded], truth.force_plates.grf[loaded], atol=0.5)
+    assert np.all(g[unloaded] == 0.0)
 
 
 def test_synthetic_trial_through_prepare_and_datasets(walks):
