@@ -70,6 +70,9 @@ def test_inspect_text(capsys, good_c3d):
     assert rc == 0, err
     assert "240 frames at 100 Hz" in out and "LTHI 5.0%" in out and "force plates: 1" in out
     assert "vertical lab +Z, forward lab +X; overground" in out
+    assert "protocol: Vicon Plug-in-Gait (lower or full body) (20 mapped, 0 derived, 0 missing)" in out
+    # 700 N on an 80 kg subject: 700 / (80 * 9.81) = 0.89 body weights
+    assert "plate 1: peak vertical force 700 N = 0.89 body weights" in out
 
 
 def test_inspect_options_reach_the_reader(capsys, good_c3d):

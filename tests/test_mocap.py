@@ -14,6 +14,8 @@ from gaitdrake.io.c3d import write_c3d
 from gaitdrake.io.trc import write_trc
 from gaitdrake.data.inspect import inspect
 from gaitdrake.errors import DataError
+from gaitdrake.io.events import event_times, parse_event
+from gaitdrake.io.protocols import builtin_protocols
 from gaitdrake.io.records import ForcePlates, GaitEvent, Trial
 from gaitdrake.body.skeleton import MARKERS, MarkerKinematics
 
@@ -106,12 +108,15 @@ def test_c3d_metres_file_reads_identically(tmp_path, walk):
 
 
 def raw_c3d(path, labels, xyz_mm, rate=RATE, params=(), analogs=None, analog_rate=None,
-            analog_params=None):
+            analog_params=None, int_params=()):
     """A C3D written directly with ezc3d (independent of gaitdrake's writer).
 
-    xyz_mm: [T, N, 3]; params: (group, name, value) triples; analogs: [A, Ta] physical values.
+    xyz_mm: [T, N, 3]; params: (group, name, value) triples (ezc3d stores numbers as FLOAT);
+    int_params: (group, name, value) triples stored as INT, as the C3D spec types them;
+    analogs: [A, Ta] physical values.
     """
     import ezc3d
+    from ezc3d import ezc3d as swig
 
     c = ezc3d.c3d()
     T, N, _ = xyz_mm.shape
@@ -128,6 +133,11 @@ def raw_c3d(path, labels, xyz_mm, rate=RATE, params=(), analogs=None, analog_rat
         c["data"]["analogs"] = analogs[None]
     for g, n, v in params:
         c.add_parameter(g, n, v)
+    for g, n, v in int_params:
+        a = np.asarray(v, dtype=np.int64)
+        prm = swig.Parameter(n, "")
+        prm.set(swig.VecInt([int(x) for x in a.reshape(-1, order="F")]), list(a.shape))
+        c["parameters"].add_parameter(g, prm)
     c.write(str(path))
     return path
 
@@ -508,3 +518,224 @@ def test_type4_plate_calibration_matrix(tmp_path, walk):
     ref = ezc3d.c3d(f, extract_forceplat_data=True)["data"]["platform"][0]
     np.testing.assert_allclose(fp.grf[0], -ref["force"].T, atol=1e-3)
     np.testing.assert_allclose(fp.cop[0], ref["center_of_pressure"].T / 1000.0, atol=1e-6)
+
+
+# ----------------------------------------------------------------------------- what real files do
+
+
+def test_event_labels_synonyms_and_sides():
+    """Sides from CONTEXTS or, without them, from the label; the synonyms labs use."""
+    cases = {("", "LHS"): ("l", "foot_strike"), ("", "RTO"): ("r", "foot_off"),
+             ("", "Left Foot Strike"): ("l", "foot_strike"), ("", "FS_R"): ("r", "foot_strike"),
+             ("Left", "Foot Strike1"): ("l", "foot_strike"), ("Right", "Foot Strike 2"): ("r", "foot_strike"),
+             ("Right", "Heel Strike"): ("r", "foot_strike"), ("L", "IC"): ("l", "foot_strike"),
+             ("Left", "Toe Off"): ("l", "foot_off"), ("", "R_FO"): ("r", "foot_off"),
+             ("General", "Foot Strike"): (None, "foot_strike"), ("Left", "Event"): ("l", None),
+             ("", "Right-HS"): ("r", "foot_strike"), ("", "LTO"): ("l", "foot_off")}
+    for (ctx, label), want in cases.items():
+        assert parse_event(ctx, label) == want, (ctx, label)
+
+
+def test_event_times_flattened_and_transposed():
+    """ezc3d may hand EVENT:TIMES back flattened (minutes, seconds, minutes, seconds, ...)."""
+    want = [0.5, 61.25, 2.0]
+    for times in ([0, 0.5, 1, 1.25, 0, 2.0], [[0, 1, 0], [0.5, 1.25, 2.0]],
+                  [[0, 0.5], [1, 1.25], [0, 2.0]]):
+        np.testing.assert_allclose(event_times(times, 3), want)
+    assert event_times([0, 0.5], 3) is None
+
+
+def _event_c3d(path, p, labels, seconds, contexts=None, start_frame=1):
+    params = [("EVENT", "LABELS", list(labels)),
+              ("EVENT", "TIMES", np.array([np.zeros(len(seconds)), seconds]))]
+    if contexts is not None:
+        params.append(("EVENT", "CONTEXTS", list(contexts)))
+    return raw_c3d(path, MARKERS, p * 1000.0, params=params,
+                   int_params=[("EVENT", "USED", [len(labels)]),
+                               ("TRIAL", "ACTUAL_START_FIELD", [start_frame, 0])])
+
+
+def test_events_without_contexts_side_from_label(tmp_path, walk):
+    """A Qualisys-style EVENT group: LABELS LHS/RHS/LTO/RTO, TIMES, no CONTEXTS."""
+    p, _ = walk
+    f = _event_c3d(tmp_path / "q.c3d", p, ["LHS", "RHS", "LTO", "RTO", "LHS"],
+                   [0.40, 0.95, 0.62, 1.18, 1.50])
+    tr = mocap.read_trial(f)
+    assert [(e.side, e.kind, e.time_s) for e in tr.events] == [
+        ("l", "foot_strike", 0.4), ("l", "foot_off", 0.62), ("r", "foot_strike", 0.95),
+        ("r", "foot_off", 1.18), ("l", "foot_strike", 1.5)]
+    assert any("EVENT: no CONTEXTS" in n for n in tr.notes)
+
+
+def test_event_times_relative_to_the_first_frame(tmp_path, walk):
+    """The trial starts at capture frame 201 (2.0 s); events written as times from the first
+    frame would all fall before the start as capture times: read as relative, with a note."""
+    p, _ = walk
+    f = _event_c3d(tmp_path / "rel.c3d", p, ["Foot Strike", "Foot Off", "Foot Strike"],
+                   [0.30, 0.85, 1.40], contexts=["Right", "Left", "Left"], start_frame=201)
+    tr = mocap.read_trial(f)
+    np.testing.assert_allclose([e.time_s for e in tr.events], [0.30, 0.85, 1.40])
+    assert any("times read as relative to the first frame" in n for n in tr.notes)
+    g = _event_c3d(tmp_path / "abs.c3d", p, ["Foot Strike", "Foot Off"], [2.30, 2.85],
+                   contexts=["Right", "Left"], start_frame=201)
+    np.testing.assert_allclose([e.time_s for e in mocap.read_trial(g).events], [0.30, 0.85])
+
+
+def test_duplicate_label_keeps_the_channel_with_data(tmp_path, walk):
+    """Motion Analysis style: LKNE twice, one channel empty; also an empty unused channel."""
+    p, _ = walk
+    k = MARKERS.index("LKNE")
+    xyz = np.concatenate([p, np.zeros((p.shape[0], 2, 3))], axis=1) * 1000.0
+    labels = list(MARKERS) + ["LKNE", "EXTRA1"]
+    xyz_dup = xyz.copy()
+    xyz_dup[:, [k, len(MARKERS)]] = xyz[:, [len(MARKERS), k]]  # the data on the second channel
+    for name, data in (("first.c3d", xyz), ("second.c3d", xyz_dup)):
+        tr = mocap.read_trial(raw_c3d(tmp_path / name, labels, data))
+        np.testing.assert_allclose(tr.p_WM[:, tr.marker_names.index("LKNE")], p[:, k], atol=1e-6)
+        notes = " | ".join(tr.notes)
+        assert "duplicate label LKNE" in notes and "kept channel" in notes
+        assert "empty marker channel(s) (no valid frame), ignored: EXTRA1" in notes
+    both = xyz.copy()
+    both[:, len(MARKERS)] = xyz[:, k] + 5.0
+    two = raw_c3d(tmp_path / "two.c3d", list(MARKERS) + ["Bob:LKNE", "EXTRA1"], both)
+    with pytest.raises(DataError, match=r"two\.c3d: marker LKNE matches 2 channels with data"):
+        mocap.read_trial(two)
+
+
+def test_pig_with_sacr_derives_psis(tmp_path, walk):
+    """SACR (the PSIS midpoint) instead of LPSI/RPSI: the model's PSIS are derived from it and
+    the ASIS line; on markers made by the model's own FK they land on the true PSIS."""
+    p, _ = walk
+    li, ri = MARKERS.index("LPSI"), MARKERS.index("RPSI")
+    keep = [i for i in range(len(MARKERS)) if i not in (li, ri)]
+    sacr = 0.5 * (p[:, li] + p[:, ri])
+    xyz = np.concatenate([p[:, keep], sacr[:, None]], axis=1) * 1000.0
+    f = raw_c3d(tmp_path / "sacr.c3d", [MARKERS[i] for i in keep] + ["SACR"], xyz)
+    tr, conv = mocap.convert_all(f)[0]
+    assert conv.protocol == "plug-in-gait" and conv.derived == ("LPSI", "RPSI")
+    assert set(tr.marker_names) == set(MARKERS) and conv.missing_markers == ()
+    for m, i in (("LPSI", li), ("RPSI", ri)):
+        np.testing.assert_allclose(tr.p_WM[:, tr.marker_names.index(m)], p[:, i], atol=5e-4)
+    info = inspect(f)
+    assert set(info["protocol"]["derived"]) == {"LPSI", "RPSI"}
+    assert "SACR" in info["protocol"]["derived"]["LPSI"]
+
+
+def test_protocol_psis_ratio_is_the_models(skeleton):
+    """Every table's psis_separation_per_asis is the model's PSIS/ASIS separation ratio."""
+    mk = MarkerKinematics(skeleton)
+    p = mk.positions(skeleton.standing_q(0.0))
+    sep = {m: p[MARKERS.index("L" + m)] - p[MARKERS.index("R" + m)] for m in ("ASI", "PSI")}
+    ratio = np.linalg.norm(sep["PSI"]) / np.linalg.norm(sep["ASI"])
+    for proto in builtin_protocols():
+        assert proto.psis_ratio == pytest.approx(ratio, abs=1e-3), proto.name
+
+
+def test_protocol_recognised_from_isb_and_gait2392_names(tmp_path, walk):
+    """The same motion labelled the ISB way (L_IAS ...) and the OpenSim way (L.ASIS ...): each is
+    recognised and maps to the model markers the table says; --mapping still overrides."""
+    p, _ = walk
+    isb = {"LASI": "L_IAS", "RASI": "R_IAS", "LPSI": "L_IPS", "RPSI": "R_IPS", "LKNE": "L_FLE",
+           "RKNE": "R_FLE", "LANK": "L_FAL", "RANK": "R_FAL", "LHEE": "L_FCC", "RHEE": "R_FCC",
+           "LTOE": "L_FM2", "RTOE": "R_FM2", "C7": "CV7", "T10": "TV10", "CLAV": "SJN", "STRN": "SXS"}
+    osim = {"LASI": "L.ASIS", "RASI": "R.ASIS", "LTHI": "L.Thigh.Upper", "RTHI": "R.Thigh.Upper",
+            "LKNE": "L.Knee.Lat", "RKNE": "R.Knee.Lat", "LHEE": "L.Heel", "RHEE": "R.Heel",
+            "LTOE": "L.Toe.Tip", "STRN": "Sternum"}
+    for name, table, proto in (("isb.c3d", isb, "isb-anatomical"), ("osim.c3d", osim, "opensim-gait2392")):
+        idx = [MARKERS.index(m) for m in table]
+        f = raw_c3d(tmp_path / name, list(table.values()), p[:, idx] * 1000.0)
+        tr, conv = mocap.convert_all(f)[0]
+        assert conv.protocol == proto and set(tr.marker_names) == set(table)
+        for m in table:
+            np.testing.assert_allclose(tr.p_WM[:, tr.marker_names.index(m)], p[:, MARKERS.index(m)],
+                                       atol=1e-6)
+        assert set(conv.missing_markers) == set(MARKERS) - set(table)
+    toml = tmp_path / "mine.toml"
+    toml.write_text('[markers]\nLASI = "R_IAS"\nRASI = "L_IAS"\nLTOE = "midpoint(L_FM2, R_FM2)"\n')
+    tr, conv = mocap.convert_all(tmp_path / "isb.c3d", mapping=toml)[0]
+    assert conv.protocol == "custom" and set(tr.marker_names) == {"LASI", "RASI", "LTOE"}
+    np.testing.assert_allclose(tr.p_WM[:, tr.marker_names.index("LTOE")],
+                               0.5 * (p[:, MARKERS.index("LTOE")] + p[:, MARKERS.index("RTOE")]),
+                               atol=1e-6)
+
+
+def _plate_c3d(path, p, kind, analog, corners, origin, units):
+    ratio = 10
+    assert analog.shape[1] == p.shape[0] * ratio
+    A = analog.shape[0]
+    return raw_c3d(path, MARKERS, p * 1000.0, analogs=analog, analog_rate=RATE * ratio,
+                   analog_params={"LABELS": [f"C{i + 1}" for i in range(A)], "SCALE": [1.0] * A,
+                                  "UNITS": units},
+                   params=[("FORCE_PLATFORM", "CORNERS", corners[:, :, None]),
+                           ("FORCE_PLATFORM", "ORIGIN", origin[:, None])],
+                   int_params=[("FORCE_PLATFORM", "USED", [1]), ("FORCE_PLATFORM", "TYPE", [kind]),
+                               ("FORCE_PLATFORM", "ZERO", [1, 0]),
+                               ("FORCE_PLATFORM", "CHANNEL", np.arange(1, A + 1)[:, None])])
+
+
+def _corners():
+    """A 600 x 400 mm plate centred at (800, 100, 0) mm, plate x along lab +Y, y along lab +X
+    (z down); [3, 4] in quadrant order."""
+    centre = np.array([800.0, 100.0, 0.0])
+    ex, ey = np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 0.0])
+    return np.stack([centre + sx * 300 * ex + sy * 200 * ey
+                     for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1))], axis=1)
+
+
+def test_type1_plate_cop_channels(tmp_path, walk):
+    """Type 1: Fx Fy Fz, COP x y (mm, plate axes from the surface centre), Tz. Reaction channels
+    (Vicon's sign): -(30, -50, 700) N, COP (40, -25) mm, Tz -2 N m -> by hand as the type-2 test:
+    force on the body (50, -30, 700) N, COP (0.775, 0.140, 0) m, free moment +2 N m."""
+    p, _ = walk
+    Ta = p.shape[0] * 10
+    sig = np.tile([-30.0, 50.0, -700.0, 40.0, -25.0, -2000.0], (Ta, 1)).T
+    f = _plate_c3d(tmp_path / "t1.c3d", p, 1, sig, _corners(), np.array([0.0, 0.0, -40.0]),
+                   ["N", "N", "N", "mm", "mm", "Nmm"])
+    fp = mocap.read_trial(f).force_plates
+    np.testing.assert_allclose(fp.grf[0, 7], [50.0, -30.0, 700.0], atol=1e-3)
+    np.testing.assert_allclose(fp.cop[0, 7], [0.775, 0.140, 0.0], atol=1e-6)
+    np.testing.assert_allclose(fp.free_moment[0, 7], 2.0, atol=1e-6)
+
+
+def test_type3_kistler_plate_against_ezc3d(tmp_path, walk):
+    """Type 3 (Kistler, 8 channels, ORIGIN = sensor offsets a, b and surface depth az0): the
+    force is the channel sums (by hand) and COP / free moment agree with ezc3d's own type-3 code."""
+    import ezc3d
+
+    p, _ = walk
+    Ta = p.shape[0] * 10
+    rng = np.random.default_rng(5)
+    ch = np.column_stack([rng.normal(10, 3, Ta), rng.normal(-5, 3, Ta), rng.normal(20, 3, Ta),
+                          rng.normal(15, 3, Ta)] + [-rng.uniform(100, 250, Ta) for _ in range(4)])
+    origin = np.array([210.0, 260.0, -41.0])
+    f = _plate_c3d(tmp_path / "t3.c3d", p, 3, ch.T, _corners(), origin, ["N"] * 8)
+    tr = mocap.read_trial(f)
+    fp = tr.force_plates
+    R = np.column_stack([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # plate axes in the lab
+    F_plate = np.column_stack([ch[:, 0] + ch[:, 1], ch[:, 2] + ch[:, 3], ch[:, 4:].sum(axis=1)])
+    np.testing.assert_allclose(fp.grf[0], F_plate @ R.T, atol=1e-6)
+    assert (fp.grf[0, :, 2] > 0).all() and any("read as the force on the body" in n for n in tr.notes)
+    ref = ezc3d.c3d(str(f), extract_forceplat_data=True)["data"]["platform"][0]
+    np.testing.assert_allclose(fp.grf[0], ref["force"].T, atol=1e-6)
+    np.testing.assert_allclose(fp.cop[0], ref["center_of_pressure"].T / 1000.0, atol=1e-6)
+    np.testing.assert_allclose(fp.free_moment[0], ref["Tz"][2] / 1000.0, atol=1e-6)
+
+
+def test_trc_time_column_rounded_like_opensim(tmp_path, walk):
+    """OpenSim writes the Time column rounded to 3 decimals: at 60 Hz that is 0.017, 0.033, ...
+    Accepted (with a note) when DataRate agrees within the rounding; a dropped frame is not."""
+    p, _ = walk
+    f = write_trc(tmp_path / "osim.trc", make_trial(p[:60], rate=60.0))
+    lines = f.read_text().splitlines()
+    for i in range(6, len(lines)):
+        cells = lines[i].split("\t")
+        cells[1] = f"{round(float(cells[1]), 3):.6f}"
+        lines[i] = "\t".join(cells)
+    f.write_text("\n".join(lines) + "\n")
+    tr = mocap.read_trial(f)
+    assert tr.rate_hz == 60.0 and tr.num_frames == 60
+    assert any("Time column rounded to 0.001 s" in n for n in tr.notes)
+    dropped = tmp_path / "dropped.trc"
+    dropped.write_text("\n".join(lines[:30] + lines[31:]) + "\n")
+    with pytest.raises(DataError, match=r"dropped\.trc: header field DataRate 60 Hz is inconsistent"):
+        mocap.read_trial(dropped)

@@ -22,9 +22,10 @@ import re
 from pathlib import Path
 
 import numpy as np
+from scipy.io import loadmat
 
-from gaitdrake.io.c3d import LENGTH_UNITS, height_to_m
 from gaitdrake.errors import DataError
+from gaitdrake.io.c3d import LENGTH_UNITS, height_to_m
 from gaitdrake.io.lab import LabRecording, blank_gaps
 from gaitdrake.io.records import GaitEvent
 
@@ -144,13 +145,8 @@ def _anthropometrics(s) -> tuple[float | None, float | None]:
     return height, mass
 
 
-def read_lencioni(path: str | Path) -> list[LabRecording]:
-    """SubjectN.mat -> one LabRecording per Walking trial (metres, the file's axes)."""
-    from scipy.io import loadmat
-
-    path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: no such file")
+def _load_struct(path: Path):
+    """The struct `s` of a SubjectN.mat (or its only struct variable)."""
     try:
         mat = loadmat(str(path), squeeze_me=True, struct_as_record=False)
     except NotImplementedError:
@@ -159,73 +155,91 @@ def read_lencioni(path: str | Path) -> list[LabRecording]:
         raise DataError(f"{path}: not a readable MATLAB .mat file ({e})") from None
     structs = {k: v for k, v in mat.items() if not k.startswith("__") and _fields(v)}
     if "s" in structs:
-        s = structs["s"]
-    elif len(structs) == 1:
-        s = next(iter(structs.values()))
+        return structs["s"]
+    if len(structs) == 1:
+        return next(iter(structs.values()))
+    raise DataError(f"{path}: no struct variable 's' (variables: "
+                    f"{', '.join(k for k in mat if not k.startswith('__')) or 'none'})")
+
+
+def _marker_array(s, trial, where: str, path: Path, notes: list[str]):
+    """-> (marker names [M], xyz [T, M, 3] (m, gaps NaN), units in the file)."""
+    names = _find_names(s, trial, path)
+    if len(names) and all(re.search(r"[_ ]?[XYZxyz]$", n) for n in names) and len(names) % 3 == 0 \
+            and len({re.sub(r"[_ ]?[XYZxyz]$", "", n) for n in names}) == len(names) // 3:
+        names = [re.sub(r"[_ ]?[XYZxyz]$", "", n) for n in names[::3]]  # per-coordinate names
+    marker = np.asarray(_get(trial, ("Marker", "Markers"), where, path), dtype=float)
+    M = len(names)
+    if marker.ndim != 2 or 3 * M not in marker.shape:
+        raise DataError(f"{path}: field {where}.Marker has shape {marker.shape}, expected "
+                        f"{3 * M} x N rows (3 per name in MarkerVarName)")
+    if marker.shape[0] != 3 * M:
+        marker = marker.T
+    T = marker.shape[1]
+    if T == 0:
+        raise DataError(f"{path}: field {where}.Marker has zero frames")
+    xyz = marker.T.reshape(T, M, 3)
+    units_v = _get(trial, ("MarkerUnit", "Units"), where, path, required=False)
+    if units_v is not None and str(units_v).strip().lower() in LENGTH_UNITS:
+        units = str(units_v).strip().lower()
     else:
-        raise DataError(f"{path}: no struct variable 's' (variables: "
-                        f"{', '.join(k for k in mat if not k.startswith('__')) or 'none'})")
+        with np.errstate(invalid="ignore"):
+            spread = np.nanmedian(np.nanmax(xyz, axis=1) - np.nanmin(xyz, axis=1)) \
+                if np.isfinite(xyz).any() else 0.0
+        units = "mm" if spread > 50 else "cm" if spread > 5 else "m"
+        notes.append(f"units not stated in the file: {units} inferred from the marker spread")
+    xyz = xyz * LENGTH_UNITS[units]
+    blank_gaps(xyz)
+    return names, xyz, units
+
+
+def _trial_recording(s, trial, k: int, task: str, path: Path, height, mass) -> LabRecording:
+    """One Walking trial s.Data(k) -> LabRecording."""
+    where = f"s.Data({k + 1})"
+    notes = [f"Lencioni trial {where}" + (f", task {task}" if task else ", no Task field: kept")]
+    rate_v = _get(trial, ("KinFreq",), where, path, required=False)
+    if rate_v is None:
+        rate_v = _get(s, ("KinFreq", "FreqKin", "MarkerFreq"), "s", path)
+    rate = _number(rate_v)
+    if rate is None:
+        raise DataError(f"{path}: field s.KinFreq is {rate_v!r}, not a positive rate (Hz)")
+    names, xyz, units = _marker_array(s, trial, where, path, notes)
+    T = xyz.shape[0]
+    events = ()
+    foot = _get(trial, ("Foot",), where, path, required=False)
+    word = str(foot).strip().upper() if foot is not None else ""
+    side = (_SIDE_WORDS.get(word) or _SIDE_WORDS.get(word[:1], "")).lower()
+    if side in ("l", "r"):
+        events = (GaitEvent(side, "foot_strike", 0.0), GaitEvent(side, "foot_strike", (T - 1) / rate))
+        notes.append(f"events inferred from the layout: one stride of the {side} foot, strikes "
+                     "at the first and last frames")
+    cad = _number(_get(trial, ("cadence", "Cadence"), where, path, required=False))
+    if cad is not None:
+        notes.append(f"cadence in file: {cad:g}")
+    table, map_notes = lamb_mapping(names)
+    return LabRecording(labels=tuple(names), channel_kind=(None,) * len(names), p_LM=xyz,
+                        rate_hz=rate, units_in_file=units, events=events, height_m=height,
+                        mass_kg=mass, subject=path.stem, source=f"{path}#Data({k + 1})",
+                        notes=tuple(notes + map_notes), format="lencioni-mat",
+                        default_mapping=table or None)
+
+
+def read_lencioni(path: str | Path) -> list[LabRecording]:
+    """SubjectN.mat -> one LabRecording per Walking trial (metres, the file's axes)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: no such file")
+    s = _load_struct(path)
     data = np.atleast_1d(_get(s, ("Data",), "s", path))
     height, mass = _anthropometrics(s)
-    subject = path.stem
     out, tasks = [], []
     for k, trial in enumerate(data):
-        where = f"s.Data({k + 1})"
-        task = _get(trial, ("Task",), where, path, required=False)
+        task = _get(trial, ("Task",), f"s.Data({k + 1})", path, required=False)
         task = str(task).strip() if task is not None else ""
         tasks.append(task or "?")
         if task and task.lower() != "walking":
             continue
-        notes = [f"Lencioni trial {where}" + (f", task {task}" if task else ", no Task field: kept")]
-        rate_v = _get(trial, ("KinFreq",), where, path, required=False)
-        if rate_v is None:
-            rate_v = _get(s, ("KinFreq", "FreqKin", "MarkerFreq"), "s", path)
-        rate = _number(rate_v)
-        if rate is None:
-            raise DataError(f"{path}: field s.KinFreq is {rate_v!r}, not a positive rate (Hz)")
-        names = _find_names(s, trial, path)
-        if len(names) and all(re.search(r"[_ ]?[XYZxyz]$", n) for n in names) and len(names) % 3 == 0 \
-                and len({re.sub(r"[_ ]?[XYZxyz]$", "", n) for n in names}) == len(names) // 3:
-            names = [re.sub(r"[_ ]?[XYZxyz]$", "", n) for n in names[::3]]  # per-coordinate names
-        marker = np.asarray(_get(trial, ("Marker", "Markers"), where, path), dtype=float)
-        M = len(names)
-        if marker.ndim != 2 or 3 * M not in marker.shape:
-            raise DataError(f"{path}: field {where}.Marker has shape {marker.shape}, expected "
-                            f"{3 * M} x N rows (3 per name in MarkerVarName)")
-        if marker.shape[0] != 3 * M:
-            marker = marker.T
-        T = marker.shape[1]
-        if T == 0:
-            raise DataError(f"{path}: field {where}.Marker has zero frames")
-        xyz = marker.T.reshape(T, M, 3)
-        units_v = _get(trial, ("MarkerUnit", "Units"), where, path, required=False)
-        if units_v is not None and str(units_v).strip().lower() in LENGTH_UNITS:
-            units = str(units_v).strip().lower()
-        else:
-            with np.errstate(invalid="ignore"):
-                spread = np.nanmedian(np.nanmax(xyz, axis=1) - np.nanmin(xyz, axis=1)) \
-                    if np.isfinite(xyz).any() else 0.0
-            units = "mm" if spread > 50 else "cm" if spread > 5 else "m"
-            notes.append(f"units not stated in the file: {units} inferred from the marker spread")
-        xyz = xyz * LENGTH_UNITS[units]
-        blank_gaps(xyz)
-        events = ()
-        foot = _get(trial, ("Foot",), where, path, required=False)
-        word = str(foot).strip().upper() if foot is not None else ""
-        side = (_SIDE_WORDS.get(word) or _SIDE_WORDS.get(word[:1], "")).lower()
-        if side in ("l", "r"):
-            events = (GaitEvent(side, "foot_strike", 0.0), GaitEvent(side, "foot_strike", (T - 1) / rate))
-            notes.append(f"events inferred from the layout: one stride of the {side} foot, strikes "
-                         "at the first and last frames")
-        cad = _number(_get(trial, ("cadence", "Cadence"), where, path, required=False))
-        if cad is not None:
-            notes.append(f"cadence in file: {cad:g}")
-        table, map_notes = lamb_mapping(names)
-        out.append(LabRecording(labels=tuple(names), channel_kind=(None,) * M, p_LM=xyz,
-                                rate_hz=rate, units_in_file=units, events=events,
-                                height_m=height, mass_kg=mass, subject=subject,
-                                source=f"{path}#Data({k + 1})", notes=tuple(notes + map_notes),
-                                format="lencioni-mat", default_mapping=table or None))
+        out.append(_trial_recording(s, trial, k, task, path, height, mass))
     if not out:
         raise DataError(f"{path}: no Walking trial in s.Data (tasks: {', '.join(tasks) or 'none'})")
     return out
