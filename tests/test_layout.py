@@ -1,5 +1,6 @@
-"""The package's shape: imports go only down the layers and never in a cycle, library functions
-stay short, and the shipped skeleton is the generated one.
+"""The package's shape: imports go only down the layers and never in a cycle, sit at module
+level unless a listed reason says otherwise, library functions stay short, and the shipped
+skeleton is the generated one.
 
 The import graph is read from the source (ast), so it sees every import statement: module level,
 inside functions, under `if`/`try`, absolute and relative. It does not import the package.
@@ -17,6 +18,18 @@ LAYERS = {
     "audit": 6, "track": 7, "vae": 8, "cli": 9,
 }
 MAX_FUNCTION_LINES = 80
+# Where package imports may sit inside functions, with the reason: every module of a package
+# in LAZY_PACKAGES, and the modules in LAZY_MODULES.
+LAZY_PACKAGES = {
+    "gaitdrake.cli": "each subcommand imports its library when it runs, so that parsing a "
+                     "command line (and --help) does not load torch and Drake for every command",
+}
+LAZY_MODULES = {
+    "gaitdrake.physics": "Physics is loaded on first use: worker processes import the package "
+                         "(for gaitdrake.physics.pool) and must not import torch",
+    "gaitdrake.physics.pool": "a worker imports the engine inside its error handling, so that a "
+                              "broken pydrake is reported to the parent like any other failure",
+}
 # Library functions allowed above MAX_FUNCTION_LINES: "module:qualified.name" -> reason.
 LONG_FUNCTION_EXCEPTIONS: dict[str, str] = {}
 
@@ -128,6 +141,32 @@ def test_no_module_imports_its_own_package_init():
             if t != m and _is_package(t) and m.startswith(t + ".") and t != "gaitdrake":
                 bad.append(f"{m}:{line} imports its own package {t}")
     assert not bad, "\n".join(bad)
+
+
+def _function_imports(module: str) -> list[int]:
+    """Lines of package imports inside functions of `module`."""
+    tree = ast.parse(MODULES[module].read_text())
+    lines = set()
+    for fn in ast.walk(tree):
+        if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            for node in ast.walk(fn):
+                if isinstance(node, ast.ImportFrom):
+                    if node.level or _resolve(node.module or ""):
+                        lines.add(node.lineno)
+                elif isinstance(node, ast.Import) and any(_resolve(a.name) for a in node.names):
+                    lines.add(node.lineno)
+    return sorted(lines)
+
+
+def test_package_imports_at_module_level():
+    def allowed(m):
+        return m in LAZY_MODULES or any(m.startswith(k + ".") for k in LAZY_PACKAGES)
+
+    bad = [f"{m}:{line}" for m in MODULES if not allowed(m) for line in _function_imports(m)]
+    assert not bad, ("package imports inside functions (hoist them, or list the module with a "
+                     "reason in LAZY_MODULES):\n" + "\n".join(bad))
+    stale = sorted(m for m in LAZY_MODULES if m not in MODULES or not _function_imports(m))
+    assert not stale, f"LAZY_MODULES entries no longer needed: {stale}"
 
 
 def _cycles(graph) -> list[list[str]]:
