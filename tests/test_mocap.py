@@ -15,6 +15,8 @@ from gaitdrake.io.trc import write_trc
 from gaitdrake.data.inspect import inspect
 from gaitdrake.errors import DataError
 from gaitdrake.io.events import event_times, parse_event
+from gaitdrake.io.lab import LabPlates
+from gaitdrake.io.plates import to_model
 from gaitdrake.io.protocols import builtin_protocols
 from gaitdrake.io.records import ForcePlates, GaitEvent, Trial
 from gaitdrake.body.skeleton import MARKERS, MarkerKinematics
@@ -739,3 +741,26 @@ def test_trc_time_column_rounded_like_opensim(tmp_path, walk):
     dropped.write_text("\n".join(lines[:30] + lines[31:]) + "\n")
     with pytest.raises(DataError, match=r"dropped\.trc: header field DataRate 60 Hz is inconsistent"):
         mocap.read_trial(dropped)
+
+
+def test_plate_sign_decided_per_plate_against_gravity():
+    """One plate whose channels give the force on the plate (vertical down on the body), one
+    giving the reaction: both come out as the force on the body, +Z up, and only the first is
+    reported as reversed; an implausible peak for the subject's mass is reported."""
+    Ta = 200
+    grf = np.zeros((2, Ta, 3))
+    grf[:, 50:150, 2] = 600.0
+    grf[0] *= -1.0  # action convention
+    cop = np.where(grf[..., 2:] != 0, 0.1, np.nan) * np.ones(3)
+    free = np.zeros((2, Ta, 3))
+    free[0, 50:150, 2] = -1.5  # with the action sign too
+    notes = []
+    fp = to_model(LabPlates(grf=grf, cop=cop, free_moment=free, rate_hz=1000.0), np.eye(3), None,
+                  20.0, notes)
+    np.testing.assert_allclose(fp.grf[:, 100, 2], [600.0, 600.0])
+    np.testing.assert_allclose(fp.free_moment[0, 100], 1.5)
+    text = " | ".join(notes)
+    assert "force plate 1: the channels hold the force on the plate" in text
+    assert "force plate 2: the channels hold" not in text  # not reversed
+    assert "force plate(s) 2: read as the force on the body" in text
+    assert "peak vertical force 3.06 body weights" in text  # 600 N / (20 kg * 9.81)

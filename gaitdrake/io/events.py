@@ -47,14 +47,18 @@ def parse_event(context: str, label: str) -> tuple[str | None, str | None]:
     return side, kind
 
 
-def event_times(times, n: int) -> np.ndarray | None:
+def event_times(times, n: int, notes: list[str] | None = None) -> np.ndarray | None:
     """EVENT:TIMES as [n] seconds: (minutes, seconds) pairs from a [2, n], [n, 2] or flattened
-    array; None if it holds fewer than n pairs."""
+    array; None if it holds fewer than n pairs. A flattened or transposed array is noted."""
     a = np.asarray(times if times is not None else [], dtype=float)
+    shape = a.shape
     if a.ndim == 1 and a.size % 2 == 0:
         a = a.reshape(2, -1, order="F")
     elif a.ndim == 2 and a.shape[0] != 2 and a.shape[1] == 2:
         a = a.T
+    if notes is not None and a.shape != shape and a.size:
+        notes.append(f"EVENT:TIMES came as {list(shape)} (ezc3d flattens it): read as "
+                     "(minutes, seconds) pairs")
     if a.ndim != 2 or a.shape[0] != 2 or a.shape[1] < n:
         return None
     return 60.0 * a[0, :n] + a[1, :n]
@@ -73,6 +77,9 @@ def choose_origin(t: np.ndarray, t0: float, duration: float, notes: list[str]) -
                      f"{len(t)} inside the trial, {inside(absolute)} as capture times from "
                      f"{t0:g} s)")
         return relative
+    if t0 > 0:
+        notes.append(f"EVENT: times are capture times; the trial starts at {t0:g} s "
+                     "(TRIAL:ACTUAL_START_FIELD), subtracted")
     return absolute
 
 
@@ -83,7 +90,7 @@ def read_events(used, times, contexts: list[str], labels: list[str], t0: float, 
     n = int(np.ravel(used)[0]) if used is not None and len(np.ravel(used)) else 0
     if n <= 0:
         return ()
-    t = event_times(times, min(n, len(labels)))
+    t = event_times(times, min(n, len(labels)), notes)
     if t is None or not labels:
         notes.append(f"EVENT: USED={n} but TIMES {np.shape(times)} and {len(labels)} LABELS: "
                      "events ignored")
