@@ -389,6 +389,15 @@ def test_force_plates_compared_per_foot(skeleton):
     g = audit_trial(marker_trial(skeleton, still(skeleton, T), force_plates=plates)).metrics["grf_vs_plates"]
     assert g["samples"] == T
     assert max(g["rmse_pct_bw"].values()) < 0.01  # vs 50 % BW if the right foot were counted
+    # the measured COP 0.2 m behind the estimated one (at the heel): still the left foot's plate
+    cop[0, :, 0] -= 0.2
+    plates = ForcePlates(grf=grf, cop=cop, free_moment=np.zeros((2, T)), rate_hz=100.0)
+    g = audit_trial(marker_trial(skeleton, still(skeleton, T), force_plates=plates)).metrics["grf_vs_plates"]
+    assert g["samples"] == T and max(g["rmse_pct_bw"].values()) < 0.01
+    cop[0, :, 0] -= 0.2  # 0.4 m away: no foot on it, the whole load counts as missed
+    plates = ForcePlates(grf=grf, cop=cop, free_moment=np.zeros((2, T)), rate_hz=100.0)
+    g = audit_trial(marker_trial(skeleton, still(skeleton, T), force_plates=plates)).metrics["grf_vs_plates"]
+    assert g["rmse_pct_bw"]["z"] == pytest.approx(50.0, rel=0.05)
 
 
 def test_report_and_opensim_exports(tmp_path, squat, skeleton):

@@ -455,6 +455,9 @@ def audit_rollout(rollout, *, mu: float = 0.8, name: str = "rollout") -> AuditRe
 
 
 PLATE_FOOT_M = 0.15  # a foot is on a plate when its COP is this close to the plate COP (under the ~0.18 m stance width)
+# ... or, for a plate no foot is that close to, the nearest loaded foot within about a foot length
+# (an estimated COP may sit anywhere under the foot while the measured one rolls heel to toe)
+PLATE_FOOT_FAR_M = 0.30
 PLATE_LOADED_N = 20.0  # a plate sample (or an estimated foot force) is loaded above this vertical force
 
 
@@ -494,14 +497,36 @@ def _unloaded_reason(fp, t) -> str:
             f"{t[0]:.2f}-{t[-1]:.2f} s" if len(t) else "no frame was analysed")
 
 
+def _feet_on_plates(series, cops: list[np.ndarray], loaded: list[np.ndarray]) -> list[np.ndarray]:
+    """Which estimated feet stand on which plate, per frame. cops, loaded: per plate the COP
+    [N, 3] (m) and loaded [N] bool at the frame times. -> per plate [N, 2] bool (l, r foot).
+
+    A loaded foot is on a loaded plate whose COP is within PLATE_FOOT_M of the foot's estimated
+    COP; a loaded plate no foot is that close to takes the nearest loaded foot within
+    PLATE_FOOT_FAR_M that is not already on another plate.
+    """
+    feet = [(series[f"grf_{s}"][:, 2] > PLATE_LOADED_N, np.nan_to_num(series[f"cop_{s}"][:, :2], nan=1e9))
+            for s in ("l", "r")]
+    dist = [np.stack([np.linalg.norm(c - cop[:, :2], axis=1) for _, c in feet], axis=1)
+            for cop in cops]  # per plate [N, 2]
+    foot_loaded = np.stack([ok for ok, _ in feet], axis=1)
+    on = [(d < PLATE_FOOT_M) & foot_loaded & ld[:, None] for d, ld in zip(dist, loaded)]
+    taken = np.any(on, axis=0) if on else np.zeros_like(foot_loaded)
+    for d, ld, o in zip(dist, loaded, on):
+        far = np.where(foot_loaded & ~taken & (d < PLATE_FOOT_FAR_M), d, np.inf)
+        pick = ld & ~o.any(axis=1) & np.isfinite(far.min(axis=1))
+        o[pick, np.argmin(far[pick], axis=1)] = True
+    return on
+
+
 def _plates_vs(trial, t, series, weight_n):
     """Compare estimated and measured GRF plate by plate, resampled to the analysed frame times t [N].
 
     Each loaded plate sample (F_z > PLATE_LOADED_N) is compared with the summed estimated GRF of
-    the feet whose estimated COP lies within PLATE_FOOT_M of the plate's COP (zero if none), so
-    steps off the plates do not count. Returns (None without plates, else {"plates",
-    "plate_peak_vgrf_bw", "measured_peak_vgrf_bw"} plus either "rmse_pct_bw", "correlation",
-    "samples" or a "reason" why no comparison was made; measured total GRF [N, 3] or None).
+    the feet on that plate (`_feet_on_plates`; zero if none), so steps off the plates do not
+    count. Returns (None without plates, else {"plates", "plate_peak_vgrf_bw",
+    "measured_peak_vgrf_bw"} plus either "rmse_pct_bw", "correlation", "samples" or a "reason"
+    why no comparison was made; measured total GRF [N, 3] or None).
     """
     fp = trial.force_plates
     if fp is None:
@@ -511,20 +536,14 @@ def _plates_vs(trial, t, series, weight_n):
                 "plate_peak_vgrf_bw": [], "measured_peak_vgrf_bw": None}, None
     out = _plate_peaks(fp, weight_n)
     tp = np.arange(fp.grf.shape[1]) / fp.rate_hz
-    meas_all, est_all = [], []
-    for plate in range(fp.grf.shape[0]):
-        grf, cop = _resample(t, tp, fp.grf[plate]), _resample(t, tp, fp.cop[plate])
-        loaded = grf[:, 2] > PLATE_LOADED_N
-        est = np.zeros_like(grf)
-        for side in ("l", "r"):
-            F, c = series[f"grf_{side}"], series[f"cop_{side}"]
-            near = ((F[:, 2] > PLATE_LOADED_N)
-                    & (np.linalg.norm(np.nan_to_num(c[:, :2], nan=1e9) - cop[:, :2], axis=1) < PLATE_FOOT_M))
-            est[near] += F[near]
-        meas_all.append(grf[loaded])
-        est_all.append(est[loaded])
-    meas, est = np.concatenate(meas_all), np.concatenate(est_all)
-    total = sum(_resample(t, tp, fp.grf[p]) for p in range(fp.grf.shape[0]))
+    grfs = [_resample(t, tp, fp.grf[p]) for p in range(fp.grf.shape[0])]
+    cops = [_resample(t, tp, fp.cop[p]) for p in range(fp.grf.shape[0])]
+    loaded = [g[:, 2] > PLATE_LOADED_N for g in grfs]
+    on = _feet_on_plates(series, cops, loaded)
+    feet = np.stack([series["grf_l"], series["grf_r"]], axis=1)  # [N, 2, 3]
+    meas = np.concatenate([g[ld] for g, ld in zip(grfs, loaded)])
+    est = np.concatenate([(feet * o[..., None]).sum(axis=1)[ld] for o, ld in zip(on, loaded)])
+    total = sum(grfs)
     if meas.shape[0] == 0:
         out["reason"] = _unloaded_reason(fp, t)
         return out, total

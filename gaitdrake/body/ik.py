@@ -35,6 +35,10 @@ from gaitdrake.errors import DataError
 
 _DAMPING = 1e-6  # Levenberg term (m²/rad²): keeps marker-unobservable directions still
 _TRUST = 0.25  # largest Gauss-Newton step per coordinate (rad or m)
+# A frame whose squared marker error fell by less than this fraction over the last iteration has
+# converged too: on directions the markers barely see, the QP solver's own accuracy (~1e-8) keeps
+# the step from ever falling below the step tolerance.
+STATIONARY_RTOL = 1e-9
 MIN_PELVIS_MARKERS = 3  # a rigid pelvis pose needs 3 non-collinear points
 MIN_VISIBLE_MARKERS = 8  # model markers a frame needs (or all the trial has, if fewer)
 MAX_GAP_S = 0.1  # shorter runs of unanalysable frames are bridged, longer ones split the trial
@@ -88,7 +92,8 @@ class IKResult:
 class FrameIK:
     """Reusable one-frame IK solver on `skeleton` (one Drake program, reused; not thread-safe).
 
-    tolerance: largest Gauss-Newton step (rad or m) taken as converged.
+    tolerance: largest Gauss-Newton step (rad or m) taken as converged; a frame also counts as
+    converged when its cost is stationary (`STATIONARY_RTOL`) after the last iteration.
     """
 
     def __init__(self, skeleton, *, max_iterations: int = 30, tolerance: float = 1e-8):
@@ -117,9 +122,11 @@ class FrameIK:
         w = np.repeat(np.sqrt(weight[seen]), 3)
         q = np.clip(q0, self.lower, self.upper)
         converged = False
+        cost_before = np.inf  # Σ w err² before the last step
         for _ in range(max_iterations or self.max_iterations):
             p, J = self.kin.positions_and_jacobian(q)
             r = w * (p[seen] - target[seen]).ravel()
+            cost_before = float(r @ r)
             A = w[:, None] * J[seen].reshape(-1, J.shape[-1])
             H = A.T @ A + _DAMPING * np.eye(len(q))
             # Clarabel minimises ½ xᵀQx + bᵀx, so Q = 2H, b = 2Aᵀr
@@ -139,8 +146,9 @@ class FrameIK:
         p = self.kin.positions(q)
         err = np.linalg.norm(p[seen] - target[seen], axis=1)
         w_seen = weight[seen]
-        rmse = float(np.sqrt(np.sum(w_seen * err**2) / np.sum(w_seen)))
-        return q, rmse, converged
+        cost = float(np.sum(w_seen * err**2))
+        converged = converged or cost_before - cost <= STATIONARY_RTOL * cost
+        return q, float(np.sqrt(cost / np.sum(w_seen))), converged
 
 
 def _kabsch(p_PM: np.ndarray, p_WM: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
