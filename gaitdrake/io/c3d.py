@@ -306,7 +306,7 @@ def _plate_geometry(path, c, n, k):
             raise DataError(f"{path}: FORCE_PLATFORM:USED is {n} but FORCE_PLATFORM:{name} is missing")
     corners = np.asarray(corners, dtype=float).reshape(3, 4, -1, order="F") * k
     origin = np.asarray(origin, dtype=float).reshape(3, -1, order="F") * k
-    rows = channel.shape[0] if np.ndim(channel) == 2 else 6
+    rows = channel.shape[0] if np.ndim(channel) == 2 else max(1, np.size(channel) // n)
     channel = np.asarray(channel, dtype=int).reshape(rows, -1, order="F")
     cal = _param(c, "FORCE_PLATFORM", "CAL_MATRIX")
     cal = None if cal is None or np.size(cal) == 0 else np.asarray(cal, dtype=float).reshape(6, 6, -1, order="F")
