@@ -253,3 +253,12 @@ def test_shipped_skeleton_is_the_design_card():
     # models/build_skeleton.py writes both; tests/test_skeleton.py checks it reproduces models/
     shipped = (PACKAGE / "resources" / "skeleton.sdf").read_bytes()
     assert shipped == (ROOT / "models" / "skeleton.sdf").read_bytes()
+
+
+def test_readme_is_short_and_self_contained():
+    text = (ROOT / "README.md").read_text()
+    assert len(text.splitlines()) <= 200
+    assert "make demo" in text and "make test" in text
+    assert "../" not in text, "README refers to a file outside the repository"
+    for doc in ("docs/results.md", "docs/performance.md", "docs/drake-notes.md"):
+        assert doc in text and (ROOT / doc).is_file(), doc
