@@ -6,7 +6,8 @@ Inputs are mutated copies of the shared real recordings (../shared/data/real, or
 $GAITDRAKE_REAL_DATA), of gaitdrake's own writers' output (write_c3d / write_trc of a synthetic
 trial) and of the shipped demo config. C3D mutations: random bytes in the header and parameter
 section, random bytes in the data, truncations, zeroed 4 kB blocks, a parameter's data type or a
-dimension byte replaced, a record's next-record pointer replaced. TRC mutations: random bytes,
+dimension byte replaced, a record's next-record pointer replaced, a parameter's name changed (as
+if it were missing). TRC mutations: random bytes,
 truncations, zeroed blocks, a number field replaced by text/NaN/inf/huge values, a header value
 replaced, a line dropped or duplicated. Config mutations: a value replaced by one of the wrong
 type or out of range, a key dropped or misspelt, garbage bytes, truncations, flipped bytes.
@@ -122,8 +123,8 @@ def seed_files(workdir: Path) -> dict[str, dict[str, bytes]]:
 # ----------------------------------------------------------------------------- C3D mutations
 
 
-def _param_records(data: bytes) -> list[int]:
-    """File offsets of the parameter records' type bytes (-1 when the walk fails)."""
+def _param_records(data: bytes) -> list[tuple[int, int]]:
+    """(file offset of the record, of its type byte) per parameter ([] when the walk fails)."""
     tmp = Path(tempfile.mkstemp(suffix=".c3d")[1])
     try:
         tmp.write_bytes(data)
@@ -135,7 +136,7 @@ def _param_records(data: bytes) -> list[int]:
     out = []
     for p in params.values():
         nchar = abs(int.from_bytes(data[p.at:p.at + 1], "little", signed=True))
-        out.append(p.at + 2 + nchar + 2)
+        out.append((p.at, p.at + 2 + nchar + 2))
     return out
 
 
@@ -145,7 +146,7 @@ def c3d_mutation(data: bytes, rng: random.Random) -> tuple[str, bytes]:
     head = (b[0] - 1) * 512 if b and b[0] >= 2 else 512
     param_end = min(max((head + 512 * b[head + 2]) if head + 2 < len(b) else 512, 512), len(b))
     kind = rng.choice(("header_params", "header_params", "data", "truncate", "zero_block",
-                       "swap_type", "dims", "pointer"))
+                       "swap_type", "dims", "pointer", "rename"))
     if kind == "header_params":
         for _ in range(rng.randint(1, 4)):
             b[rng.randrange(param_end)] = rng.randrange(256)
@@ -162,8 +163,10 @@ def c3d_mutation(data: bytes, rng: random.Random) -> tuple[str, bytes]:
         types = _param_records(bytes(b))
         if not types:
             return c3d_mutation(data, rng)
-        at = rng.choice(types)
-        if kind == "swap_type":
+        start, at = rng.choice(types)
+        if kind == "rename":  # as good as a missing parameter: ezc3d falls back to defaults
+            b[start + 2 + rng.randrange(at - 4 - start - 2)] = ord(rng.choice("XQ_Z"))
+        elif kind == "swap_type":
             b[at] = rng.choice((0xFF, 1, 2, 4)) if rng.random() < 0.9 else rng.randrange(256)
         elif kind == "dims":
             off = at + 1 + (rng.randrange(b[at + 1] + 1) if b[at + 1] < 8 else 0)
@@ -447,7 +450,8 @@ def report(res: dict) -> str:
     for outcome, ex in res["examples"].items():
         lines.append(f"examples of {outcome}:")
         lines += [f"  {e['input']}: {e['detail']}  [{e['kept_as']}]" for e in ex]
-    lines.append("protection cost per C3D file (ms, median):")
+    if res["cost"]:
+        lines.append("protection cost per C3D file (ms, median):")
     for name, row in res["cost"].items():
         lines.append(f"  {name} ({row['bytes']} bytes): check_c3d {row['check_c3d_ms']:.2f}, "
                      f"ezc3d {row['ezc3d_in_process_ms']:.2f}, ezc3d in a child process "
@@ -462,6 +466,8 @@ def main(argv=None) -> int:
     ap.add_argument("--configs", type=int, default=200, help="mutated TOML configs")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--timeout", type=float, default=60.0, help="seconds per input")
+    ap.add_argument("--repeats", type=int, default=20,
+                    help="timing repeats of the protection cost per file (0: not measured)")
     ap.add_argument("--json", type=Path, help="write the result here")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
@@ -469,7 +475,7 @@ def main(argv=None) -> int:
         work = Path(tmp) / "inputs"
         work.mkdir()
         res = campaign(args.files, args.configs, args.seed, args.timeout, work)
-        res["cost"] = protection_cost(seed_files(work), work)
+        res["cost"] = protection_cost(seed_files(work), work, args.repeats) if args.repeats else {}
         keep = Path(tempfile.gettempdir()) / "gaitdrake_fuzz_kept"
         keep.mkdir(exist_ok=True)
         for ex in res["examples"].values():

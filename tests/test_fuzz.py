@@ -4,12 +4,14 @@ The fuzz mutates the shared real recordings (skipped where they are absent), gai
 C3D/TRC output for a synthetic trial and the demo config with benchmarks/fuzz.py's mutators,
 bounded in count. Every outcome must be a result (exit 0) or one line with exit 2: never a
 signal, a traceback or a hang. Part runs through the `gaitdrake` command in subprocesses, the
-bulk in forked children calling what the command calls (the same detection of signals and
-tracebacks, without a Python start-up per input).
+bulk through benchmarks/fuzz.py in its own process, which forks a child per input that calls
+what the command calls (the same detection of signals and tracebacks, without a Python start-up
+per input). Config loading is pure Python and runs in this process.
 """
 from __future__ import annotations
 
 import importlib.util
+import json
 import random
 import struct
 import subprocess
@@ -19,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gaitdrake.errors import DataError
+from gaitdrake.errors import DataError, GaitdrakeError
 from gaitdrake.io import mocap
 from gaitdrake.io.c3d import write_c3d
 from gaitdrake.io.c3d_check import check_c3d
@@ -111,6 +113,7 @@ def _record_type_offset(data: bytes, group: str, name: str, params) -> int:
                 r"not where the record ends"),
     ("cut_params", r"parameter section announces \d+ blocks but the file ends"),
     ("huge_analog_rate", r"ANALOG:RATE is 1e\+30 Hz"),
+    ("no_analog_scale", r"parameter ANALOG:SCALE lists 0 values for ANALOG:USED = 12 channels"),
 ])
 def test_check_names_file_and_field(seeds, tmp_path, damage, match):
     data = bytearray(seeds["c3d"]["writer_mm.c3d"])
@@ -142,6 +145,9 @@ def test_check_names_file_and_field(seeds, tmp_path, damage, match):
     elif damage == "huge_analog_rate":
         at = _record_type_offset(data, "ANALOG", "RATE", params)
         data[at + 2:at + 6] = struct.pack("<f", 1e30)
+    elif damage == "no_analog_scale":  # renamed: ezc3d would index an empty scale vector
+        at = params[("ANALOG", "SCALE")].at
+        data[at + 2:at + 7] = b"SCALX"
     f.write_bytes(bytes(data))
     with pytest.raises(DataError, match=r"w\.c3d: not a readable C3D file: " + match) as e:
         check_c3d(f)
@@ -211,43 +217,42 @@ def test_to_trial_masks_impossible_samples_before_the_trial(seeds):
 # ----------------------------------------------------------------------------- the fuzz
 
 
-def _mutants(seeds, n, seed, only_writer=False):
-    if only_writer:
-        seeds = {k: {f: d for f, d in v.items() if f.startswith("writer")} for k, v in seeds.items()}
-    return list(fuzz.file_mutants(seeds, n, seed))
-
-
 def test_fuzz_files_through_the_cli(seeds, tmp_path):
-    for i, (label, suffix, data) in enumerate(_mutants(seeds, 8, seed=1)):
+    for i, (label, suffix, data) in enumerate(fuzz.file_mutants(seeds, 8, seed=1)):
         f = tmp_path / f"m{i}{suffix}"
         f.write_bytes(data)
         assert_one_line_or_ok(run_cli("data", "inspect", f, "--json"), label)
 
 
-@pytest.mark.parametrize("seed", [2, 3])
-def test_fuzz_files_isolated(seeds, tmp_path, seed):
-    """Real recordings and the writers' output (seed 3: the writers' output only)."""
-    outcomes = {}
-    for i, (label, suffix, data) in enumerate(_mutants(seeds, 80, seed, only_writer=seed == 3)):
-        f = tmp_path / f"m{i}{suffix}"
-        f.write_bytes(data)
-        outcome, detail = fuzz.run_isolated(fuzz.inspect_json, str(f), timeout=300)
-        outcomes.setdefault(outcome, []).append(f"{label}: {detail}")
-    bad = {k: v for k, v in outcomes.items() if k not in CLEAN}
-    assert not bad, bad
-    assert len(outcomes.get("ok", [])) >= 5 and len(outcomes.get("clean_error", [])) >= 5
+def test_fuzz_files_and_configs_in_children(tmp_path):
+    """benchmarks/fuzz.py at a small scale, in its own process (it forks a child per input)."""
+    out = tmp_path / "fuzz.json"
+    proc = subprocess.run([sys.executable, str(Path(fuzz.__file__)), "--files", "160", "--configs",
+                           "60", "--seed", "2", "--repeats", "0", "--timeout", "300",
+                           "--json", str(out)], capture_output=True, text=True, timeout=3600)
+    assert out.is_file(), proc.stderr[-3000:]
+    res = json.loads(out.read_text())
+    for what, n in (("files", 160), ("configs", 60)):
+        counts = res["counts"][what]
+        assert sum(counts.values()) == n
+        assert set(counts) <= set(CLEAN), (what, counts, res["examples"])
+        assert counts.get("ok", 0) >= 5 and counts.get("clean_error", 0) >= 5, (what, counts)
+    assert proc.returncode == 0, proc.stdout[-3000:]
 
 
-def test_fuzz_configs(tmp_path):
-    """Mutated configs: loaded (what `train --config` does first) in forked children; those that do
-    not load go through `gaitdrake train --config` too (a few: each start imports torch)."""
+def test_fuzz_configs_through_the_cli(tmp_path):
+    """Mutated configs loaded here (what `train --config` does first: pure Python, so in this
+    process); a few that do not load go through `gaitdrake train --config` (each imports torch)."""
     failing = []
-    for i, (label, data) in enumerate(fuzz.config_mutants(80, seed=4)):
+    for i, (label, data) in enumerate(fuzz.config_mutants(60, seed=4)):
         f = tmp_path / f"c{i}.toml"
         f.write_bytes(data)
-        outcome, detail = fuzz.run_isolated(fuzz.load_config, str(f), timeout=300)
-        assert outcome in CLEAN, (label, outcome, detail)
-        if outcome != "ok":
+        try:
+            fuzz.load_config(str(f))
+        except GaitdrakeError as e:
+            assert "\n" not in str(e).strip() and str(f) in str(e), (label, str(e))
+            failing.append((label, f))
+        except fuzz.CLI_ERRORS:
             failing.append((label, f))
     assert failing and failing[0][0] == "demo.toml:lr_fast"
     rng = random.Random(0)

@@ -306,13 +306,15 @@ def _check_sizes(path: Path, h: Header, params: dict[tuple[str, str], Parameter]
     if ratio > MAX_ANALOG_RATIO:
         raise DataError(f"{path}: not a readable C3D file: ANALOG:RATE {arate:g} Hz is {ratio} times POINT:RATE "
                         f"{prate:g} Hz (at most {MAX_ANALOG_RATIO})")
-    for name in ("SCALE", "OFFSET"):
+    for name in ("SCALE", "OFFSET"):  # ezc3d scales channel i by SCALE[i], OFFSET[i]
         listed = sum(p.count for (g, n), p in params.items()
-                     if g == "ANALOG" and (n == name or n[len(name):].isdigit() and n.startswith(name)))
-        if channels and ratio and (("ANALOG", name) in params) and listed < channels:
-            raise DataError(f"{path}: not a readable C3D file: parameter ANALOG:{name} lists {listed} values for "
-                            f"ANALOG:USED = {channels} channels")
+                     if g == "ANALOG" and n.startswith(name) and (n == name or n[len(name):].isdigit()))
+        if channels and listed < channels:
+            raise DataError(f"{path}: not a readable C3D file: parameter ANALOG:{name} lists "
+                            f"{listed} values for ANALOG:USED = {channels} channels")
     frames = _frames(path, h, params, points, channels)
+    if any(g == "ROTATION" for g, _ in params):
+        _check_rotation(path, h, params, frames, size)
     word = 4 if h.scale < 0 else 2
     per_frame = word * (4 * points + channels * ratio)
     start = int(get("POINT", "DATA_START", h.data_block))
@@ -348,3 +350,31 @@ def _frames(path: Path, h: Header, params, points: int, channels: int) -> int:
         raise DataError(f"{path}: not a readable C3D file: header: last frame {h.last_frame + 1} is before first frame "
                         f"{h.first_frame + 1}")
     return h.last_frame - h.first_frame + 1
+
+
+def _check_rotation(path: Path, h: Header, params, frames: int, size: int) -> None:
+    """The ROTATION group (ezc3d's rotations extension): gaitdrake does not use rotations, but
+    ezc3d reads them, from ROTATION:DATA_START, USED matrices of 4 x 4 floats per sample and
+    RATIO (or RATE / POINT:RATE) samples per frame."""
+    def value(name):
+        p = params.get(("ROTATION", name))
+        return p.first() if p is not None and p.count else None
+
+    used, start = value("USED"), value("DATA_START")
+    if used is None or start is None:
+        raise DataError(f"{path}: not a readable C3D file: the ROTATION group lacks "
+                        f"{'USED' if used is None else 'DATA_START'}")
+    prate = value("RATE") if ("POINT", "RATE") not in params else params[("POINT", "RATE")].first()
+    ratio = value("RATIO")
+    if ratio is None:
+        rate = value("RATE")
+        ratio = rate / prate if rate is not None and prate and prate > 0 else 1.0
+    if frames == 0 or not (math.isfinite(ratio) and 0 <= ratio <= MAX_ANALOG_RATIO) or used < 0:
+        raise DataError(f"{path}: not a readable C3D file: ROTATION group with {used:g} rotations "
+                        f"x {ratio:g} per frame for {frames} frames")
+    if not h.param_block < start <= size // BLOCK + 1:
+        raise DataError(f"{path}: not a readable C3D file: ROTATION:DATA_START {start:g} is not a "
+                        "block after the parameter section inside the file")
+    if used * int(ratio) * 16 * 4 > size - (int(start) - 1) * BLOCK:
+        raise DataError(f"{path}: not a readable C3D file: ROTATION data of one frame ({used:g} x "
+                        f"{int(ratio)} matrices) does not fit in the file after block {start:g}")
