@@ -97,7 +97,8 @@ def synthetic_trial(frames: int = 150, rate: float = 100.0, plates: bool = True)
         ts = np.arange(ta) / (rate * 10)
         grf = np.zeros((2, ta, 3))
         grf[:, :, 2] = 700.0 * np.clip(np.sin(np.pi * (ts[None] - [[0.2], [0.7]]) / 0.6), 0, None)
-        cop = np.stack([np.column_stack([0.3 + ts, np.full(ta, y), np.zeros(ta)]) for y in (0.1, -0.1)])
+        cop = np.stack([np.column_stack([0.3 + ts, np.full(ta, y), np.zeros(ta)])
+                        for y in (0.1, -0.1)])
         cop[grf[..., 2] < 20.0] = np.nan
         fp = ForcePlates(grf=grf, cop=cop, free_moment=np.zeros((2, ta)), rate_hz=rate * 10)
     return Trial(marker_names=MARKERS, p_WM=p, mask=mask, rate_hz=rate, events=events,
@@ -291,7 +292,8 @@ def _child(fn, arg, w: int) -> None:
                 res = ("bare_error", f"{type(e).__name__}: {e}")
             except BaseException as e:  # noqa: BLE001 - the point is to see every escape
                 tb = traceback.extract_tb(e.__traceback__)[-1]
-                res = ("traceback", f"{type(e).__name__}: {e} ({Path(tb.filename).name}:{tb.lineno})")
+                where = f"{Path(tb.filename).name}:{tb.lineno}"
+                res = ("traceback", f"{type(e).__name__}: {e} ({where})")
         os.write(w, pickle.dumps(res))
     finally:
         os._exit(0)
@@ -378,7 +380,7 @@ def campaign(files: int, configs: int, seed: int, timeout: float, workdir: Path)
         outcome, detail = run_isolated(inspect_json if what == "files" else load_config,
                                        str(path), timeout)
         counts[what][outcome] += 1
-        by_mut[label.split(":", 1)[1] if what == "configs" else label.rsplit(":", 1)[1]][outcome] += 1
+        by_mut[label.rsplit(":", 1)[1]][outcome] += 1
         if outcome not in ("ok", "clean_error") and len(examples[outcome]) < 8:
             examples[outcome].append({"input": label, "kept_as": None, "detail": detail[:300]})
             keep = workdir.parent / f"fuzz_{outcome}_{i:05d}{suffix}"

@@ -139,7 +139,8 @@ def test_check_names_file_and_field(seeds, tmp_path, damage, match):
     elif damage == "key":
         data[1] = 0
     elif damage == "pointer":
-        data[used - 2:used] = (struct.unpack_from("<H", data, used - 2)[0] + 2).to_bytes(2, "little")
+        pointer = struct.unpack_from("<H", data, used - 2)[0]
+        data[used - 2:used] = (pointer + 2).to_bytes(2, "little")
     elif damage == "cut_params":
         del data[sec + 600:]
     elif damage == "huge_analog_rate":

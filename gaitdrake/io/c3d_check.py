@@ -121,25 +121,30 @@ def check_c3d(path: str | Path) -> dict[tuple[str, str], Parameter]:
     return params
 
 
+def _bad(path: Path, what: str) -> DataError:
+    return DataError(f"{path}: not a readable C3D file: {what}")
+
+
 def _header(path: Path, head: bytes, fh, size: int) -> Header:
+    """The header block `head` (and the processor byte, read through fh) -> Header."""
     if len(head) < BLOCK:
-        raise DataError(f"{path}: not a readable C3D file: {size} bytes, shorter than the 512-byte header")
+        raise _bad(path, f"{size} bytes, shorter than the 512-byte header")
     if head[1] != KEY:
-        raise DataError(f"{path}: not a readable C3D file: header byte 2 is 0x{head[1]:02X}, not the C3D key 0x50")
+        raise _bad(path, f"header byte 2 is 0x{head[1]:02X}, not the C3D key 0x50")
     if head[0] < 2:
-        raise DataError(f"{path}: not a readable C3D file: header: the parameter section starts at block {head[0]} "
-                        "(must be 2 or later: block 1 is the header)")
+        raise _bad(path, f"header: the parameter section starts at block {head[0]} (must be 2 "
+                         "or later: block 1 is the header)")
     if (head[0] - 1) * BLOCK + 4 > size:
-        raise DataError(f"{path}: not a readable C3D file: header: the parameter section (block {head[0]}) is beyond "
-                        f"the end of the file ({size} bytes)")
+        raise _bad(path, f"header: the parameter section (block {head[0]}) is beyond the end "
+                         f"of the file ({size} bytes)")
     fh.seek((head[0] - 1) * BLOCK)
     proc = fh.read(4)[3]
     if proc not in PROCESSORS:
-        raise DataError(f"{path}: not a readable C3D file: parameter section: processor type {proc} is not 84 "
-                        "(Intel), 85 (DEC) or 86 (MIPS)")
+        raise _bad(path, f"parameter section: processor type {proc} is not 84 (Intel), 85 "
+                         "(DEC) or 86 (MIPS)")
     if proc == 86:
-        raise DataError(f"{path}: not a readable C3D file: parameter section: MIPS (big-endian) files are not "
-                        "supported by the C3D library")
+        raise _bad(path, "parameter section: MIPS (big-endian) files are not supported by the "
+                         "C3D library")
     e = ">" if proc == 86 else "<"
     words = struct.unpack(e + "256H", head)
     first, last = words[3], words[4]
@@ -161,25 +166,25 @@ def _parameters(path: Path, sec: bytes, header: Header) -> dict[tuple[str, str],
     """Walk the records as ezc3d does; -> {(GROUP, NAME): Parameter} (group names upper-case)."""
     nblocks = sec[2]
     if nblocks == 0:
-        raise DataError(f"{path}: not a readable C3D file: parameter section: the block count is 0")
+        raise _bad(path, "parameter section: the block count is 0")
     end = min(len(sec), nblocks * BLOCK)
     if len(sec) < nblocks * BLOCK:
-        raise DataError(f"{path}: not a readable C3D file: parameter section announces {nblocks} blocks but the file "
-                        f"ends {len(sec)} bytes into it")
+        raise _bad(path, f"parameter section announces {nblocks} blocks but the file ends "
+                         f"{len(sec)} bytes into it")
     base = (header.param_block - 1) * BLOCK
     groups: dict[int, str] = {}
     records: list[tuple[int, str, Parameter | None]] = []
     pos = 4
     while True:
         if pos + 2 > end:
-            raise DataError(f"{path}: not a readable C3D file: parameter section: record at byte {base + pos} runs "
-                            f"past the section's end (byte {base + end})")
+            raise _bad(path, f"parameter section: record at byte {base + pos} runs past the "
+                             f"section's end (byte {base + end})")
         nchar, gid = struct.unpack_from("bb", sec, pos)
         if nchar == 0:
             break
         rec, nxt = _record(path, sec, pos, end, base, header.processor)
         if gid == 0:
-            raise DataError(f"{path}: not a readable C3D file: parameter {rec[0]!r} at byte {base + pos}: group id 0")
+            raise _bad(path, f"parameter {rec[0]!r} at byte {base + pos}: group id 0")
         if gid < 0:
             groups[-gid] = rec[0].upper()
         records.append((gid, rec[0], rec[1]))
@@ -195,51 +200,52 @@ def _record(path: Path, sec: bytes, pos: int, end: int, base: int, proc: int):
     at = base + pos
     q = pos + 2 + abs(nchar)
     if q + 2 > end:
-        raise DataError(f"{path}: not a readable C3D file: parameter record at byte {at}: name runs past the section")
+        raise _bad(path, f"parameter record at byte {at}: name runs past the section")
     name = sec[pos + 2:q].decode("latin-1").strip()
     e = ">" if proc == 86 else "<"
     (offset,) = struct.unpack_from(e + "H", sec, q)
     nxt = q + offset if offset else 0
-    what = f"{path}: not a readable C3D file: {'group' if gid < 0 else 'parameter'} {name!r} (byte {at})"
+    what = f"{'group' if gid < 0 else 'parameter'} {name!r} (byte {at})"
     q += 2
     param = None
     if gid > 0:
-        param, q = _values(what, sec, q, end, name, proc, at)
+        param, q = _values(path, what, sec, q, end, proc, at)
     if q + 1 > end:
-        raise DataError(f"{what}: description runs past the parameter section")
+        raise _bad(path, f"{what}: description runs past the parameter section")
     ndesc = struct.unpack_from("b", sec, q)[0]
     if ndesc < 0:
-        raise DataError(f"{what}: description length {ndesc} is negative")
+        raise _bad(path, f"{what}: description length {ndesc} is negative")
     q += 1 + ndesc
     if q > end:
-        raise DataError(f"{what}: description runs past the parameter section")
+        raise _bad(path, f"{what}: description runs past the parameter section")
     if nxt and nxt != q:
-        raise DataError(f"{what}: the pointer to the next record ({base + nxt}) is not where the "
-                        f"record ends ({base + q})")
+        raise _bad(path, f"{what}: the pointer to the next record ({base + nxt}) is not where "
+                         f"the record ends ({base + q})")
     return (name, param), nxt
 
 
-def _values(what: str, sec: bytes, q: int, end: int, name: str, proc: int, at: int):
-    """A parameter's type, dimensions and values at q -> (Parameter without group, position after)."""
+def _values(path: Path, what: str, sec: bytes, q: int, end: int, proc: int, at: int):
+    """A parameter's type, dimensions and values at q -> (Parameter, position after); the
+    Parameter's group and name are filled in by _assemble."""
     if q + 2 > end:
-        raise DataError(f"{what}: type and dimensions run past the parameter section")
+        raise _bad(path, f"{what}: type and dimensions run past the parameter section")
     ptype, ndim = struct.unpack_from("bb", sec, q)
     if ptype not in TYPES:
-        raise DataError(f"{what}: data type {ptype} is not -1 (char), 1 (byte), 2 (int16) or "
-                        "4 (float)")
+        raise _bad(path, f"{what}: data type {ptype} is not -1 (char), 1 (byte), 2 (int16) "
+                         "or 4 (float)")
     if not 0 <= ndim <= MAX_DIMENSIONS:
-        raise DataError(f"{what}: {ndim} dimensions (a C3D parameter has 0 to {MAX_DIMENSIONS})")
+        raise _bad(path, f"{what}: {ndim} dimensions (a C3D parameter has 0 to {MAX_DIMENSIONS})")
     if ndim == 0 and ptype == -1:
-        raise DataError(f"{what}: a char parameter without dimensions")
+        raise _bad(path, f"{what}: a char parameter without dimensions")
     q += 2
     if q + ndim > end:
-        raise DataError(f"{what}: dimensions run past the parameter section")
+        raise _bad(path, f"{what}: dimensions run past the parameter section")
     dims = tuple(sec[q:q + ndim])
     q += ndim
     nbytes = abs(ptype) * (math.prod(dims) if dims else 1)
     if q + nbytes > end:
-        raise DataError(f"{what}: {TYPES[ptype]} {list(dims) or 'scalar'} needs {nbytes} bytes, "
-                        "past the end of the parameter section")
+        raise _bad(path, f"{what}: {TYPES[ptype]} {list(dims) or 'scalar'} needs {nbytes} "
+                         "bytes, past the end of the parameter section")
     raw = sec[q:q + nbytes]
     if ptype == -1:
         values: tuple = (raw,)
@@ -248,8 +254,7 @@ def _values(what: str, sec: bytes, q: int, end: int, name: str, proc: int, at: i
     else:
         e = ">" if proc == 86 else "<"
         values = struct.unpack(e + ("b" if ptype == 1 else "h") * (nbytes // abs(ptype)), raw)
-    return Parameter(group="", name=name.upper(), type=ptype, dims=dims, values=values, at=at), \
-        q + nbytes
+    return Parameter(group="", name="", type=ptype, dims=dims, values=values, at=at), q + nbytes
 
 
 def _assemble(path: Path, groups: dict[int, str], records) -> dict[tuple[str, str], Parameter]:
@@ -258,30 +263,30 @@ def _assemble(path: Path, groups: dict[int, str], records) -> dict[tuple[str, st
         if p is None:
             continue
         if gid not in groups:
-            raise DataError(f"{path}: not a readable C3D file: parameter {name!r} (byte {p.at}) belongs to group id "
-                            f"{gid}, which the file does not define")
-        g = groups[gid]
-        out[(g, p.name)] = Parameter(group=g, name=p.name, type=p.type, dims=p.dims,
-                                     values=p.values, at=p.at)
+            raise _bad(path, f"parameter {name!r} (byte {p.at}) belongs to group id {gid}, "
+                             "which the file does not define")
+        g, n = groups[gid], name.upper()
+        out[(g, n)] = Parameter(group=g, name=n, type=p.type, dims=p.dims, values=p.values,
+                                at=p.at)
     return out
 
 
 def _check_kinds(path: Path, params: dict[tuple[str, str], Parameter]) -> None:
     """Empty scalars ezc3d indexes, and numbers stored as text or text stored as numbers."""
     for (g, n), p in params.items():
-        field = f"{path}: not a readable C3D file: parameter {g}:{n}"
+        field = f"parameter {g}:{n}"
         numeric = n in NUMERIC.get(g, ()) or (g == "ANALOG" and n.startswith(("SCALE", "OFFSET")))
         text = n in TEXT.get(g, ()) or (g in ("POINT", "ANALOG") and n.startswith("LABELS"))
         if numeric and p.type == -1:
-            raise DataError(f"{field} is text; it must be numeric")
+            raise _bad(path, f"{field} is text; it must be numeric")
         if text and p.type != -1:
-            raise DataError(f"{field} is {TYPES[p.type]}; it must be text (char)")
+            raise _bad(path, f"{field} is {TYPES[p.type]}; it must be text (char)")
         if (g, n) in SCALARS and p.count == 0:
-            raise DataError(f"{field} is empty (dimensions {list(p.dims)}); it must hold a value")
+            raise _bad(path, f"{field} is empty (dimensions {list(p.dims)}); it must hold a value")
         if (g, n) in INTEGER and p.type == 4:
-            raise DataError(f"{field} is float; it must be an integer (int16)")
+            raise _bad(path, f"{field} is float; it must be an integer (int16)")
         if p.type == 4 and numeric and not all(math.isfinite(v) for v in p.values):
-            raise DataError(f"{field} holds a non-finite value")
+            raise _bad(path, f"{field} holds a non-finite value")
 
 
 def _check_sizes(path: Path, h: Header, params: dict[tuple[str, str], Parameter], size: int):
@@ -295,23 +300,23 @@ def _check_sizes(path: Path, h: Header, params: dict[tuple[str, str], Parameter]
     points = int(get("POINT", "USED", h.points))
     channels = int(get("ANALOG", "USED", 0))
     if points < 0 or channels < 0:
-        raise DataError(f"{path}: not a readable C3D file: parameter {'POINT' if points < 0 else 'ANALOG'}:USED is "
-                        f"{min(points, channels)} (a count cannot be negative)")
+        raise _bad(path, f"parameter {'POINT' if points < 0 else 'ANALOG'}:USED is "
+                         f"{min(points, channels)} (a count cannot be negative)")
     prate = get("POINT", "RATE", h.rate)
     arate = get("ANALOG", "RATE", 0.0)
     for what, r in (("POINT:RATE", prate), ("ANALOG:RATE", arate), ("header point rate", h.rate)):
         if not (math.isfinite(r) and 0 <= r <= MAX_RATE_HZ):
-            raise DataError(f"{path}: not a readable C3D file: {what} is {r:g} Hz (must be in [0, {MAX_RATE_HZ:g}])")
+            raise _bad(path, f"{what} is {r:g} Hz (must be in [0, {MAX_RATE_HZ:g}])")
     ratio = int(arate / prate) if prate >= 1 else h.analog_ratio
     if ratio > MAX_ANALOG_RATIO:
-        raise DataError(f"{path}: not a readable C3D file: ANALOG:RATE {arate:g} Hz is {ratio} times POINT:RATE "
-                        f"{prate:g} Hz (at most {MAX_ANALOG_RATIO})")
+        raise _bad(path, f"ANALOG:RATE {arate:g} Hz is {ratio} times POINT:RATE {prate:g} Hz "
+                         f"(at most {MAX_ANALOG_RATIO})")
     for name in ("SCALE", "OFFSET"):  # ezc3d scales channel i by SCALE[i], OFFSET[i]
-        listed = sum(p.count for (g, n), p in params.items()
-                     if g == "ANALOG" and n.startswith(name) and (n == name or n[len(name):].isdigit()))
+        listed = sum(p.count for (g, n), p in params.items() if g == "ANALOG"
+                     and n.startswith(name) and (n == name or n[len(name):].isdigit()))
         if channels and listed < channels:
-            raise DataError(f"{path}: not a readable C3D file: parameter ANALOG:{name} lists "
-                            f"{listed} values for ANALOG:USED = {channels} channels")
+            raise _bad(path, f"parameter ANALOG:{name} lists {listed} values for ANALOG:USED = "
+                             f"{channels} channels")
     frames = _frames(path, h, params, points, channels)
     if any(g == "ROTATION" for g, _ in params):
         _check_rotation(path, h, params, frames, size)
@@ -320,17 +325,17 @@ def _check_sizes(path: Path, h: Header, params: dict[tuple[str, str], Parameter]
     start = int(get("POINT", "DATA_START", h.data_block))
     for what, block in (("POINT:DATA_START", start), ("header data block", h.data_block)):
         if block <= h.param_block or (block - 1) * BLOCK > size:
-            raise DataError(f"{path}: not a readable C3D file: {what} {block} is not a block after the parameter "
-                            f"section (block {h.param_block}) inside the file "
-                            f"({size // BLOCK + 1} blocks)")
+            raise _bad(path, f"{what} {block} is not a block after the parameter section "
+                             f"(block {h.param_block}) inside the file ({size // BLOCK + 1} "
+                             "blocks)")
     have = size - (start - 1) * BLOCK
     if frames and per_frame and per_frame > have:
-        raise DataError(f"{path}: not a readable C3D file: data: one frame of {points} points and {channels} analog "
-                        f"channels x {ratio} needs {per_frame} bytes; the file holds {have} "
-                        f"after block {start}")
+        raise _bad(path, f"data: one frame of {points} points and {channels} analog channels "
+                         f"x {ratio} needs {per_frame} bytes; the file holds {have} after block "
+                         f"{start}")
     if frames > MAX_HEADER_FRAMES and frames * per_frame > have:
-        raise DataError(f"{path}: not a readable C3D file: parameter POINT:FRAMES announces {frames} frames; the file "
-                        f"holds {have // per_frame if per_frame else 0}")
+        raise _bad(path, f"parameter POINT:FRAMES announces {frames} frames; the file holds "
+                         f"{have // per_frame if per_frame else 0}")
 
 
 def _frames(path: Path, h: Header, params, points: int, channels: int) -> int:
@@ -341,14 +346,14 @@ def _frames(path: Path, h: Header, params, points: int, channels: int) -> int:
         if p.type != 4 and n < 0:
             n &= 0xFFFF  # an int16 holding 32768..65535 frames
         if n < 0:
-            raise DataError(f"{path}: not a readable C3D file: parameter POINT:FRAMES is {n} (cannot be negative)")
+            raise _bad(path, f"parameter POINT:FRAMES is {n} (cannot be negative)")
         if n:
             return n
     if points == 0 and channels == 0 and ("ROTATION", "USED") not in params:
         return 0
     if h.last_frame < h.first_frame:
-        raise DataError(f"{path}: not a readable C3D file: header: last frame {h.last_frame + 1} is before first frame "
-                        f"{h.first_frame + 1}")
+        raise _bad(path, f"header: last frame {h.last_frame + 1} is before first frame "
+                         f"{h.first_frame + 1}")
     return h.last_frame - h.first_frame + 1
 
 
@@ -362,19 +367,19 @@ def _check_rotation(path: Path, h: Header, params, frames: int, size: int) -> No
 
     used, start = value("USED"), value("DATA_START")
     if used is None or start is None:
-        raise DataError(f"{path}: not a readable C3D file: the ROTATION group lacks "
-                        f"{'USED' if used is None else 'DATA_START'}")
-    prate = value("RATE") if ("POINT", "RATE") not in params else params[("POINT", "RATE")].first()
+        raise _bad(path, f"the ROTATION group lacks {'USED' if used is None else 'DATA_START'}")
+    p = params.get(("POINT", "RATE"))
+    prate = p.first() if p is not None and p.count else h.rate
     ratio = value("RATIO")
     if ratio is None:
         rate = value("RATE")
         ratio = rate / prate if rate is not None and prate and prate > 0 else 1.0
     if frames == 0 or not (math.isfinite(ratio) and 0 <= ratio <= MAX_ANALOG_RATIO) or used < 0:
-        raise DataError(f"{path}: not a readable C3D file: ROTATION group with {used:g} rotations "
-                        f"x {ratio:g} per frame for {frames} frames")
+        raise _bad(path, f"ROTATION group with {used:g} rotations x {ratio:g} per frame for "
+                         f"{frames} frames")
     if not h.param_block < start <= size // BLOCK + 1:
-        raise DataError(f"{path}: not a readable C3D file: ROTATION:DATA_START {start:g} is not a "
-                        "block after the parameter section inside the file")
+        raise _bad(path, f"ROTATION:DATA_START {start:g} is not a block after the parameter "
+                         "section inside the file")
     if used * int(ratio) * 16 * 4 > size - (int(start) - 1) * BLOCK:
-        raise DataError(f"{path}: not a readable C3D file: ROTATION data of one frame ({used:g} x "
-                        f"{int(ratio)} matrices) does not fit in the file after block {start:g}")
+        raise _bad(path, f"ROTATION data of one frame ({used:g} x {int(ratio)} matrices) does "
+                         f"not fit in the file after block {start:g}")

@@ -43,7 +43,8 @@ def mask_impossible(p: np.ndarray, rate_hz: float, names: Sequence[str]) -> list
     nonfinite = ~np.isfinite(p).all(axis=2) & ~np.isnan(p).all(axis=2)
     p[~np.isfinite(p).all(axis=2)] = np.nan
     if nonfinite.any():
-        notes.append("non-finite marker coordinates masked as gaps: " + _per_marker(nonfinite, names))
+        notes.append("non-finite marker coordinates masked as gaps: "
+                     + _per_marker(nonfinite, names))
     far = _far_samples(p)
     p[far] = np.nan
     if far.any():
