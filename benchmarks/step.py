@@ -13,7 +13,7 @@ the implicit function theorem on SAP's optimality conditions); "batch_full_*" Dr
 seeded AutoDiffXd batch step (BatchEvalUniquePeriodicDiscreteUpdate, the reference the implicit
 Jacobian is tested against), "pool_full_1worker_<allocator>" the same in one worker process
 started with that allocator; "naive_autodiff" one fully seeded AutoDiffXd step per element
-from Python (DESIGN.md's baseline); "ad_seed_*" AutoDiffXd steps seeded on parts of the input.
+from Python (the naive baseline); "ad_seed_*" AutoDiffXd steps seeded on parts of the input.
 "*_2workers" use Physics(workers=2), this process and one worker process: per step
 (step_jacobians) they share each batch; in the rollouts (rollout_backward_s_2workers,
 parallel_efficiency) the Jacobians are pipelined (gaitdrake.physics.pipeline: this process takes
@@ -86,7 +86,7 @@ def states(skeleton, B: int, seed: int = 0):
 
 
 def naive_jacobian(engine, x, u):
-    """The DESIGN.md baseline: one Python-level AutoDiffXd step per element, all 57 seeded."""
+    """The naive baseline: one Python-level AutoDiffXd step per element, all 57 seeded."""
     port = engine.diagram_ad.get_input_port(0)
     ctx = engine.context_ad
     out = []
@@ -325,11 +325,6 @@ def main(argv=None) -> int:
         res["note"] = f"--quick: T = {T} instead of 200, {rounds} rounds"
     res["per_step_ms"] = ms
     res |= summary(ms, allocator)
-    res["nimble_jacobian_ms"] = None
-    res["nimble_fd_rel_error"] = None
-    res["nimble_reason"] = ("nimblephysics is not installed in this environment (it needs numpy < 2 "
-                            "and its own environment); DESIGN.md records 1.7 ms with a 41-100 % "
-                            "wrong state Jacobian")
     res["load_average_end"] = os.getloadavg()[0]
     text = json.dumps(res, indent=2)
     print(text)
