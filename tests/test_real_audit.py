@@ -19,6 +19,7 @@ import contextlib
 import io
 import json
 import os
+from dataclasses import replace
 from functools import lru_cache
 from pathlib import Path
 
@@ -26,6 +27,7 @@ import numpy as np
 import pytest
 
 from gaitdrake.cli.main import main
+from gaitdrake.io.c3d import write_c3d
 from gaitdrake.io.mocap import read_trial
 from gaitdrake.viz.recording import read_recording
 
@@ -49,15 +51,20 @@ EXPECTED = {
 FILES = sorted(p.name for p in REAL.iterdir() if p.suffix.lower() in (".c3d", ".trc"))
 
 
-@lru_cache(maxsize=None)
-def audited(name: str) -> dict:
-    """The `gaitdrake audit --json` result of one real file (run once per file)."""
+def _audit(path: Path) -> dict:
+    """`gaitdrake audit --json PATH` in this process: exit 0 and its one result."""
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
-        code = main(["audit", "--json", str(REAL / name)])
-    assert code == 0, f"gaitdrake audit {name} exited {code}"
+        code = main(["audit", "--json", str(path)])
+    assert code == 0, f"gaitdrake audit {path.name} exited {code}"
     (result,) = json.loads(out.getvalue())
     return result
+
+
+@lru_cache(maxsize=None)
+def audited(name: str) -> dict:
+    """The audit of one real file (run once per file)."""
+    return _audit(REAL / name)
 
 
 def test_every_real_file_has_expectations():
@@ -105,3 +112,31 @@ def test_view_records_every_frame(name, tmp_path):
     ents = read_recording(out)
     assert len(ents[entity].times["sim_time"]) == trial.num_frames
     assert (f"world/{Path(name).stem}/force_plates/plate_0" in ents) == (trial.force_plates is not None)
+
+
+def test_sacr_trial_with_gaps_at_the_start_and_in_the_middle(tmp_path):
+    """The Plug-in-Gait walk rewritten as a lab would record it with SACR instead of LPSI/RPSI,
+    only RASI visible for the first 0.2 s and no marker at all for 0.3 s mid-trial: audit starts
+    where the pelvis is seen, restarts after the gap, reports both segments, and fits as well as
+    on the full file."""
+    src = read_trial(REAL / "PiG_Motion-FlatFoot-Full.c3d")
+    names = list(src.marker_names)
+    psis = [names.index("LPSI"), names.index("RPSI")]
+    keep = [i for i in range(len(names)) if i not in psis]
+    sacr = src.p_WM[:, psis].mean(axis=1, keepdims=True)
+    p = np.concatenate([src.p_WM[:, keep], sacr], axis=1)
+    labels = tuple(names[i] for i in keep) + ("SACR",)
+    mask = np.isfinite(p).all(axis=2)
+    mask[:20, [labels.index("LASI"), labels.index("SACR")]] = False
+    mask[150:180] = False
+    p[~mask] = np.nan
+    trial = replace(src, marker_names=labels, p_WM=p, mask=mask, interpolated=None, notes=())
+    path = write_c3d(tmp_path / "sacr_gaps.c3d", trial)
+    full, m = audited("PiG_Motion-FlatFoot-Full.c3d"), _audit(path)
+    assert [(s["start_s"], s["stop_s"]) for s in m["segments"]] == [(0.2, 1.49), (1.8, 3.14)]
+    assert m["num_frames"] == 130 + 135 and m["frames_in_file"] == 315
+    assert m["ik_marker_rmse_cm"] < full["ik_marker_rmse_cm"] + 0.5
+    assert m["ik_converged_pct"] >= MIN_CONVERGED_PCT
+    assert "LPSI" not in m["ik_markers_missing"]  # derived from SACR by the reader
+    assert 1.0 <= m["measured_peak_vgrf_bw"] <= 1.5 and "rmse_pct_bw" in m["grf_vs_plates"]
+
