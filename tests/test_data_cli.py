@@ -123,7 +123,7 @@ def _bad_inputs(tmp_path, walk):
     t[2] = t[2].replace("100\t100", "60\t60", 1)
     trc.write_text("\n".join(t) + "\n")
     return [
-        (trunc, r"truncated\.c3d: truncated C3D"),
+        (trunc, r"truncated\.c3d: (truncated C3D|not a readable C3D file)"),  # c3d_check or the size check
         (corrupt, r"corrupt\.c3d: not a readable C3D file"),
         (wrong, r"trial\.txt: unsupported file type '\.txt'"),
         (zero, r"zero\.trc: zero frames"),

@@ -16,7 +16,8 @@ to the system; Vicon Nexus, BTK and ezc3d read R_LP @ channels as the ground rea
 subject, which is how the channels are read here. Which way is up is only known once the reader
 has found the lab's vertical (gaitdrake.io.mocap), so `to_model` then checks the sign against
 gravity: the ground can only push, so a plate whose loaded vertical force points down holds the
-force on the plate; its force and free moment are reversed and the notes say so.
+force on the plate (decided by the sign of its vertical impulse over the loaded samples); its
+force and free moment are reversed and the notes say so.
 
 Samples whose |vertical force| is under MIN_COP_FORCE_N are unloaded: force and free moment 0,
 COP NaN (`ForcePlates.loaded`).
@@ -133,14 +134,14 @@ def to_model(lp: LabPlates, R_ML: np.ndarray, belt_m_s: float | None, mass_kg: f
         if not loaded[p].any():
             notes.append(f"force plate {p + 1}: never loaded (|F| < {MIN_COP_FORCE_N:g} N throughout)")
             continue
-        fz = float(np.median(grf[p, loaded[p], 2]))
-        if fz >= 0:
+        fz = grf[p, loaded[p], 2]
+        if fz.sum() >= 0:  # the vertical impulse decides: robust to spikes and drift
             upward.append(str(p + 1))
         else:
             grf[p], free[p] = -grf[p], -free[p]
-            notes.append(f"force plate {p + 1}: the channels hold the force on the plate (loaded "
-                         f"vertical force {fz:.0f} N, downward on the body): force and free "
-                         "moment reversed to the force on the body")
+            notes.append(f"force plate {p + 1}: the channels hold the force on the plate (vertical "
+                         f"force down to {fz.min():.0f} N on the body): force and free moment "
+                         "reversed to the force on the body")
     if upward:
         notes.append(f"force plate(s) {', '.join(upward)}: read as the force on the body (loaded "
                      "vertical force upward, as gravity requires)")
