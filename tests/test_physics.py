@@ -191,6 +191,17 @@ def test_public_constructor_takes_subject_dt_workers_only():
         Physics(workers=-1)
 
 
+def test_worker_side_modules_do_not_import_torch():
+    """Worker processes import gaitdrake.physics.pool and the engine, not torch (the package
+    exports Physics on first use)."""
+    code = ("import sys, gaitdrake.physics.pool, gaitdrake.physics.engine; "
+            "print(any(m == 'torch' or m.startswith('torch.') for m in sys.modules)); "
+            "from gaitdrake.physics import Physics; print(Physics.__module__)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=HANG_S, check=True)
+    assert out.stdout.split() == ["False", "gaitdrake.physics.bridge"]
+
+
 def test_one_and_three_processes_identical_and_no_orphans(physics):
     """This process and two workers share each batch, in chunks that follow the measured
     speeds: results equal the in-process ones bit for bit, also across allocators (this
