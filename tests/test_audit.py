@@ -5,22 +5,24 @@ import json
 
 import numpy as np
 import pytest
+from pydrake.multibody.math import SpatialForce
+from pydrake.multibody.plant import ExternallyAppliedSpatialForce
 
+import gaitdrake.audit.report as rep
 from gaitdrake.audit.core import audit_path, audit_rollout, audit_trial
-from gaitdrake.audit.report import write_report
-from gaitdrake.errors import DataError
-from gaitdrake.audit.export import read_mot
-from gaitdrake.io.records import ForcePlates, GaitEvent, Rollout, Trial
+from gaitdrake.audit.export import read_mot, write_trc
+from gaitdrake.audit.report import NORMATIVE_PATH, write_report
 from gaitdrake.body.skeleton import MARKERS, MarkerKinematics
+from gaitdrake.cli.main import main
+from gaitdrake.errors import DataError
+from gaitdrake.io.records import ForcePlates, GaitEvent, Rollout, Trial
+from gaitdrake.physics.bridge import Physics
 
 
 def simulate(sk, steps, q_ref, *, kp=3000.0, push_n=None):
     """Rollout from standing under joint PD toward q_ref(t) [15]; push_n [3] N on the pelvis
     (applied in the simulation, not recorded). Contact forces are read before each step, so
     contact_force[k] is the force of the step k -> k+1 (the Rollout contract)."""
-    from pydrake.multibody.math import SpatialForce
-    from pydrake.multibody.plant import ExternallyAppliedSpatialForce
-
     plant, diagram, L = sk.plant, sk.diagram, sk.layout
     ctx = diagram.CreateDefaultContext()
     pctx = plant.GetMyContextFromRoot(ctx)
@@ -118,8 +120,6 @@ def test_moving_rollout_has_near_zero_residual(squat, skeleton):
 
 def test_bridge_rollout_has_near_zero_residual(skeleton):
     """Rollouts recorded by gaitdrake.physics.bridge (the VAE's simulator) follow the same contract."""
-    from gaitdrake.physics.bridge import Physics
-
     T = 30
     u = 20.0 * np.sin(0.2 * np.arange(T)[:, None] + np.arange(15)[None])  # open-loop torques (N m)
     with Physics(workers=0) as ph:
@@ -410,7 +410,6 @@ def test_report_and_opensim_exports(tmp_path, squat, skeleton):
     for f in ("squat_rollout_grf.png", "squat_rollout_residuals.png",
               "squat_rollout_markers.trc", "static_trial_ik.mot", "static_trial_grf_external_loads.xml"):
         assert (tmp_path / f).is_file(), f
-    from gaitdrake.audit.report import NORMATIVE_PATH
 
     # the band plot needs the packaged normative curves; without them the report says so
     assert (tmp_path / "squat_rollout_angles.png").is_file() == NORMATIVE_PATH.is_file()
@@ -436,8 +435,6 @@ def test_report_and_opensim_exports(tmp_path, squat, skeleton):
 
 
 def test_cli_json_and_bad_inputs(tmp_path, standing, skeleton, capsys):
-    from gaitdrake.cli.main import main
-
     good = standing.save(tmp_path / "standing.npz")
     assert main(["audit", str(good), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
@@ -448,7 +445,6 @@ def test_cli_json_and_bad_inputs(tmp_path, standing, skeleton, capsys):
     assert len(out) == 1 and keys <= set(out[0])
     assert audit_path(good).metrics["residual_force_peak_n"] < 1e-3
     # our TRC export read back by gaitdrake.io.mocap (Y-up lab detected) audits like the original
-    from gaitdrake.audit.export import write_trc
 
     trc = write_trc(tmp_path / "still.trc", MARKERS, marker_trial(skeleton, still(skeleton, 20)).p_WM, 100.0)
     assert main(["audit", str(trc)]) == 0
@@ -485,8 +481,6 @@ def marker_trial_short():
 
 
 def test_report_without_normative_curves(tmp_path, standing, monkeypatch):
-    import gaitdrake.audit.report as rep
-
     monkeypatch.setattr(rep, "NORMATIVE_PATH", tmp_path / "none.json")
     text = write_report(tmp_path / "r", [audit_rollout(standing, name="s")]).read_text()
     assert "joint-angle band plot left out" in text

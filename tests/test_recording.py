@@ -1,12 +1,23 @@
 """Rerun recordings read back with rerun's own chunk reader, the view CLI and the stick figure."""
+import os
 import subprocess
 import sys
 
+import matplotlib.image as mpimg
 import numpy as np
 import pytest
+import rerun as rr
+from pydrake.geometry import Capsule, Role
+from scipy.spatial.transform import Rotation
 
+from gaitdrake.body.skeleton import JOINTS, MARKERS, MarkerKinematics
+from gaitdrake.cli.main import main
 from gaitdrake.errors import DataError
+from gaitdrake.io.mocap import read_trial
 from gaitdrake.io.records import ForcePlates, GaitEvent, Rollout, Trial
+from gaitdrake.io.trc import write_trc
+from gaitdrake.viz.recording import INTERPOLATED_RGB, read_recording, record_rollouts, record_trial
+from gaitdrake.viz.stickfigure import stick_figure_png
 
 N_STEPS = 40
 
@@ -43,8 +54,6 @@ def _simulate(skeleton, n_steps: int, kp: float = 3000.0):
 
 @pytest.fixture(scope="module")
 def standing(skeleton):
-    from gaitdrake.body.skeleton import MARKERS, MarkerKinematics
-
     x, u, f, p = _simulate(skeleton, N_STEPS)
     mk = MarkerKinematics(skeleton)
     markers = np.array([mk.positions(q) for q in x[:, :skeleton.layout.nq]])
@@ -58,8 +67,6 @@ def standing(skeleton):
 @pytest.fixture(scope="module")
 def flight(skeleton):
     """Thrown upward: no sphere touches the ground in any step."""
-    from gaitdrake.body.skeleton import MARKERS, MarkerKinematics
-
     T = 12
     x = np.repeat(skeleton.standing_x()[None], T + 1, axis=0)
     x[:, skeleton.layout.base_xyz_q[2]] += 0.3 + 0.5 * np.arange(T + 1) * skeleton.dt
@@ -72,8 +79,6 @@ def flight(skeleton):
 
 @pytest.fixture(scope="module")
 def recorded(standing, flight, tmp_path_factory):
-    from gaitdrake.viz.recording import read_recording, record_rollouts
-
     path = tmp_path_factory.mktemp("rec") / "two.rrd"
     losses = {"elbo": np.array([5.0, 4.0, 3.5, np.nan, 3.0]), "kl": np.arange(5.0),
               "val/rmse_cm": np.array([[2, 4.5], [4, 3.9]])}
@@ -86,8 +91,6 @@ def _positions(entity, component):
 
 
 def test_entities_timeline_and_blueprint(recorded, standing, skeleton):
-    import rerun as rr
-
     path, ents, _ = recorded
     z_up = [[d.value for d in rr.ViewCoordinates.FLU.coordinates]]  # Drake: X fwd, Y left, Z up
     assert ents["world"].static["ViewCoordinates:xyz"] == z_up
@@ -128,8 +131,6 @@ def test_entities_timeline_and_blueprint(recorded, standing, skeleton):
 
 
 def test_rerun_cli_verifies_the_recordings(recorded, tmp_path):
-    from gaitdrake.viz.recording import record_trial
-
     trial_path = record_trial(tmp_path / "trial.rrd", _trial())
     for path in (recorded[0], trial_path):
         # rerun's own loader checks every chunk against the archetype schemas
@@ -140,8 +141,6 @@ def test_rerun_cli_verifies_the_recordings(recorded, tmp_path):
 
 
 def test_every_visual_geometry_is_logged_in_its_body_frame(recorded, skeleton):
-    from pydrake.geometry import Capsule, Role
-
     _, ents, _ = recorded
     plant, inspector = skeleton.plant, skeleton.scene_graph.model_inspector()
     n = 0
@@ -164,8 +163,6 @@ def test_every_visual_geometry_is_logged_in_its_body_frame(recorded, skeleton):
 
 
 def test_body_poses_match_the_floating_base_state(recorded, standing, skeleton):
-    from scipy.spatial.transform import Rotation
-
     _, ents, _ = recorded
     L = skeleton.layout
     pelvis = ents["world/stand/skeleton/pelvis"]
@@ -246,7 +243,6 @@ def test_joint_series_and_losses(recorded, standing, skeleton):
     angles = np.array(ents["plots/stand/joint_angles/ankle_dorsiflexion_l"].columns["Scalars:scalars"])
     np.testing.assert_allclose(angles.ravel(), np.degrees(standing.x[:, j]), rtol=1e-9)
     tau = np.array(ents["plots/stand/joint_torques/knee_flexion_r"].columns["Scalars:scalars"])
-    from gaitdrake.body.skeleton import JOINTS
     np.testing.assert_allclose(tau.ravel(), standing.u[:, JOINTS.index("knee_flexion_r")], rtol=1e-9)
     elbo = ents["training/elbo"]
     np.testing.assert_array_equal(elbo.times["iteration"], np.arange(5))
@@ -279,8 +275,6 @@ def _trial():
 
 
 def test_trial_recording(tmp_path):
-    from gaitdrake.viz.recording import INTERPOLATED_RGB, read_recording, record_trial
-
     trial = _trial()
     ents = read_recording(record_trial(tmp_path / "t.rrd", trial, name="walk 1"))
     name = "walk\\ 1"  # the space is escaped in the entity path
@@ -305,8 +299,6 @@ def test_trial_recording(tmp_path):
 
 
 def test_bad_paths_and_inputs_give_clear_errors(tmp_path, standing):
-    from gaitdrake.viz.recording import read_recording, record_rollouts
-
     with pytest.raises(DataError, match="does not exist"):
         record_rollouts(tmp_path / "nowhere" / "x.rrd", [standing])
     with pytest.raises(DataError, match=r"x\.txt.*\.rrd"):
@@ -333,11 +325,6 @@ def test_bad_paths_and_inputs_give_clear_errors(tmp_path, standing):
 
 
 def test_view_cli_rollout_and_run_folder(tmp_path, standing, flight, capsys):
-    import os
-
-    from gaitdrake.cli.main import main
-    from gaitdrake.viz.recording import read_recording
-
     npz = standing.save(tmp_path / "stand.npz")
     assert main(["view", str(npz)]) == 0
     ents = read_recording(tmp_path / "stand.rrd")
@@ -372,11 +359,6 @@ def test_view_cli_rollout_and_run_folder(tmp_path, standing, flight, capsys):
 
 
 def test_view_cli_trc_trial(tmp_path, standing):
-    from gaitdrake.cli.main import main
-    from gaitdrake.io.mocap import read_trial
-    from gaitdrake.viz.recording import read_recording
-    from gaitdrake.io.trc import write_trc
-
     p = standing.markers.copy()
     p[..., 0] += 1.2 * standing.times()[:, None]  # walking pace, so the reader finds +X
     mask = np.ones(p.shape[:2], bool)
@@ -406,10 +388,6 @@ def test_view_cli_trc_trial(tmp_path, standing):
     (["view", "{tmp}/stand.npz", "--out", "{tmp}/no/dir/x.rrd"], "does not exist"),
 ])
 def test_view_cli_bad_paths_exit_2(tmp_path, standing, capsys, args, message):
-    from gaitdrake.cli.main import main
-
-    import os
-
     (tmp_path / "notes.txt").write_text("hello")
     (tmp_path / "empty").mkdir()
     standing.save(tmp_path / "stand.npz")
@@ -428,10 +406,6 @@ def test_view_cli_process_exits_2_without_traceback(tmp_path):
 
 
 def test_stick_figure_png(tmp_path, standing, skeleton):
-    import matplotlib.image as mpimg
-
-    from gaitdrake.viz.stickfigure import stick_figure_png
-
     x = standing.x.copy()  # swing the left leg forward so it does not hide behind the right
     x[:, skeleton.layout.q_index("hip_flexion_l")] = 0.5
     stride = Rollout(x=x, u=standing.u, contact_force=standing.contact_force,
@@ -454,8 +428,6 @@ def test_stick_figure_png(tmp_path, standing, skeleton):
 def test_trial_with_an_all_gap_marker_and_a_long_gap(tmp_path):
     """A subset trial: one marker never measured, and no marker at all for 0.1 s. The recording
     has every measured point and only those; the all-gap marker gets no point in any frame."""
-    from gaitdrake.viz.recording import read_recording, record_trial
-
     base = _trial()
     mask = base.mask.copy()
     mask[:, 2] = False  # RHEE in no frame
