@@ -36,7 +36,7 @@ WALK_BW = (1.0, 1.5)  # peak vertical force of one walking stance, body weights
 # axis of walking; plates_bw: each plate's peak within WALK_BW, or "static": the plates sum to 1 BW.
 EXPECTED = {
     "PiG_Motion-FlatFoot-Full.c3d": dict(
-        protocol="plug-in-gait", mapped=20, derived=0, missing=[], mass=47.5,
+        protocol="plug-in-gait", mapped=20, derived=0, missing=[], approximate=[], mass=47.5,
         events={"left": (3, 2), "right": (4, 3)}, cycles=5, cadence=(110, 125), measured=117.9,
         speed=(1.05, 1.25), forward="+X", vertical="+Z", treadmill=False, plates_bw=2),
     "PiG_Calibration-FlatFoot-Full.c3d": dict(
@@ -45,11 +45,12 @@ EXPECTED = {
         plates_bw="static"),
     "2014001_C5_01.c3d": dict(
         protocol="isb-anatomical", mapped=16, derived=0, missing=["LTHI", "RTHI", "LTIB", "RTIB"],
-        mass=67.0, events={"left": (2, 1), "right": (2, 2)}, cycles=2, cadence=(145, 170),
+        approximate=[], mass=67.0, events={"left": (2, 1), "right": (2, 2)}, cycles=2, cadence=(145, 170),
         measured=156.8, speed=(2.0, 2.4), forward="+X", vertical="+Z", treadmill=False, plates_bw=2),
     "subject01_walk1.trc": dict(
         protocol="opensim-gait2392", mapped=11, derived=2,
         missing=["LKNE", "RKNE", "LANK", "RANK", "C7", "T10", "CLAV"], mass=72.6,
+        approximate=["LTHI", "LTIB", "LTOE", "RTHI", "RTIB", "RTOE", "STRN"],
         events={"left": (0, 0), "right": (0, 0)}, cycles=1, cadence=(90, 110), measured=97.6,
         speed=(1.0, 1.3), forward="+X", vertical="+Y", treadmill=True, plates_bw=2),
     "subject01_static.trc": dict(
@@ -77,6 +78,8 @@ def test_real_file_inspects(capsys, name):
     assert proto["name"] == want["protocol"]
     assert len(proto["mapped"]) == want["mapped"] and len(proto["derived"]) == want["derived"]
     assert proto["missing"] == want["missing"] == d["missing_markers"]
+    if "approximate" in want:  # mapped to a landmark near, not at, the Plug-in-Gait place
+        assert sorted(proto["approximate"]) == want["approximate"]
     assert d["mass_kg"] == pytest.approx(want["mass"])
     assert d["axes"]["vertical"] == want["vertical"]
     assert d["treadmill"]["detected"] is want["treadmill"]

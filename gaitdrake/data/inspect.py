@@ -66,11 +66,12 @@ def summarize(trial: Trial, conv: Conversion) -> dict:
 
 def _protocol(trial: Trial, conv: Conversion) -> dict:
     """The marker protocol used: name, title, mapped {model marker: file label(s)}, derived
-    {model marker: how}, placement {model marker: how the model uses the landmark} for the
+    {model marker: how}, approximate (mapped to a landmark near the Plug-in-Gait place), placement {model marker: how the model uses the landmark} for the
     markers the table places differently from Plug-in-Gait (and why missing ones are missing)."""
     return {"name": conv.protocol, "title": conv.protocol_title,
             "mapped": {m: conv.sources[m] for m in trial.marker_names if m not in conv.derived},
             "derived": {m: conv.sources[m] for m in conv.derived},
+            "approximate": list(conv.approximate),
             "missing": list(conv.missing_markers),
             "placement": {m: v for m, v in conv.placement.items()
                           if m in trial.marker_names or m in conv.missing_markers}}

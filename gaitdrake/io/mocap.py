@@ -58,8 +58,9 @@ class Conversion:
     direction names ("+Z", "-Y" or a vector when not along an axis); belt_speed_m_s: None overground.
     protocol/protocol_title: the marker table used; sources {model marker: file label(s) or
     derivation}; derived: model markers computed from others; placement {model marker: how the
-    model uses the protocol's landmark} where the table says; static: a standing trial (no
-    progression, no belt).
+    model uses the protocol's landmark} where the table says; approximate: the markers mapped to
+    a nearby landmark (placement gives the offset); static: a standing trial (no progression,
+    no belt).
     """
 
     R_ML: np.ndarray
@@ -80,6 +81,7 @@ class Conversion:
     derived: tuple[str, ...] = ()
     placement: dict = field(default_factory=dict)
     static: bool = False
+    approximate: tuple[str, ...] = ()
 
 
 # ----------------------------------------------------------------------------- mapping
@@ -262,10 +264,10 @@ def select(rec: LabRecording, mapping=None) -> MarkerSelection:
 def _marker_notes(rec: LabRecording, sel: MarkerSelection, notes: list[str]) -> dict[str, int]:
     """Notes on the protocol, the excluded channels and the unused markers; -> excluded counts."""
     proto = sel.protocol
-    approx = [m for m in sel.names if m in proto.placement]
+    approx = sel.approximate
     notes.append(f"marker protocol: {proto.title} ({len(sel.names)} model markers"
                  + (f"; {len(sel.derived)} derived: {' '.join(sel.derived)}" if sel.derived else "")
-                 + (f"; placed differently from Plug-in-Gait: {' '.join(approx)}" if approx else "")
+                 + (f"; near, not at, the Plug-in-Gait place: {' '.join(approx)}" if approx else "")
                  + ")")
     notes.extend(sel.notes)
     excluded: dict[str, int] = {}
@@ -340,7 +342,8 @@ def to_trial(rec: LabRecording, *, mapping=None, vertical: str | None = None,
                       all_gap_markers=tuple(all_gap), extra_markers=tuple(sel.unused),
                       excluded_channels=excluded, protocol=proto.name, protocol_title=proto.title,
                       sources=dict(sel.sources), derived=sel.derived,
-                      placement={m: v for m, v in proto.placement.items()}, static=static)
+                      placement={m: v for m, v in proto.placement.items()}, static=static,
+                      approximate=sel.approximate)
     return trial, conv
 
 

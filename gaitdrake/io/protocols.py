@@ -118,7 +118,8 @@ class MarkerSelection:
     """A protocol applied to a recording: names [M] model markers, p [T, M, 3] (m, lab axes, NaN
     where unmeasured), sources {model marker: the file label(s) or derivation used}, derived
     (model markers computed from others), unused (file marker labels the model does not use),
-    notes (duplicates, empty channels, derivations)."""
+    notes (duplicates, empty channels, derivations), approximate (model markers taken from a
+    landmark near, not at, the Plug-in-Gait place; the table's [placement] says how far)."""
 
     protocol: Protocol
     names: tuple[str, ...]
@@ -127,6 +128,7 @@ class MarkerSelection:
     derived: tuple[str, ...]
     unused: tuple[str, ...]
     notes: tuple[str, ...]
+    approximate: tuple[str, ...] = ()
 
     @property
     def measured(self) -> int:
@@ -186,21 +188,34 @@ class _Columns:
 
 
 def _resolve(cols: _Columns, protocol: Protocol):
-    """-> {model marker: (data [T, 3], columns, description)}: the first alternative with data,
-    else the first present one (kept, fully masked)."""
-    out = {}
+    """-> ({model marker: (data [T, 3], columns, description)}, {model marker: index of the
+    alternative used}): the first alternative with data, else the first present one (kept,
+    fully masked)."""
+    out, used = {}, {}
     for model, alts in protocol.markers.items():
         first = None
-        for alt in alts:
+        for i, alt in enumerate(alts):
             got = cols.data(alt)
             if got is None:
                 continue
-            first = first or got
+            if first is None:
+                first, used[model] = got, i
             if np.isfinite(got[0]).all(axis=1).any():
-                first = got
+                first, used[model] = got, i
                 break
         if first is not None:
             out[model] = first
+    return out, used
+
+
+def _approximate(protocol: Protocol, used: dict) -> list[str]:
+    """Model markers taken from a landmark that is not the Plug-in-Gait place: a fallback
+    alternative, a midpoint, or an entry the table's placement calls nearest."""
+    out = []
+    for m, i in used.items():
+        note = protocol.placement.get(m, "")
+        if note and (i > 0 or _MIDPOINT.match(protocol.markers[m][i]) or note.startswith("nearest")):
+            out.append(m)
     return out
 
 
@@ -230,7 +245,7 @@ def select_markers(labels: Sequence[str], kinds: Sequence[str | None], p_LM: np.
                    protocol: Protocol, source: str) -> MarkerSelection:
     """Apply `protocol` to a recording's marker channels (kinds None), p_LM [T, N, 3] (m)."""
     cols = _Columns(labels, kinds, p_LM, source)
-    found = _resolve(cols, protocol)
+    found, used_alt = _resolve(cols, protocol)
     notes: list[str] = []
     derived = _derive_psis(cols, protocol, found, notes)
     order = sorted(found, key=lambda m: (min(found[m][1]), MARKERS.index(m)))
@@ -241,9 +256,11 @@ def select_markers(labels: Sequence[str], kinds: Sequence[str | None], p_LM: np.
     if empty:
         notes.append(f"empty marker channel(s) (no valid frame), ignored: {' '.join(empty)}")
     p = np.stack([found[m][0] for m in order], axis=1) if order else np.empty((p_LM.shape[0], 0, 3))
+    approx = [m for m in order if m in _approximate(protocol, used_alt)]
     return MarkerSelection(protocol=protocol, names=tuple(order), p=p,
                            sources={m: found[m][2] for m in order}, derived=tuple(derived),
-                           unused=tuple(unused), notes=tuple(cols.notes + notes))
+                           unused=tuple(unused), notes=tuple(cols.notes + notes),
+                           approximate=tuple(approx))
 
 
 def recognise(labels: Sequence[str], kinds: Sequence[str | None], p_LM: np.ndarray,
