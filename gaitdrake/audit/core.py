@@ -107,7 +107,9 @@ class AuditResult:
     residual_moment [N, 3] (N m about the COM, world), residual_moment_pelvis [N, 3] (about the
     pelvis origin), grf_l/grf_r [N, 3] (N on the subject), cop_l/cop_r [N, 3] (m, NaN without
     load), free_moment_l/r [N] (N m), contact_force [N, 8, 3], sphere_height [N, 8] (m),
-    com [N, 3] (m), and measured_grf [N, 3] when there are force plates.
+    com [N, 3] (m), and measured_grf [N, 3] when there are force plates. For a marker trial the
+    N frames are the analysed ones (the IK's segments, t their times in the file), with q_raw
+    [N, 21] and segment [N] (index of each frame's segment).
     """
 
     name: str
