@@ -21,6 +21,15 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import torch
+
+from gaitdrake.audit.core import audit_rollout, audit_trial
+from gaitdrake.audit.report import write_report
+from gaitdrake.body.skeleton import MARKERS
+from gaitdrake.io.mocap import read_trial
+from gaitdrake.io.records import ForcePlates, Rollout, Trial
+from gaitdrake.vae.evaluate import synthesize
+from gaitdrake.vae.run import load_data, load_model
 
 COLUMNS = ("residual_force_peak_n", "residual_force_rms_n", "residual_moment_peak_nm",
            "penetration_max_mm", "floating_max_mm", "foot_skate_mm_per_frame",
@@ -30,8 +39,6 @@ COLUMNS = ("residual_force_peak_n", "residual_force_rms_n", "residual_moment_pea
 
 def crop(trial, frames: int):
     """The first `frames` frames of a Trial (force plates cut to the same duration)."""
-    from gaitdrake.io.records import ForcePlates
-
     plates = trial.force_plates
     if plates is not None:
         n = int(round(frames / trial.rate_hz * plates.rate_hz))
@@ -45,9 +52,6 @@ def crop(trial, frames: int):
 
 def marker_trial(p_WM: np.ndarray, rate_hz: float, height_m: float, mass_kg: float, name: str):
     """A Trial of model markers p_WM [T, 20, 3] (m)."""
-    from gaitdrake.io.records import Trial
-    from gaitdrake.body.skeleton import MARKERS
-
     mask = np.isfinite(p_WM).all(axis=-1)
     return Trial(marker_names=MARKERS, p_WM=np.where(mask[..., None], p_WM, np.nan), mask=mask,
                  rate_hz=rate_hz, height_m=height_m, mass_kg=mass_kg, source=name)
@@ -61,9 +65,6 @@ def default_condition(cfg) -> dict | None:
 
 
 def physics_samples(run, n, frames, seed, out):
-    from gaitdrake.vae.evaluate import synthesize
-    from gaitdrake.io.records import Rollout
-
     paths = synthesize(run, n, out, frames=frames, seed=seed,
                        condition=default_condition(_cfg(run)))
     return [Rollout.load(p) for p in paths if p.suffix == ".npz"]
@@ -71,10 +72,6 @@ def physics_samples(run, n, frames, seed, out):
 
 def baseline_samples(run, n, frames, seed):
     """n prior samples of the kinematic baseline: [n, frames, 20, 3] (m), dt (s), cfg."""
-    import torch
-
-    from gaitdrake.vae.train import load_model
-
     model, cfg, _ = load_model(run)
     if cfg.model.kind != "kinematic":
         raise SystemExit(f"{run}: --baseline needs a kinematic run (this one is {cfg.model.kind!r})")
@@ -85,19 +82,13 @@ def baseline_samples(run, n, frames, seed):
 
 
 def _cfg(run):
-    from gaitdrake.vae.train import load_model
-
     return load_model(run)[1]
 
 
 def data_trials(files, physics_run, n, frames):
     if files:
-        from gaitdrake.io.mocap import read_trial
-
         trials = [read_trial(f) for f in files]
     else:
-        from gaitdrake.vae.train import load_data
-
         trials = [p.trial for p in load_data(_cfg(physics_run))[2]]
     return [crop(t, frames) for t in trials[:n]]
 
@@ -139,9 +130,6 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=Path("runs/physics_audit"))
     args = ap.parse_args(argv)
-
-    from gaitdrake.audit.core import audit_rollout, audit_trial
-    from gaitdrake.audit.report import write_report
 
     args.out.mkdir(parents=True, exist_ok=True)
     rolls = physics_samples(args.physics, args.n, args.frames, args.seed, args.out / "physics_samples")
