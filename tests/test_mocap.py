@@ -6,8 +6,11 @@ estimate relies on) and foot strikes are known exactly.
 """
 from __future__ import annotations
 
+import ezc3d
 import numpy as np
 import pytest
+from ezc3d import ezc3d as swig
+from scipy.io import savemat
 
 from gaitdrake.io import mocap
 from gaitdrake.io.c3d import write_c3d
@@ -77,7 +80,6 @@ def test_c3d_round_trip_mm_prefix_gaps_events(tmp_path, walk):
     tr = make_trial(p, events, mask, height_m=1.68, mass_kg=61.5, subject="Ann")
     f = write_c3d(tmp_path / "a.c3d", tr, subject_prefix="Ann", first_frame=251)
 
-    import ezc3d  # what is in the file: mm, prefixed labels, zeros + residual -1 at gaps
     c = ezc3d.c3d(str(f))
     assert c["parameters"]["POINT"]["UNITS"]["value"] == ["mm"]
     assert c["parameters"]["POINT"]["LABELS"]["value"][0] == "Ann:LASI"
@@ -117,8 +119,6 @@ def raw_c3d(path, labels, xyz_mm, rate=RATE, params=(), analogs=None, analog_rat
     int_params: (group, name, value) triples stored as INT, as the C3D spec types them;
     analogs: [A, Ta] physical values.
     """
-    import ezc3d
-    from ezc3d import ezc3d as swig
 
     c = ezc3d.c3d()
     T, N, _ = xyz_mm.shape
@@ -206,7 +206,6 @@ def test_force_plate_writer_round_trip(tmp_path, walk):
     tr = make_trial(p, force_plates=plates)
     f = write_c3d(tmp_path / "w.c3d", tr)
     back = mocap.read_trial(f).force_plates
-    import ezc3d  # ezc3d's own type-2 computation is an independent reference for the file
     ref = ezc3d.c3d(str(f), extract_forceplat_data=True)["data"]["platform"][0]
     np.testing.assert_allclose(ref["force"].T[30:], grf[30:], atol=1e-3)  # Vicon's sign convention
     np.testing.assert_allclose(ref["center_of_pressure"].T[30:] / 1000.0, cop[30:], atol=1e-5)
@@ -378,7 +377,6 @@ LAMB_TO_PIG = {"C7": "C7", "IJ": "CLAV", "PX": "STRN", "ASIS": "ASI", "PSIS": "P
 def lencioni_mat(path, p_lab_mm, *, lower=False, transpose_third=False, drop=None):
     """A SubjectN.mat in the documented layout: s.Data(k) {Task, Marker 87 x N, Foot, cadence},
     s.MarkerVarName (29 LAMB names, side suffix _RX/_LX), s.KinFreq, s.Anthropometry (cm, kg)."""
-    from scipy.io import savemat
 
     names = LAMB_CENTRAL + [f"{n}_{s}" for n in LAMB_SIDED for s in ("RX", "LX")]
     assert len(names) == 29
@@ -455,7 +453,6 @@ def test_c3d_event_group_parsing(tmp_path, walk):
     """EVENT:TIMES are [minutes, seconds] from the capture start; the trial starts at
     TRIAL:ACTUAL_START_FIELD = frame 61 (1-based) = 0.6 s at 100 Hz."""
     p, _ = walk
-    import ezc3d
 
     f = raw_c3d(tmp_path / "ev.c3d", MARKERS, p * 1000.0,
                 params=[("TRIAL", "ACTUAL_START_FIELD", [61.0, 0.0])])
@@ -477,8 +474,6 @@ def test_c3d_event_group_parsing(tmp_path, walk):
 def test_type4_plate_calibration_matrix(tmp_path, walk):
     """Type 4 = type 2 after F = CAL_MATRIX @ raw. Raw channels are the hand-test signals passed
     through the inverse of a random calibration; ezc3d's own plate code is a second reference."""
-    import ezc3d
-    from ezc3d import ezc3d as swig
 
     p, _ = walk
     p = p[:20]
@@ -702,7 +697,6 @@ def test_type1_plate_cop_channels(tmp_path, walk):
 def test_type3_kistler_plate_against_ezc3d(tmp_path, walk):
     """Type 3 (Kistler, 8 channels, ORIGIN = sensor offsets a, b and surface depth az0): the
     force is the channel sums (by hand) and COP / free moment agree with ezc3d's own type-3 code."""
-    import ezc3d
 
     p, _ = walk
     Ta = p.shape[0] * 10
