@@ -1,6 +1,7 @@
 """Fuzz the readers and the config loader with damaged input; count the outcomes.
 
-Run: nice -n 10 python benchmarks/fuzz.py [--files 1000] [--configs 200] [--seed 0] [--json OUT]
+Run: nice -n 10 python benchmarks/fuzz.py [--files 1000] [--configs 200] [--seed 0] [--unprotected]
+     [--json OUT]
 
 Inputs are mutated copies of the shared real recordings (../shared/data/real, or
 $GAITDRAKE_REAL_DATA), of gaitdrake's own writers' output (write_c3d / write_trc of a synthetic
@@ -27,7 +28,9 @@ recording (`gaitdrake data inspect FILE --json`), gaitdrake.vae.config.load(path
 The report prints counts per outcome and per mutation, the first examples of every outcome other
 than ok/clean_error, and the time per input of the C3D check (gaitdrake.io.c3d_check) against
 that of parsing the same file in a child process instead (fork + ezc3d in the child + returning
-the arrays), the alternative protection.
+the arrays), the alternative protection. With --unprotected, every C3D mutant also goes through
+ezc3d alone (in a child): how many would have crashed the process without the pre-check, and
+how many the pre-check rejects that ezc3d reads (files that are damaged but parse).
 """
 from __future__ import annotations
 
@@ -48,6 +51,7 @@ import warnings
 from collections import Counter, defaultdict
 from pathlib import Path
 
+import ezc3d
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -366,12 +370,33 @@ def config_mutants(n: int, seed: int):
         yield f"demo.toml:{mut}", b
 
 
-def campaign(files: int, configs: int, seed: int, timeout: float, workdir: Path) -> dict:
-    """Run every mutant in isolation -> {"counts", "by_mutation", "examples", "inputs"}."""
+def raw_ezc3d(path: str) -> None:
+    """ezc3d alone on a file, without gaitdrake's pre-check (what the reader did before it)."""
+    c = ezc3d.c3d(path)
+    c["data"]["points"], c["data"]["analogs"]
+
+
+def unprotected_outcome(path: Path, timeout: float) -> str:
+    """'passed/...' or 'rejected/...' (check_c3d's verdict) + what ezc3d alone does with the file:
+    ok, exception (a Python exception: caught by the reader), signal or timeout."""
+    try:
+        check_c3d(path)
+        verdict = "passed"
+    except GaitdrakeError:
+        verdict = "rejected"
+    raw, _ = run_isolated(raw_ezc3d, str(path), timeout)
+    return f"{verdict}/{raw if raw in ('ok', 'signal', 'timeout') else 'exception'}"
+
+
+def campaign(files: int, configs: int, seed: int, timeout: float, workdir: Path,
+             unprotected: bool = False) -> dict:
+    """Run every mutant in isolation -> {"counts", "by_mutation", "examples", "seed_inputs",
+    "unprotected"}; with `unprotected`, also every C3D mutant through ezc3d alone."""
     seeds = seed_files(workdir)
     counts = {"files": Counter(), "configs": Counter()}
     by_mut: dict[str, Counter] = defaultdict(Counter)
     examples: dict[str, list] = defaultdict(list)
+    raw: Counter = Counter()
     jobs = [("files", lab, suf, b) for lab, suf, b in file_mutants(seeds, files, seed)]
     jobs += [("configs", lab, ".toml", b) for lab, b in config_mutants(configs, seed)]
     for i, (what, label, suffix, data) in enumerate(jobs):
@@ -381,6 +406,8 @@ def campaign(files: int, configs: int, seed: int, timeout: float, workdir: Path)
                                        str(path), timeout)
         counts[what][outcome] += 1
         by_mut[label.rsplit(":", 1)[1]][outcome] += 1
+        if unprotected and suffix == ".c3d":
+            raw[unprotected_outcome(path, timeout)] += 1
         if outcome not in ("ok", "clean_error") and len(examples[outcome]) < 8:
             examples[outcome].append({"input": label, "kept_as": None, "detail": detail[:300]})
             keep = workdir.parent / f"fuzz_{outcome}_{i:05d}{suffix}"
@@ -389,14 +416,13 @@ def campaign(files: int, configs: int, seed: int, timeout: float, workdir: Path)
         path.unlink()
     return {"counts": {k: dict(v) for k, v in counts.items()},
             "by_mutation": {k: dict(v) for k, v in sorted(by_mut.items())},
-            "examples": dict(examples), "seed_inputs": {k: sorted(v) for k, v in seeds.items()}}
+            "examples": dict(examples), "seed_inputs": {k: sorted(v) for k, v in seeds.items()},
+            "unprotected": dict(sorted(raw.items()))}
 
 
 def protection_cost(seeds: dict[str, dict[str, bytes]], workdir: Path, repeats: int = 20) -> dict:
     """Per-file time (ms, median over repeats) of check_c3d, of ezc3d in this process, and of
     ezc3d in a forked child that sends back the point and analog arrays."""
-    import ezc3d
-
     def in_child(path):
         c = ezc3d.c3d(path)
         return pickle.dumps((c["data"]["points"], c["data"]["analogs"]))
@@ -452,6 +478,9 @@ def report(res: dict) -> str:
     for outcome, ex in res["examples"].items():
         lines.append(f"examples of {outcome}:")
         lines += [f"  {e['input']}: {e['detail']}  [{e['kept_as']}]" for e in ex]
+    if res["unprotected"]:
+        lines.append("C3D mutants: pre-check verdict / ezc3d alone on the same file: "
+                     + ", ".join(f"{k} {n}" for k, n in res["unprotected"].items()))
     if res["cost"]:
         lines.append("protection cost per C3D file (ms, median):")
     for name, row in res["cost"].items():
@@ -470,13 +499,15 @@ def main(argv=None) -> int:
     ap.add_argument("--timeout", type=float, default=60.0, help="seconds per input")
     ap.add_argument("--repeats", type=int, default=20,
                     help="timing repeats of the protection cost per file (0: not measured)")
+    ap.add_argument("--unprotected", action="store_true",
+                    help="also run ezc3d alone on every C3D mutant (what would crash unprotected)")
     ap.add_argument("--json", type=Path, help="write the result here")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="gaitdrake_fuzz_") as tmp:
         work = Path(tmp) / "inputs"
         work.mkdir()
-        res = campaign(args.files, args.configs, args.seed, args.timeout, work)
+        res = campaign(args.files, args.configs, args.seed, args.timeout, work, args.unprotected)
         res["cost"] = protection_cost(seed_files(work), work, args.repeats) if args.repeats else {}
         keep = Path(tempfile.gettempdir()) / "gaitdrake_fuzz_kept"
         keep.mkdir(exist_ok=True)
@@ -485,7 +516,7 @@ def main(argv=None) -> int:
                 e["kept_as"] = str(Path(e["kept_as"]).replace(keep / Path(e["kept_as"]).name))
     res["seconds"] = time.perf_counter() - t0
     res["args"] = {"files": args.files, "configs": args.configs, "seed": args.seed,
-                   "timeout": args.timeout}
+                   "timeout": args.timeout, "unprotected": args.unprotected}
     print(report(res))
     if args.json:
         args.json.write_text(json.dumps(res, indent=2))
