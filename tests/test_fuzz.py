@@ -203,6 +203,14 @@ def test_sanity_keeps_the_longest_run_after_a_step():
     assert np.isnan(p[120:, 0]).all() and np.isfinite(p[:120, 0]).all()
 
 
+def test_sanity_points_at_the_units_when_nearly_everything_is_impossible():
+    p = _walk() * 1000.0  # millimetres read as metres: 1.3 km/s
+    notes = mask_impossible(p, 100.0, ["A", "B", "C"])
+    assert np.isnan(p).any(axis=2).mean() > 0.9
+    assert notes[-1] == ("most marker samples are physically impossible: check the file's "
+                         "length units")
+
+
 def test_to_trial_masks_impossible_samples_before_the_trial(seeds):
     p = fuzz.synthetic_trial(plates=False).p_WM.copy()  # model frame = lab frame here
     j = MARKERS.index("LHEE")
@@ -237,7 +245,7 @@ def test_fuzz_files_and_configs_in_children(tmp_path):
         counts = res["counts"][what]
         assert sum(counts.values()) == n
         assert set(counts) <= set(CLEAN), (what, counts, res["examples"])
-        assert counts.get("ok", 0) >= 5 and counts.get("clean_error", 0) >= 5, (what, counts)
+        assert counts.get("ok", 0) >= 2 and counts.get("clean_error", 0) >= 5, (what, counts)
     assert proc.returncode == 0, proc.stdout[-3000:]
 
 

@@ -40,6 +40,7 @@ def mask_impossible(p: np.ndarray, rate_hz: float, names: Sequence[str]) -> list
     separates from a marker's main trajectory, are masked and reported.
     """
     notes = []
+    finite_before = int(np.isfinite(p).all(axis=2).sum())
     nonfinite = ~np.isfinite(p).all(axis=2) & ~np.isnan(p).all(axis=2)
     p[~np.isfinite(p).all(axis=2)] = np.nan
     if nonfinite.any():
@@ -57,9 +58,9 @@ def mask_impossible(p: np.ndarray, rate_hz: float, names: Sequence[str]) -> list
     if jumps.any():
         notes.append(f"marker samples separated from the marker's trajectory by a jump faster "
                      f"than {MAX_SPEED_M_S:g} m/s masked as gaps: {_per_marker(jumps, names)}")
-        if jumps.sum() > 0.5 * np.isfinite(p).all(axis=2).sum():
-            notes.append("most marker samples move faster than a body can: check the file's "
-                         "length units")
+    if far.sum() + jumps.sum() > 0.5 * finite_before:
+        notes.append("most marker samples are physically impossible: check the file's length "
+                     "units")
     return notes
 
 
