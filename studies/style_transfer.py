@@ -17,10 +17,16 @@ import argparse
 import json
 import math
 import sys
-import tomllib
 from pathlib import Path
 
 import numpy as np
+import torch
+from matplotlib.figure import Figure
+
+from gaitdrake.errors import ConfigError
+from gaitdrake.vae import config
+from gaitdrake.vae.run import Dist, collate, load_data, load_model, make_physics, windows
+from gaitdrake.vae.train import train
 
 
 def foot_strikes(contact_force: np.ndarray, dt: float, weight_n: float,
@@ -64,78 +70,104 @@ def main(argv=None) -> int:
     p.add_argument("--config", type=Path, default=Path(__file__).parent / "configs" / "style_transfer.toml")
     p.add_argument("--out", type=Path, default=Path("runs/style_transfer"))
     args = p.parse_args(argv)
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import torch
-
-    from gaitdrake.vae import config
-    from gaitdrake.vae.train import Dist, collate, load_data, load_model, make_physics, train, windows
-
-    d = tomllib.loads(args.config.read_text())
-    study = d.pop("study", {})
-    requested = [float(c) for c in study.get("cadences", [90, 100, 110, 120, 130])]
-    frames = int(study.get("frames", 200))
-    max_windows = int(study.get("windows", 8))
-    cfg = config.from_dict(d)
-    if "cadence" not in cfg.model.condition:
-        raise SystemExit(f"{args.config}: model.condition must include 'cadence'")
+    cfg, study = read_study(args.config)
     run_dir = args.out / "run"
     if not (run_dir / "metrics.json").exists():
         train(cfg, run_dir, resume=(run_dir / "checkpoint.pt").exists())
+    results = simulate_cadences(run_dir, **study)
+    results.update(scores(results))
+    (args.out / "style_transfer.json").write_text(json.dumps(results, indent=2))
+    plot(args.out / "cadence.png", results)
+    lines = results_lines(results)
+    (args.out / "results.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+def read_study(path: Path) -> tuple[object, dict]:
+    """(RunConfig, dict(requested, frames, max_windows)) of a study config (bases merged)."""
+    doc = config.read(path)
+    study = doc.tables.get("study", {})
+    cfg = doc.config(ignore=("study",))
+    if "cadence" not in cfg.model.condition:
+        raise ConfigError(f"{path}: [model] condition = {list(cfg.model.condition)}: expected "
+                          "\"cadence\" among the names")
+    return cfg, {"requested": [float(c) for c in study.get("cadences", [90, 100, 110, 120, 130])],
+                 "frames": int(study.get("frames", 200)), "max_windows": int(study.get("windows", 8))}
+
+
+@torch.no_grad()
+def simulate_cadences(run_dir: Path, requested: list, frames: int, max_windows: int) -> dict:
+    """The trained run's first test windows (z = μ) simulated under their own cadence and
+    under each requested one; the cadence of each simulated gait (NaN: fewer than 2 strikes)."""
     model, cfg, _ = load_model(run_dir)
     _, _, test = load_data(cfg)
     ds = windows(test, frames, cfg, max_windows, cfg.seed)
     batch = collate([ds[i] for i in range(len(ds))])
-    physics = make_physics(cfg, Dist())
     weight = model.skeleton.weight_n
     results = {"requested": requested, "frames": frames, "windows": len(ds),
                "data_cadence": [float(c) for c in batch["cadence"]], "simulated": {}}
-    try:
-        with torch.no_grad():
-            mu, _ = model.encode(batch["x"], batch["xdot"], batch["mask"], model.condition(batch))
-            base = [cadence_of(foot_strikes(r.contact_force, r.dt, weight))
-                    for r in physics.simulate(*_controls(model, mu, frames, physics, batch))]
-            results["reconstruction_cadence"] = base
-            for c in requested:
-                b = dict(batch, cadence=torch.full_like(batch["cadence"], c))
-                rolls = physics.simulate(*_controls(model, mu, frames, physics, b))
-                results["simulated"][str(c)] = [cadence_of(foot_strikes(r.contact_force, r.dt, weight))
-                                                for r in rolls]
-    finally:
-        physics.close()
-    sim = np.array([results["simulated"][str(c)] for c in requested])  # [C, N]
-    ok = np.isfinite(sim)
-    req = np.asarray(requested, dtype=float)
-    err = np.abs(sim - req[:, None])
-    mae = float(np.nanmean(err)) if ok.any() else float("nan")
+    with make_physics(cfg, Dist()) as physics:
+        mu, _ = model.encode(batch["x"], batch["xdot"], batch["mask"], model.condition(batch))
+
+        def cadences(b):
+            rolls = physics.simulate(*_controls(model, mu, frames, physics, b))
+            return [cadence_of(foot_strikes(r.contact_force, r.dt, weight)) for r in rolls]
+
+        results["reconstruction_cadence"] = cadences(batch)
+        for c in requested:
+            results["simulated"][str(c)] = cadences(dict(batch, cadence=torch.full_like(batch["cadence"], c)))
+    return results
+
+
+def _simulated(results: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(requested [C], simulated cadences [C, N], measurable [C, N])."""
+    req = np.asarray(results["requested"], dtype=float)
+    sim = np.array([results["simulated"][str(c)] for c in results["requested"]])
+    return req, sim, np.isfinite(sim)
+
+
+def scores(results: dict) -> dict:
+    """Mean absolute error (steps/min), the pooled slope of simulated on requested cadence and
+    the slope per window (the pooled slope mixes windows whose gaits run at other cadences)."""
+    req, sim, ok = _simulated(results)
+    mae = float(np.nanmean(np.abs(sim - req[:, None]))) if ok.any() else float("nan")
     slope = float(np.polyfit(np.repeat(req, ok.sum(1)), sim[ok], 1)[0]) if ok.sum() > 2 else float("nan")
-    # per window: the pooled slope mixes windows whose gaits run at different cadences
     per_window = [float(np.polyfit(req[ok[:, w]], sim[ok[:, w], w], 1)[0])
                   if ok[:, w].sum() >= 3 else float("nan") for w in range(sim.shape[1])]
-    results.update(mean_abs_error_steps_per_min=mae, slope=slope, measurable_fraction=float(ok.mean()),
-                   slope_per_window=per_window)
-    (args.out / "style_transfer.json").write_text(json.dumps(results, indent=2))
-    fig, ax = plt.subplots(figsize=(5, 4))
-    for i, c in enumerate(requested):
+    return {"mean_abs_error_steps_per_min": mae, "slope": slope,
+            "measurable_fraction": float(ok.mean()), "slope_per_window": per_window}
+
+
+def plot(path: Path, results: dict) -> None:
+    """Simulated against requested cadence, every window and the mean."""
+    req, sim, ok = _simulated(results)
+    fig = Figure(figsize=(5, 4))
+    ax = fig.subplots()
+    for i, c in enumerate(req):
         ax.plot(np.full(ok[i].sum(), c), sim[i][ok[i]], "o", alpha=0.5, color="C0")
     means = [np.nanmean(s) if np.isfinite(s).any() else np.nan for s in sim]
-    ax.plot(requested, means, "s-", color="C1", label="mean simulated")
-    ax.plot(requested, requested, "k--", lw=1, label="requested")
+    ax.plot(req, means, "s-", color="C1", label="mean simulated")
+    ax.plot(req, req, "k--", lw=1, label="requested")
     ax.set(xlabel="requested cadence (steps/min)", ylabel="simulated cadence (steps/min)")
     ax.legend()
     fig.tight_layout()
-    fig.savefig(args.out / "cadence.png", dpi=110)
+    fig.savefig(path, dpi=110)
+
+
+def results_lines(results: dict) -> list[str]:
+    """results.md: the table per requested cadence, the scores, the plain reconstructions."""
+    req, sim, ok = _simulated(results)
+    n = results["windows"]
     lines = ["# Style transfer: cadence as the condition", "",
-             f"{len(ds)} test windows of {frames} frames (held-out subjects), z = μ of each window, "
-             "cadence condition replaced by the requested value; cadence measured from simulated "
-             "foot strikes.", "",
+             f"{n} test windows of {results['frames']} frames (held-out subjects), z = μ of each "
+             "window, cadence condition replaced by the requested value; cadence measured from "
+             "simulated foot strikes.", "",
              "| requested (steps/min) | simulated mean ± sd | measurable windows |", "|---|---|---|"]
-    for i, c in enumerate(requested):
+    for i, c in enumerate(req):
         s = sim[i][ok[i]]
-        lines.append(f"| {c:.0f} | {s.mean():.1f} ± {s.std():.1f} | {ok[i].sum()}/{len(ds)} |" if s.size
-                     else f"| {c:.0f} | no steps | 0/{len(ds)} |")
+        lines.append(f"| {c:.0f} | {s.mean():.1f} ± {s.std():.1f} | {ok[i].sum()}/{n} |" if s.size
+                     else f"| {c:.0f} | no steps | 0/{n} |")
     own = np.array(results["reconstruction_cadence"])
     own_err = np.abs(own - np.array(results["data_cadence"]))
     own_line = (f"Under each window's own cadence (a plain reconstruction) the simulated cadence is "
@@ -143,16 +175,15 @@ def main(argv=None) -> int:
                 f"{np.nanmean(own_err):.1f} on average ({np.isfinite(own).sum()}/{own.size} windows measurable)."
                 if np.isfinite(own).any() else
                 "Under each window's own cadence (a plain reconstruction) no window took two steps.")
-    lines += ["", f"Mean absolute error {mae:.1f} steps/min; slope of simulated on requested {slope:.2f} "
-              f"(1 = perfect control); data cadence of these windows "
-              f"{np.nanmean(results['data_cadence']):.1f} steps/min.", "",
-              "Slope per window (≥ 3 measurable cadences): "
-              + ", ".join("–" if math.isnan(v) else f"{v:.2f}" for v in per_window)
-              + (f"; median {np.nanmedian(per_window):.2f}." if np.isfinite(per_window).any() else "."),
-              "", own_line]
-    (args.out / "results.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
-    return 0
+    per_window = results["slope_per_window"]
+    return lines + [
+        "", f"Mean absolute error {results['mean_abs_error_steps_per_min']:.1f} steps/min; slope of "
+        f"simulated on requested {results['slope']:.2f} (1 = perfect control); data cadence of "
+        f"these windows {np.nanmean(results['data_cadence']):.1f} steps/min.", "",
+        "Slope per window (≥ 3 measurable cadences): "
+        + ", ".join("–" if math.isnan(v) else f"{v:.2f}" for v in per_window)
+        + (f"; median {np.nanmedian(per_window):.2f}." if np.isfinite(per_window).any() else "."),
+        "", own_line]
 
 
 def _controls(model, mu, frames, physics, batch):

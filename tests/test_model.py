@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from gaitdrake.vae.loss import gaussian_nll, kl_normal, rmse_cm
-from gaitdrake.vae.model import GaitVAE, ModelConfig, _LowestFootPoint
+from gaitdrake.vae.config import ModelConfig
+from gaitdrake.vae.model import GaitVAE, LowestFootPoint
 from gaitdrake.io.records import Trial
 from gaitdrake.body.skeleton import MARKERS, MarkerKinematics
 
@@ -39,6 +40,25 @@ def make_trials(skeleton, n_subjects=4, seconds=0.6, rate=100.0, seed=0) -> list
     return out
 
 
+EPS32 = float(torch.finfo(torch.float32).eps)
+
+
+def assert_close_f32(actual, expected, c: float = 8.0, msg: str = "") -> None:
+    """Equal up to float32 rounding in another order of operations:
+    ‖actual − expected‖ ≤ c · eps32 · √n · ‖expected‖ over the n entries.
+
+    Reordering a float32 sum changes an entry by a few eps times the size of its summands.
+    Bounding every entry's error by c · eps32 · ‖expected‖ (no entry exceeds the norm) and
+    summing n such errors in quadrature gives the bound; c = 8 leaves a margin over the
+    ~1 eps · max|entry| observed. A genuinely different result (another batch, a lost or
+    doubled term) differs by a fraction of ‖expected‖, orders of magnitude above it."""
+    a = torch.as_tensor(actual).detach().to(torch.float64)
+    e = torch.as_tensor(expected).detach().to(torch.float64)
+    bound = c * EPS32 * math.sqrt(max(e.numel(), 1)) * float(e.norm())
+    err = float((a - e).norm())
+    assert err <= bound, f"{msg}: |a - e| = {err:.3g} > {bound:.3g} (|e| = {float(e.norm()):.3g})"
+
+
 def random_batch(B=3, T=6, seed=0, drop=0.2):
     g = torch.Generator().manual_seed(seed)
     x = 0.5 * torch.randn(B, T, len(MARKERS), 3, generator=g, dtype=torch.float64)
@@ -59,7 +79,7 @@ def test_encoder_ignores_masked_values_and_lab_position(skeleton):
     torch.testing.assert_close(mu, mu2)
     shifted = (b["x"] + torch.tensor([3.0, -2.0, 0.0], dtype=torch.float64)) * b["mask"][..., None]
     mu3, _ = model.encode(shifted, b["xdot"], b["mask"])
-    torch.testing.assert_close(mu, mu3, atol=1e-5, rtol=1e-5)
+    assert_close_f32(mu3, mu, msg="mu after a shift of 3 m")
     # but the data itself matters
     mu4, _ = model.encode(b["x"] * 1.5, b["xdot"], b["mask"])
     assert not torch.allclose(mu, mu4)
@@ -123,24 +143,30 @@ def test_lowest_foot_point_gradient_matches_finite_differences(skeleton):
     q = skeleton.standing_q() + 0.1 * rng.standard_normal(21)
     kin = (skeleton.plant, skeleton.plant.CreateDefaultContext(), skeleton.foot_spheres)
     qt = torch.tensor(q[None], requires_grad=True)
-    _LowestFootPoint.apply(qt, kin).sum().backward()
+    LowestFootPoint.apply(qt, kin).sum().backward()
     h = 1e-6
-    fd = np.array([(_LowestFootPoint.apply(torch.tensor((q + h * e)[None]), kin)
-                    - _LowestFootPoint.apply(torch.tensor((q - h * e)[None]), kin)).item() / (2 * h)
+    fd = np.array([(LowestFootPoint.apply(torch.tensor((q + h * e)[None]), kin)
+                    - LowestFootPoint.apply(torch.tensor((q - h * e)[None]), kin)).item() / (2 * h)
                    for e in np.eye(21)])
     np.testing.assert_allclose(qt.grad[0].numpy(), fd, atol=1e-7)
     assert np.abs(fd).max() > 0.1
 
 
-@pytest.mark.parametrize("controller,clock", [("pd", "none"), ("mlp", "none"), ("mlp", "latent")])
+CADENCE = dict(condition=("cadence",), condition_mean=(110.0,), condition_scale=(10.0,))
+
+
+@pytest.mark.parametrize("controller,clock", [("pd", "none"), ("mlp", "none"), ("mlp", "cadence")])
 def test_controller_torques_bounded(skeleton, controller, clock):
     torch.manual_seed(0)
-    model = GaitVAE(ModelConfig(kind="physics", controller=controller, clock=clock, **TINY), skeleton)
+    cond = CADENCE if clock == "cadence" else {}
+    model = GaitVAE(ModelConfig(kind="physics", controller=controller, clock=clock, **cond, **TINY),
+                    skeleton)
     with torch.no_grad():
         for p in model.controller.parameters():
             p.mul_(100.0)
     s = torch.tensor(skeleton.standing_x())[None].repeat(16, 1) + torch.randn(16, 42, dtype=torch.float64)
-    u = model.controller(s, 5 * torch.randn(16, 4), torch.rand(16)).detach().numpy()
+    c = torch.randn(16, 1) if cond else None
+    u = model.controller(s, 5 * torch.randn(16, 4), torch.rand(16), c).detach().numpy()
     assert u.shape == (16, 15) and u.dtype == np.float64
     assert np.all(np.abs(u) <= skeleton.torque_limit)
     assert np.abs(u).max() > 0.5 * skeleton.torque_limit.min()
@@ -159,11 +185,10 @@ def test_pd_controller_holds_standing_at_init(skeleton):
 
 def test_gait_clock_runs_at_the_requested_cadence():
     """clock = "cadence": f = cadence / 120 Hz whatever z; the harmonics are those of
-    φ₀ + 2π f t; the latent clock starts at clock_cadence and stays within its ±35 % band."""
+    φ₀ + 2π f t."""
     from gaitdrake.vae.model import GaitClock
 
-    cfg = ModelConfig(clock="cadence", condition=("cadence",), condition_mean=(110.0,),
-                      condition_scale=(10.0,), clock_harmonics=2, **TINY)
+    cfg = ModelConfig(clock="cadence", clock_harmonics=2, **CADENCE, **TINY)
     clock = GaitClock(cfg, 1)
     g = torch.Generator().manual_seed(0)
     z = torch.randn(3, 4, generator=g)
@@ -174,20 +199,15 @@ def test_gait_clock_runs_at_the_requested_cadence():
     a = phi0 + 2 * math.pi * f * 0.37
     want = torch.stack([torch.sin(a), torch.sin(2 * a), torch.cos(a), torch.cos(2 * a)], -1)
     torch.testing.assert_close(clock.features(z, t, c), want)
-    latent = GaitClock(ModelConfig(clock="latent", **TINY), 0)
-    torch.testing.assert_close(latent(z)[1], torch.full((3,), 110.0 / 120.0))
-    with torch.no_grad():
-        latent.rate.bias.fill_(50.0)
-    assert float(latent(z)[1].detach().max()) <= 110.0 / 120.0 * math.exp(0.35) + 1e-6
 
 
 def test_clock_config_is_validated():
     from gaitdrake.vae import config as C
 
     base = {"model": {"kind": "physics", **TINY}, "train": {"stages": [{"length": 8, "epochs": 1}]}}
-    with pytest.raises(C.ConfigError, match="model.clock"):
+    with pytest.raises(C.ConfigError, match=r"\[model\] clock = \"sundial\""):
         C.from_dict({**base, "model": {**base["model"], "clock": "sundial"}})
-    with pytest.raises(C.ConfigError, match="needs 'cadence' in model.condition"):
+    with pytest.raises(C.ConfigError, match="unless \"cadence\" is in model.condition"):
         C.from_dict({**base, "model": {**base["model"], "clock": "cadence"}})
 
 

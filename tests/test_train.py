@@ -1,4 +1,4 @@
-"""gaitdrake.vae.train / evaluate / commands.train: optimisation lowers the loss, resume is exact,
+"""gaitdrake.vae.train / evaluate / cli.train: optimisation lowers the loss, resume is exact,
 two gloo ranks give the one-process gradients, evaluate and synthesize on a tiny trained run."""
 import json
 import os
@@ -8,13 +8,15 @@ import numpy as np
 import pytest
 import torch
 
-from gaitdrake.vae import config as C
-from gaitdrake.vae import train as T
 from gaitdrake.data.dataset import prepare, split_by_subject
-from gaitdrake.vae.model import GaitVAE
+from gaitdrake.errors import DivergenceError
+from gaitdrake.vae import config as C
+from gaitdrake.vae import run as R
+from gaitdrake.vae import train as T
 from gaitdrake.vae.loss import LearnedNoise
+from gaitdrake.vae.model import GaitVAE
 
-from test_model import TINY, make_trials
+from test_model import TINY, assert_close_f32, make_trials
 
 
 def tiny_cfg(kind="kinematic", **train):
@@ -30,8 +32,8 @@ def data(skeleton):
 
 
 def _batch(data, length=6, n=4):
-    ds = T.windows(data[0], length, tiny_cfg())
-    return T.collate([ds[i] for i in range(n)])
+    ds = R.windows(data[0], length, tiny_cfg())
+    return R.collate([ds[i] for i in range(n)])
 
 
 @pytest.mark.parametrize("kind", ["kinematic", "physics"])
@@ -50,7 +52,7 @@ def test_a_few_steps_lower_the_loss_deterministically(data, kind):
         with Physics(workers=0) as ph:
             for it in range(6):
                 # same noise every step: the decrease is the optimiser's, not the draw's
-                terms = T.compute_gradients(model, noise, batch, cfg, ph, 0, T.Dist())
+                terms = T.compute_gradients(model, noise, batch, cfg, ph, 0, R.Dist())
                 losses.append(terms["loss"])
                 opt.step()
         return losses
@@ -66,13 +68,13 @@ def test_resume_continues_identically(data, tmp_path):
     T.train(cfg, tmp_path / "straight", data=data, progress=False, finalize=False)
     assert T.train(cfg, tmp_path / "split", data=data, progress=False, finalize=False,
                    stop_after_epochs=1)
-    ck = torch.load(tmp_path / "split" / T.CHECKPOINT, weights_only=False)
+    ck = torch.load(tmp_path / "split" / R.CHECKPOINT, weights_only=False)
     assert ck["position"]["global_epoch"] == 1 and not ck["position"]["done"]
     with pytest.raises(FileExistsError):
         T.train(cfg, tmp_path / "split", data=data, progress=False)
     T.train(cfg, tmp_path / "split", data=data, progress=False, finalize=False, resume=True)
-    a = torch.load(tmp_path / "straight" / T.CHECKPOINT, weights_only=False)
-    b = torch.load(tmp_path / "split" / T.CHECKPOINT, weights_only=False)
+    a = torch.load(tmp_path / "straight" / R.CHECKPOINT, weights_only=False)
+    b = torch.load(tmp_path / "split" / R.CHECKPOINT, weights_only=False)
     assert a["position"]["iteration"] == b["position"]["iteration"] == 6
     for k, v in a["model"].items():
         assert torch.equal(v, b["model"][k]), k
@@ -89,12 +91,12 @@ def test_init_from_starts_a_new_run_from_another_runs_weights(data, tmp_path):
     """Fine-tuning: at a vanishing learning rate the new run ends where the source ended; from
     scratch it does not. Another model config, or no checkpoint, is a ConfigError."""
     T.train(tiny_cfg(), tmp_path / "a", data=data, progress=False, finalize=False)
-    src = torch.load(tmp_path / "a" / T.CHECKPOINT, weights_only=False)["model"]
+    src = torch.load(tmp_path / "a" / R.CHECKPOINT, weights_only=False)["model"]
     for name, init in (("b", str(tmp_path / "a")), ("c", "")):
         T.train(tiny_cfg(lr=1e-12, init_from=init), tmp_path / name, data=data, progress=False,
                 finalize=False)
-    b = torch.load(tmp_path / "b" / T.CHECKPOINT, weights_only=False)["model"]
-    c = torch.load(tmp_path / "c" / T.CHECKPOINT, weights_only=False)["model"]
+    b = torch.load(tmp_path / "b" / R.CHECKPOINT, weights_only=False)["model"]
+    c = torch.load(tmp_path / "c" / R.CHECKPOINT, weights_only=False)["model"]
     assert all(torch.allclose(b[k], v, atol=1e-9) for k, v in src.items())
     assert not all(torch.allclose(c[k], v, atol=1e-3) for k, v in src.items())
     other = C.from_dict({**C.to_dict(tiny_cfg(init_from=str(tmp_path / "a"))),
@@ -122,9 +124,9 @@ def test_learning_rate_schedules():
 
 def test_loss_weights_are_validated():
     base = {"seed": 3, "model": {"kind": "physics", **TINY}, "train": {"stages": [{"length": 8, "epochs": 1}]}}
-    with pytest.raises(C.ConfigError, match="loss.w_vgrf"):
+    with pytest.raises(C.ConfigError, match=r"\[loss\] w_vgrf"):
         C.from_dict({**base, "loss": {"w_vgrf": -1.0}})
-    with pytest.raises(C.ConfigError, match="loss.vgrf_max"):
+    with pytest.raises(C.ConfigError, match=r"\[loss\] vgrf_max"):
         C.from_dict({**base, "loss": {"vgrf_max": 0.0}})
     assert C.from_dict({**base, "loss": {"w_vgrf": 3.0}}).loss.w_vgrf == 3.0
 
@@ -142,25 +144,40 @@ def _rank_gradients(rank, world, port, batch, cfg_dict, out):
 
     from gaitdrake.physics.bridge import Physics
 
-    d = T.init_distributed()
+    d = R.init_distributed()
     cfg = C.from_dict(cfg_dict)
     torch.manual_seed(0)
     model = GaitVAE(cfg.model)
     noise = LearnedNoise(cfg.loss.sigma_x, cfg.loss.sigma_xdot)
-    B = batch["x"].shape[0]
-    local = {k: (v[rank * B // world:(rank + 1) * B // world] if torch.is_tensor(v) else v)
-             for k, v in batch.items()}
     with Physics(workers=0) as ph:
-        T.compute_gradients(model, noise, local, cfg, ph, 5, d)
+        T.compute_gradients(model, noise, _shard(batch, rank, world), cfg, ph, 5, d)
     if rank == 0:
         torch.save({n: p.grad.clone() for n, p in model.named_parameters()}, out)
     dist.destroy_process_group()
 
 
-def test_two_gloo_ranks_equal_one_process(data, tmp_path):
-    import torch.multiprocessing as mp
+def _shard(batch: dict, rank: int, world: int) -> dict:
+    B = batch["x"].shape[0]
+    return {k: v[rank * B // world:(rank + 1) * B // world] for k, v in batch.items()}
 
+
+def _one_process_gradients(cfg, batch) -> dict:
     from gaitdrake.physics.bridge import Physics
+
+    torch.manual_seed(0)
+    model = GaitVAE(cfg.model)
+    with Physics(workers=0) as ph:
+        T.compute_gradients(model, LearnedNoise(0.01, 0.1), batch, cfg, ph, 5, R.Dist())
+    return {n: p.grad.clone() for n, p in model.named_parameters()}
+
+
+def test_two_gloo_ranks_equal_one_process(data, tmp_path):
+    """The averaged gradients of two ranks, each on half the batch, are the gradients of the
+    whole batch in one process, to float32 summation order (assert_close_f32, per tensor).
+    What a wrong all-reduce would leave differs by a fraction of each tensor's norm: rank 0's
+    own half-batch gradients (no reduction), or their sum over ranks (no division by the world
+    size); the same criterion rejects both here."""
+    import torch.multiprocessing as mp
 
     cfg = tiny_cfg("physics")
     batch = _batch(data, length=3, n=4)
@@ -168,22 +185,31 @@ def test_two_gloo_ranks_equal_one_process(data, tmp_path):
     out = tmp_path / "grads.pt"
     mp.spawn(_rank_gradients, args=(2, _free_port(), batch, C.to_dict(cfg), str(out)), nprocs=2)
     two = torch.load(out)
-    torch.manual_seed(0)
-    model = GaitVAE(cfg.model)
-    with Physics(workers=0) as ph:
-        T.compute_gradients(model, LearnedNoise(0.01, 0.1), batch, cfg, ph, 5, T.Dist())
-    n_nonzero = 0
-    for n, p in model.named_parameters():
-        torch.testing.assert_close(two[n], p.grad, rtol=1e-5, atol=1e-8, msg=n)
-        n_nonzero += bool(p.grad.abs().max() > 0)
-    assert n_nonzero > 10
+    one = _one_process_gradients(cfg, batch)
+    nonzero = [n for n, g in one.items() if g.abs().max() > 0]
+    assert len(nonzero) > 10
+    for n, g in one.items():
+        assert_close_f32(two[n], g, msg=n)
+    half = _one_process_gradients(cfg, _shard(batch, 0, 2))
+    for wrong in (half, {n: 2 * g for n, g in one.items()}):
+        rejected = [n for n in nonzero if _differs(wrong[n], one[n])]
+        assert len(rejected) >= 0.9 * len(nonzero), sorted(set(nonzero) - set(rejected))
+
+
+def _differs(a, b) -> bool:
+    try:
+        assert_close_f32(a, b)
+    except AssertionError:
+        return True
+    return False
 
 
 def test_evaluate_and_synthesize_on_a_tiny_run(data, skeleton, tmp_path):
+    from gaitdrake.body.skeleton import MarkerKinematics
     from gaitdrake.cli.main import main
     from gaitdrake.io.c3d import write_c3d
     from gaitdrake.io.records import Rollout
-    from gaitdrake.body.skeleton import MarkerKinematics
+    from gaitdrake.vae.evaluate import evaluate_run, synthesize
 
     cfg = tiny_cfg("physics", stages=[{"length": 4, "epochs": 1}], eval_length=6, batches_per_epoch=1)
     run = tmp_path / "run"
@@ -198,8 +224,6 @@ def test_evaluate_and_synthesize_on_a_tiny_run(data, skeleton, tmp_path):
     # evaluate on a file the model never saw (a held-out trial written as C3D)
     c3d = write_c3d(tmp_path / "unseen.c3d", data[2][0].trial)
     ev_path = tmp_path / "ev.json"
-    from gaitdrake.vae.evaluate import evaluate_run
-
     ev = evaluate_run(run, [c3d], progress=False)
     assert ev["n_windows"] >= 1 and np.isfinite(ev["rmse_cm_mean"]) and ev["per_sequence"]
     assert main(["evaluate", str(run), "--data", str(c3d), "--json", "--out", str(ev_path)]) == 0
@@ -211,28 +235,31 @@ def test_evaluate_and_synthesize_on_a_tiny_run(data, skeleton, tmp_path):
     np.testing.assert_allclose(r.markers[-1], fk.positions(r.x[-1, :21]), atol=1e-9)
     assert (tmp_path / "syn" / "sample_01.c3d").exists()
     assert main(["evaluate", str(tmp_path / "nope"), "--data", str(c3d)]) == 2
-    # a diverging sample: the others are written (the same draws), the CLI names it and fails
-    import gaitdrake.vae.evaluate as E
-    from gaitdrake.errors import DivergenceError
-
-    real = E._sample_rollouts
-
-    def second_diverges(model, z, frames, physics, condition):
-        if len(z) > 1 or torch.equal(z[0], second):
-            raise DivergenceError("step 3, batch element 0: injected")
-        return real(model, z, frames, physics, condition)
-
-    second = torch.randn(3, cfg.model.z_dim, generator=torch.Generator().manual_seed(0))[1]
-    E._sample_rollouts = second_diverges
-    try:
-        assert main(["synthesize", str(run), "--n", "3", "--frames", "5", "--out", str(tmp_path / "s3")]) == 2
-    finally:
-        E._sample_rollouts = real
+    # a diverging sample: the others are written (the same draws), the error names it
+    bad_x0 = Rollout.load(tmp_path / "syn" / "sample_01.npz").x[0]
+    with R.make_physics(cfg, R.Dist()) as ph, pytest.raises(DivergenceError) as e:
+        synthesize(run, 3, tmp_path / "s3", frames=5, physics=DivergesFrom(ph, bad_x0))
+    assert str(e.value).startswith("1 of 3 samples diverged") and "sample_01 (step 3, injected)" in str(e.value)
     for i, written in enumerate([True, False, True]):
         assert (tmp_path / "s3" / f"sample_{i:02d}.npz").exists() == written
     again = Rollout.load(tmp_path / "s3" / "sample_00.npz")
     # the same draw, decoded alone: equal to the float32 rounding of the networks
-    np.testing.assert_allclose(again.x, Rollout.load(tmp_path / "syn" / "sample_00.npz").x, atol=1e-5)
+    assert_close_f32(again.x, Rollout.load(tmp_path / "syn" / "sample_00.npz").x, msg="sample_00")
+
+
+class DivergesFrom:
+    """A Physics whose open-loop replay (simulate) diverges from one initial state."""
+
+    def __init__(self, physics, x0):
+        self.physics, self.x0 = physics, x0
+
+    def __getattr__(self, name):
+        return getattr(self.physics, name)
+
+    def simulate(self, x0, u, *args, **kwargs):
+        if np.any(np.abs(np.asarray(x0) - self.x0).max(axis=-1) < 1e-4):
+            raise DivergenceError("step 3, batch element 0: injected")
+        return self.physics.simulate(x0, u, *args, **kwargs)
 
 
 def test_training_writes_recordings_at_the_chosen_interval(data, tmp_path):
@@ -251,9 +278,9 @@ def test_training_writes_recordings_at_the_chosen_interval(data, tmp_path):
 def test_config_rejects_unknown_scaling_and_unmatched_condition_statistics():
     from gaitdrake.errors import ConfigError
 
-    with pytest.raises(ConfigError, match="model.scaling"):
+    with pytest.raises(ConfigError, match=r"\[model\] scaling"):
         C.from_dict({"model": {"scaling": "fitt"}})
-    with pytest.raises(ConfigError, match="condition_mean"):
+    with pytest.raises(ConfigError, match=r"\[model\] condition_scale = \[\]: expected one value"):
         C.from_dict({"model": {"condition": ["cadence"], "condition_mean": [110.0]}})
 
 
@@ -276,7 +303,7 @@ def test_learn_sigma_trains_the_noise_and_fixed_sigma_does_not(data, tmp_path):
     for learn in (True, False):
         cfg = C.from_dict({**C.to_dict(tiny_cfg()), "loss": {"learn_sigma": learn}})
         T.train(cfg, tmp_path / str(learn), data=data, progress=False, finalize=False)
-        ck = torch.load(tmp_path / str(learn) / T.CHECKPOINT, weights_only=False)
+        ck = torch.load(tmp_path / str(learn) / R.CHECKPOINT, weights_only=False)
         log_sx = float(ck["noise"]["log_sigma_x"])
         moved = abs(log_sx - np.log(cfg.loss.sigma_x)) > 1e-3
         assert moved == learn, (learn, log_sx)
@@ -284,28 +311,25 @@ def test_learn_sigma_trains_the_noise_and_fixed_sigma_does_not(data, tmp_path):
 
 def test_truncating_metrics_on_resume_drops_a_torn_line_and_later_rows(tmp_path):
     path = tmp_path / "metrics.jsonl"
-    path.write_text('{"kind": "warm_start", "iteration": 0}\n{"kind": "train", "iteration": 1}\n'
-                    '{"kind": "val", "iteration": 2}\n{"kind": "train", "iteration": 3, "lo')
-    T._truncate_metrics(path, 2)
+    path.write_text('{"kind": "train", "iteration": 1}\n{"kind": "val", "iteration": 1}\n'
+                    '{"kind": "train", "iteration": 2}\n{"kind": "train", "iteration": 3, "lo')
+    T.truncate_metrics(path, 1)
     rows = [json.loads(ln) for ln in path.read_text().splitlines()]
-    assert [r["iteration"] for r in rows] == [0, 1, 2]
-    T._truncate_metrics(path, 0)
+    assert [(r["kind"], r["iteration"]) for r in rows] == [("train", 1), ("val", 1)]
+    T.truncate_metrics(path, 0)
     assert path.read_text() == ""
 
 
-def test_read_metrics_rows_torn_lines_and_old_warm_start_rows(tmp_path):
-    """read_metrics keeps rows with an iteration, counts unreadable lines, and reads a
-    warm-start row of the earlier format (no iteration) as iteration 0."""
+def test_read_metrics_keeps_rows_and_counts_torn_lines(tmp_path):
     from gaitdrake.io.records import read_metrics
 
     path = tmp_path / "metrics.jsonl"
-    path.write_text('{"kind": "warm_start", "windows": 2}\n'
-                    '{"kind": "train", "iteration": 1, "loss": 3.0}\n'
+    path.write_text('{"kind": "train", "iteration": 1, "loss": 3.0}\n'
                     '[1, 2]\n'
                     '{"kind": "val"}\n'
                     '{"kind": "train", "iteration": 2, "lo\n')
     rows, bad = read_metrics(path)
-    assert [(r["kind"], r["iteration"]) for r in rows] == [("warm_start", 0), ("train", 1)]
+    assert [(r["kind"], r["iteration"]) for r in rows] == [("train", 1)]
     assert bad == 3
     assert read_metrics(tmp_path / "missing.jsonl") == ([], 0)
 
@@ -335,11 +359,11 @@ def test_spike_guard_skips_updates_and_resumes_with_its_history(data, tmp_path):
     train = [r for r in rows if r["kind"] == "train"]
     flagged = [r["iteration"] for r in train if r["spike"]]
     assert len(train) == 10 and 1 <= len(flagged) <= 5 and min(flagged) >= 6
-    ck = torch.load(tmp_path / "straight" / T.CHECKPOINT, weights_only=False)
+    ck = torch.load(tmp_path / "straight" / R.CHECKPOINT, weights_only=False)
     assert ck["position"]["spikes"] == len(flagged)
     assert ck["position"]["grad_norms"] == [r["grad_norm"] for r in train][-6:]
     assert max(int(s["step"]) for s in ck["optimizer"]["state"].values()) == 10 - len(flagged)
-    b = torch.load(tmp_path / "split" / T.CHECKPOINT, weights_only=False)
+    b = torch.load(tmp_path / "split" / R.CHECKPOINT, weights_only=False)
     for k, v in ck["model"].items():
         assert torch.equal(v, b["model"][k]), k
 
@@ -377,7 +401,7 @@ def test_a_divergence_streak_rewinds_to_the_last_healthy_state_and_resumes_exact
             if r["kind"] == "rewind"] == [(8, 4, 0.5)]
     lrs = {r["iteration"]: r["lr"] for r in rows if r["kind"] == "train"}
     assert lrs[8] == pytest.approx(3e-3) and lrs[9] == lrs[12] == pytest.approx(1.5e-3)
-    ck = torch.load(tmp_path / "straight" / T.CHECKPOINT, weights_only=False)
+    ck = torch.load(tmp_path / "straight" / R.CHECKPOINT, weights_only=False)
     pos = ck["position"]
     assert (pos["rewinds"], pos["lr_scale"], pos["skipped"], pos["streak"]) == (1, 0.5, 3, 0)
     assert ck["healthy"]["iteration"] == 12
@@ -385,7 +409,7 @@ def test_a_divergence_streak_rewinds_to_the_last_healthy_state_and_resumes_exact
         run = tmp_path / f"split{stop}"
         T.train(cfg, run, data=data, progress=False, finalize=False, stop_after_epochs=stop)
         T.train(cfg, run, data=data, progress=False, finalize=False, resume=True)
-        b = torch.load(run / T.CHECKPOINT, weights_only=False)
+        b = torch.load(run / R.CHECKPOINT, weights_only=False)
         drop = lambda d: {k: v for k, v in d.items() if k != "seconds"}  # noqa: E731
         assert drop(b["position"]) == drop(pos)
         for k, v in ck["model"].items():
@@ -402,30 +426,30 @@ def test_without_rewind_a_streak_only_skips(data, tmp_path, monkeypatch):
     _diverging_at(monkeypatch, {5, 6, 7}, seen)
     T.train(cfg, tmp_path / "run", data=data, progress=False, finalize=False)
     assert torch.equal(seen[8], seen[5]) and not torch.equal(seen[8], seen[4])
-    pos = torch.load(tmp_path / "run" / T.CHECKPOINT, weights_only=False)["position"]
+    pos = torch.load(tmp_path / "run" / R.CHECKPOINT, weights_only=False)["position"]
     assert (pos["rewinds"], pos["lr_scale"], pos["skipped"]) == (0, 1.0, 3)
 
 
-def test_a_validation_where_every_window_diverged_scores_none(data, monkeypatch):
+def test_a_validation_where_every_window_diverged_scores_none(data):
     """No simulated window means no RMSE (None), not 0 cm: it must never become the best."""
-    import gaitdrake.vae.evaluate as E
+    def diverging(batch, physics, sample=False):
+        raise DivergenceError("step 1, batch element 0: injected")
 
-    monkeypatch.setattr(E, "evaluate_windows",
-                        lambda *a, **k: {"rmse_cm": [], "failed": 4, "per_marker_cm": []})
-    val = T.validate(None, list(range(4)), tiny_cfg(), None, T.Dist())
-    assert val == {"val_rmse_cm": None, "val_rmse_cm_sd": None, "val_windows": 0, "val_failed": 4}
+    ds = R.windows(data[1], 8, tiny_cfg())
+    val = T.validate(diverging, ds, tiny_cfg(), None, R.Dist())
+    assert val == {"val_rmse_cm": None, "val_rmse_cm_sd": None, "val_windows": 0,
+                   "val_failed": len(ds)} and len(ds) > 1
 
 
 def test_one_diverged_window_costs_only_its_own_score(data):
     """evaluate_windows retries a diverged batch window by window: its batch-mates keep their
     scores (equal, to float32 rounding, to those of the batched evaluation)."""
-    from gaitdrake.errors import DivergenceError
     from gaitdrake.vae.evaluate import evaluate_windows
 
     cfg = tiny_cfg()
     torch.manual_seed(0)
     model = GaitVAE(cfg.model).eval()
-    ds = T.windows(data[1], 8, cfg)
+    ds = R.windows(data[1], 8, cfg)
     bad = int(ds[1]["index"])
 
     def diverging(batch, physics, sample=False):
@@ -436,5 +460,5 @@ def test_one_diverged_window_costs_only_its_own_score(data):
     ok = evaluate_windows(model, cfg, ds, None)
     ev = evaluate_windows(diverging, cfg, ds, None)
     assert ok["failed"] == 0 and ev["failed"] == 1 and len(ev["rmse_cm"]) == len(ds) - 1
-    np.testing.assert_allclose(ev["rmse_cm"], ok["rmse_cm"][:1] + ok["rmse_cm"][2:], rtol=1e-5)
+    assert_close_f32(ev["rmse_cm"], ok["rmse_cm"][:1] + ok["rmse_cm"][2:], msg="batch-mates")
     assert ev["windows"] == ok["windows"][:1] + ok["windows"][2:]

@@ -6,7 +6,9 @@ curriculum for a few minutes, evaluate it on held-out subjects and write OUT/:
     reconstructions.rrd (Rerun), audit/ (physics-consistency report), reconstruction.png
     (stick figure), samples/ (prior samples simulated, .npz + .c3d)
 
-Run: python -m gaitdrake.cli.demo --out runs/demo [--config studies/configs/demo.toml]
+Run: python -m gaitdrake.cli.demo --out runs/demo [--config FILE.toml] [--resume]
+The default config is the one shipped in the package (gaitdrake/resources/configs/demo.toml); a
+variant can start from it with `base = "demo.toml"` and state only what differs.
 `simulate_hold` (the standing skeleton under joint PD) is kept here for the skeleton tests.
 """
 from __future__ import annotations
@@ -17,9 +19,15 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from gaitdrake import resources
-from gaitdrake.errors import DivergenceError
+from gaitdrake.errors import DivergenceError, GaitdrakeError
+from gaitdrake.io.records import Rollout
+from gaitdrake.vae import config
+from gaitdrake.vae.evaluate import synthesize
+from gaitdrake.vae.train import train
+from gaitdrake.viz.stickfigure import stick_figure_png
 
 DEFAULT_CONFIG = resources.path("configs/demo.toml")
 # Files a training run writes; a fresh demo removes them so that `make demo` can be re-run.
@@ -33,8 +41,6 @@ def simulate_hold(skeleton, seconds: float, kp: float) -> dict:
 
     Returns t [T] (s), x [T, 42], u [T-1, 15] (N m), fz [T-1] total vertical contact force (N).
     """
-    from tqdm import tqdm
-
     plant, diagram, L = skeleton.plant, skeleton.diagram, skeleton.layout
     ctx = diagram.CreateDefaultContext()
     pctx = plant.GetMyContextFromRoot(ctx)
@@ -61,21 +67,13 @@ def simulate_hold(skeleton, seconds: float, kp: float) -> dict:
 def run(cfg, out: Path, *, resume: bool = False, samples: int = 2) -> dict:
     """Train + evaluate (gaitdrake.vae.train.train), then a stick figure of a test reconstruction and
     `samples` prior samples. Returns the final metrics."""
-    from gaitdrake.vae.evaluate import synthesize
-    from gaitdrake.io.records import Rollout
-    from gaitdrake.vae.train import train
-
     out.mkdir(parents=True, exist_ok=True)
     if not resume:
         for name in RUN_FILES:
             (out / name).unlink(missing_ok=True)
     metrics = train(cfg, out, resume=resume)
     recon = out / "reconstructions" / "test_00.npz"
-    try:
-        from gaitdrake.viz.stickfigure import stick_figure_png
-    except ImportError:
-        stick_figure_png = None
-    if stick_figure_png is not None and recon.exists() and cfg.model.kind == "physics":
+    if recon.exists() and cfg.model.kind == "physics":
         stick_figure_png(out / "reconstruction.png", Rollout.load(recon))
     if samples and cfg.model.kind == "physics":
         cond = None
@@ -94,8 +92,17 @@ def main(argv=None) -> int:
     parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
     parser.add_argument("--resume", action="store_true", help="continue an interrupted demo")
     args = parser.parse_args(argv)
-    from gaitdrake.vae import config
+    try:
+        return _demo(args)
+    except KeyboardInterrupt:
+        print("gaitdrake demo: interrupted", file=sys.stderr)
+        return 130
+    except (GaitdrakeError, FileNotFoundError, IsADirectoryError, PermissionError, ValueError) as e:
+        print(f"gaitdrake demo: error: {e}", file=sys.stderr)  # one line, as the CLI's
+        return 2
 
+
+def _demo(args) -> int:
     cfg = config.load(args.config)
     st = " -> ".join(f"{s.length} frames x {s.epochs} epochs" for s in cfg.train.stages)
     print(f"gaitdrake demo: {cfg.model.kind} VAE ({cfg.model.controller} controller) on the "

@@ -5,11 +5,15 @@
     gaitdrake synthesize RUN_DIR --n N [--condition cadence=110] [--frames T] [--seed S] --out DIR
 
 Data-parallel training: `torchrun --nproc_per_node=K -m gaitdrake.cli.main train ...` (gloo).
+The config is read and checked before torch and Drake are imported (they are imported when a
+command runs, so that `gaitdrake --help` and the other commands start fast).
 """
 from __future__ import annotations
 
 import json
 from pathlib import Path
+
+from gaitdrake.vae import config
 
 
 def register(sub) -> None:
@@ -38,12 +42,11 @@ def register(sub) -> None:
 
 
 def _train(args) -> int:
-    from gaitdrake.vae import config
-    from gaitdrake.vae.train import train
-
     if args.config is None and not args.resume:
         raise ValueError("--config is required (or --resume an existing run)")
     cfg = config.load(args.config) if args.config is not None else None
+    from gaitdrake.vae.train import train  # heavy: after the config has been checked
+
     result = train(cfg, args.out, resume=args.resume)
     keys = ("test_rmse_cm_mean", "test_rmse_cm_sd", "best_val_rmse_cm")
     print(json.dumps({k: result[k] for k in keys if k in result}))
@@ -64,7 +67,7 @@ def _parse_condition(items: list[str]) -> dict:
 
 
 def _evaluate(args) -> int:
-    from gaitdrake.vae.evaluate import evaluate_run
+    from gaitdrake.vae.evaluate import evaluate_run  # heavy: when the command runs
 
     res = evaluate_run(args.run_dir, args.data)
     if args.out:
@@ -83,7 +86,7 @@ def _evaluate(args) -> int:
 
 
 def _synthesize(args) -> int:
-    from gaitdrake.vae.evaluate import synthesize
+    from gaitdrake.vae.evaluate import synthesize  # heavy: when the command runs
 
     paths = synthesize(args.run_dir, args.n, args.out, condition=_parse_condition(args.condition) or None,
                        frames=args.frames, seed=args.seed)

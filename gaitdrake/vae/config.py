@@ -1,21 +1,36 @@
-"""Run configuration: frozen dataclasses loaded from TOML (tomllib). A checkpoint stores its config.
+"""Run configuration: frozen dataclasses read from TOML, every key checked at load.
 
-A run file has the top-level key `seed` and the tables [data], [model], [loss], [train] (with
-[[train.stages]] for the curriculum). Unknown keys are errors (ConfigError naming the key), so a
-typo cannot silently fall back to a default. `ModelConfig` lives in gaitdrake.vae.model (the model
-file is self-contained); this module assembles the whole run.
+A run file has the top-level keys `seed` and `base` and the tables [data], [model], [loss] and
+[train] (with [[train.stages]], the curriculum). A checkpoint stores its config as a dict.
+
+Inheritance: `base = "FILE.toml"` starts from another run file, looked up next to the including
+file, else among the configs shipped in the package (gaitdrake/resources/configs/, e.g.
+"demo.toml"). Tables merge key by key, the including file's keys winning; arrays (the
+stages) are replaced whole. A base may have a base; a cycle is an error naming the files.
+
+Checking: each key's type and range is declared beside its field (`_key`), cross-key rules are
+in `validate`. A bad value raises ConfigError in one line that names the file that set the key,
+its table, the key and what was expected; unknown keys are errors too, so a typo cannot fall
+back to a default. This module does not import torch.
 """
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
+import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from gaitdrake import resources
 from gaitdrake.errors import ConfigError
-from gaitdrake.vae.model import ModelConfig
-from gaitdrake.vae.warmstart import WarmStartConfig
+
+
+def _key(default, **rule):
+    """A config field with its range rule: gt, ge, le (numbers), one_of (allowed values) and
+    each (a rule for every element of an array)."""
+    return field(default=default, metadata=rule)
 
 
 @dataclass(frozen=True)
@@ -25,16 +40,66 @@ class DataConfig:
     source: "synth" (the built-in corpus, gaitdrake.data.synth.default_corpus) or "files" (`paths`,
         read by gaitdrake.io.mocap.read_trials). split: train/val/test fractions by subject.
     stride: window stride in frames (0 = the window length, no overlap).
-    max_windows: cap on windows per split after a seeded shuffle (0 = all), keeps demos short.
+    cache_dir: where the built-in corpus is written as C3D once and read back ("" = in memory).
     """
 
-    source: str = "synth"
+    source: str = _key("synth", one_of=("synth", "files"))
     paths: tuple[str, ...] = ()
-    split: tuple[float, float, float] = (0.7, 0.15, 0.15)
-    split_seed: int = 0
-    stride: int = 0
-    max_windows: int = 0
+    split: tuple[float, float, float] = _key((0.7, 0.15, 0.15), each={"ge": 0, "le": 1})
+    split_seed: int = _key(0, ge=0)
+    stride: int = _key(0, ge=0)
     cache_dir: str = ""
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The VAE (gaitdrake.vae.model). kind: "physics" | "kinematic"; controller: "mlp" | "pd".
+
+    z_dim: latent size. d_model/n_heads/n_layers/d_ff/dropout: encoder. hidden/depth: MLPs.
+    t_freqs, t_period_min/max (s): sinusoidal features of time for the decoder.
+    kp (N m/rad): PD gain of the strongest joint (others ∝ their torque limit); kd (N m s/rad):
+        explicit damping on top of the model's implicit 10 N m s/rad. ff_fraction: bound of the
+        feedforward torque as a fraction of each joint's limit.
+    init_rpy_max (rad), init_qd_max (rad/s), init_w_max (rad/s), init_v_max (m/s) [x, y, z],
+        init_clearance_max (m): bounds of the initial state around standing.
+    condition: names of batch fields used as condition (e.g. ("cadence",)), standardised by
+        condition_mean / condition_scale.
+    scaling: "fit" (α, β, γ by gaitdrake.body.scaling) or "translation" (γ only, α = β = 1).
+    clock: "none" | "cadence" (the controller's gait clock at the conditioned cadence);
+        clock_harmonics: harmonics of its gait phase.
+    height_m, mass_kg, dt (s): the simulated subject and time step.
+    """
+
+    kind: str = _key("physics", one_of=("physics", "kinematic"))
+    controller: str = _key("mlp", one_of=("mlp", "pd"))
+    z_dim: int = _key(8, ge=1)
+    d_model: int = _key(64, ge=1)
+    n_heads: int = _key(4, ge=1)
+    n_layers: int = _key(2, ge=1)
+    d_ff: int = _key(128, ge=1)
+    dropout: float = _key(0.0, ge=0, lt=1)
+    hidden: int = _key(128, ge=1)
+    depth: int = _key(2, ge=0)
+    t_freqs: int = _key(6, ge=1)
+    t_period_min: float = _key(0.25, gt=0)
+    t_period_max: float = _key(4.0, gt=0)
+    kp: float = _key(2000.0, ge=0)
+    kd: float = _key(0.0, ge=0)
+    ff_fraction: float = _key(0.3, ge=0, le=1)
+    init_rpy_max: float = _key(0.3, ge=0)
+    init_qd_max: float = _key(3.0, ge=0)
+    init_w_max: float = _key(1.0, ge=0)
+    init_v_max: tuple[float, float, float] = _key((2.0, 0.5, 0.5), each={"ge": 0})
+    init_clearance_max: float = _key(0.02, ge=0)
+    condition: tuple[str, ...] = ()
+    condition_mean: tuple[float, ...] = ()
+    condition_scale: tuple[float, ...] = _key((), each={"gt": 0})
+    scaling: str = _key("fit", one_of=("fit", "translation"))
+    clock: str = _key("none", one_of=("none", "cadence"))
+    clock_harmonics: int = _key(3, ge=1)
+    height_m: float = _key(1.75, gt=0)
+    mass_kg: float = _key(75.0, gt=0)
+    dt: float = _key(0.005, gt=0)
 
 
 @dataclass(frozen=True)
@@ -50,24 +115,24 @@ class LossConfig:
         (from the simulated centre of mass; gaitdrake.vae.loss). 0 turns it off.
     """
 
-    sigma_x: float = 0.01
-    sigma_xdot: float = 0.1
+    sigma_x: float = _key(0.01, gt=0)
+    sigma_xdot: float = _key(0.1, gt=0)
     learn_sigma: bool = False
-    kl_weight: float = 1.0
-    kl_warmup: int = 0
-    w_limit: float = 10.0
-    w_power: float = 1e-3
-    w_dtorque: float = 1e-2
-    w_vgrf: float = 0.0
-    vgrf_max: float = 1.3
+    kl_weight: float = _key(1.0, ge=0)
+    kl_warmup: int = _key(0, ge=0)
+    w_limit: float = _key(10.0, ge=0)
+    w_power: float = _key(1e-3, ge=0)
+    w_dtorque: float = _key(1e-2, ge=0)
+    w_vgrf: float = _key(0.0, ge=0)
+    vgrf_max: float = _key(1.3, gt=0)
 
 
 @dataclass(frozen=True)
 class Stage:
     """One curriculum stage: windows of `length` frames (length − 1 simulator steps) for `epochs`."""
 
-    length: int
-    epochs: int
+    length: int = _key(dataclasses.MISSING, ge=3)
+    epochs: int = _key(dataclasses.MISSING, ge=1)
 
 
 @dataclass(frozen=True)
@@ -76,92 +141,206 @@ class TrainConfig:
 
     batches_per_epoch: 0 = a full pass over the training windows, else a cap.
     workers: processes sharing the physics, this one and workers - 1 worker processes
-        (None = one per core, 0 or 1 = this process alone; gaitdrake.physics.bridge.Physics).
+        (unset = one per core, 0 or 1 = this process alone; gaitdrake.physics.bridge.Physics).
     budget_seconds: stop after the epoch in which this wall time is exceeded (0 = no limit).
     val_windows / test_windows: cap on windows scored per validation / final test (0 = all).
+    eval_length: frames per validation and test window.
     record_every: every this many epochs, write recordings/epoch_NNN.rrd (Rerun) of the first
-    validation reconstructions with the loss curves so far (0 = only the final recording).
+        validation reconstructions with the loss curves so far (0 = only the final recording).
     lr_schedule: "constant", or "cosine": lr · (f + (1 − f)(1 + cos(π i / N)) / 2) at iteration
-    i of the N the curriculum plans, f = lr_final (a fraction of lr). A function of the
-    iteration only, so resuming continues it exactly; a run stopped early by budget_seconds
-    ends before the schedule does.
+        i of the N the curriculum plans, f = lr_final (a fraction of lr). A function of the
+        iteration only, so resuming continues it exactly; a run stopped early by budget_seconds
+        ends before the schedule does.
     init_from: a run folder (or its checkpoint.pt) whose model weights a new run starts from
-    (fine-tuning: e.g. longer windows or other data); its model config must equal this one.
-    The optimizer, schedule and curriculum start afresh. "" = random initialisation.
+        (fine-tuning: e.g. longer windows or other data); its model config must equal this one.
+        The optimizer, schedule and curriculum start afresh. "" = random initialisation.
     spike_factor: skip an update whose gradient norm (before clipping) exceeds spike_factor ×
-    the median of the last spike_window norms (needs 5 or more; 0 = off). Every norm enters
-    that history, applied or not, so a lasting change of scale (a longer curriculum stage) is
-    followed after about spike_window / 2 iterations instead of stalling training.
+        the median of the last spike_window norms (needs 5 or more; 0 = off). Every norm enters
+        that history, applied or not, so a lasting change of scale (a longer curriculum stage)
+        is followed after about spike_window / 2 iterations instead of stalling training.
     rewind_after: after this many consecutive iterations whose simulation diverged (no update
-    is possible), restore the model and optimizer of the last validation whose windows all
-    simulated, and scale the learning rate by rewind_lr_factor from then on (0 = off). Without
-    it a policy that diverges on every batch can never change again.
+        is possible), restore the model and optimizer of the last validation whose windows all
+        simulated, and scale the learning rate by rewind_lr_factor from then on (0 = off).
+        Without it a policy that diverges on every batch can never change again.
     """
 
     stages: tuple[Stage, ...] = (Stage(20, 2), Stage(50, 2), Stage(100, 2))
-    batch_size: int = 8
-    lr: float = 1e-3
-    weight_decay: float = 0.0
-    grad_clip: float = 1.0
-    batches_per_epoch: int = 0
-    workers: int | None = None
-    budget_seconds: float = 0.0
-    val_windows: int = 0
-    test_windows: int = 0
-    eval_length: int = 100
-    record_every: int = 0
-    lr_schedule: str = "constant"
-    lr_final: float = 0.1
+    batch_size: int = _key(8, ge=1)
+    lr: float = _key(1e-3, gt=0)
+    weight_decay: float = _key(0.0, ge=0)
+    grad_clip: float = _key(1.0, gt=0)
+    batches_per_epoch: int = _key(0, ge=0)
+    workers: int | None = _key(None, ge=0)
+    budget_seconds: float = _key(0.0, ge=0)
+    val_windows: int = _key(0, ge=0)
+    test_windows: int = _key(0, ge=0)
+    eval_length: int = _key(100, ge=3)
+    record_every: int = _key(0, ge=0)
+    lr_schedule: str = _key("constant", one_of=("constant", "cosine"))
+    lr_final: float = _key(0.1, ge=0, le=1)
     init_from: str = ""
-    spike_factor: float = 0.0
-    spike_window: int = 20
-    rewind_after: int = 25
-    rewind_lr_factor: float = 0.5
+    spike_factor: float = _key(0.0, ge=0)
+    spike_window: int = _key(20, ge=5)
+    rewind_after: int = _key(25, ge=0)
+    rewind_lr_factor: float = _key(0.5, gt=0, le=1)
 
 
 @dataclass(frozen=True)
 class RunConfig:
-    seed: int = 0
+    seed: int = _key(0, ge=0)
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
-    warm_start: WarmStartConfig = field(default_factory=WarmStartConfig)
 
 
-def _build(cls, d: dict, where: str):
-    """Instantiate dataclass `cls` from dict `d`, checking keys and converting lists to tuples."""
+# ------------------------------------------------------------------------- checking values
+
+def _invalid(path: tuple, value, expected: str) -> ConfigError:
+    """ConfigError `[table] key = value: expected ...`; `.key` is the key's path (the loader
+    adds the file that set it)."""
+    err = ConfigError(f"{_where(path)} = {_show(value)}: expected {expected}")
+    err.key = path
+    return err
+
+
+def _where(path: tuple) -> str:
+    """("train", "stages", 1, "length") -> "[train] stages[1].length"; ("seed",) -> "seed"."""
+    if not path:
+        return "the config"
+    head, rest = (path[0], path[1:]) if len(path) > 1 else (None, path)
+    name = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in rest).lstrip(".")
+    return f"[{head}] {name}" if head else name
+
+
+def _show(value) -> str:
+    if isinstance(value, dict):
+        return "a table"
+    text = _toml_value(value) if isinstance(value, (bool, str, int, float, list, tuple)) else repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+_NOUNS = {bool: ("true or false", "booleans"), int: ("an integer", "integers"),
+          float: ("a number", "numbers"), str: ("a string", "strings")}
+
+
+def _describe(hint, rule: dict) -> str:
+    """What a field takes, in words: "a number > 0", "one of "mlp", "pd"", ..."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is tuple:
+        count = "" if args[-1] is Ellipsis else f"{len(args)} "
+        noun = "tables" if dataclasses.is_dataclass(args[0]) else _NOUNS[args[0]][1]
+        each = _limits(rule.get("each", {}))
+        return f"an array of {count}{noun}" + (f", each {each}" if each else "")
+    if origin in (types.UnionType, typing.Union):  # None is the unset default (TOML has no null)
+        return _describe(args[0], rule)
+    if dataclasses.is_dataclass(hint):
+        return "a table"
+    limits = _limits(rule)
+    return limits if "one_of" in rule else f"{_NOUNS[hint][0]} {limits}".strip()
+
+
+def _limits(rule: dict) -> str:
+    if "one_of" in rule:
+        return "one of " + ", ".join(_toml_value(v) for v in rule["one_of"])
+    ops = (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<="))
+    return " and ".join(f"{op} {rule[k]:g}" for k, op in ops if k in rule)
+
+
+def _in_range(v, rule: dict) -> bool:
+    return (("one_of" not in rule or v in rule["one_of"])
+            and ("gt" not in rule or v > rule["gt"]) and ("ge" not in rule or v >= rule["ge"])
+            and ("lt" not in rule or v < rule["lt"]) and ("le" not in rule or v <= rule["le"]))
+
+
+def _scalar(v, hint):
+    """v as `hint` (bool, int, float or str; an integer is a number too), or None if it is not one."""
+    if hint is bool:
+        return v if isinstance(v, bool) else None
+    if isinstance(v, bool):
+        return None
+    if hint is int:
+        return v if isinstance(v, int) else None
+    if hint is float:
+        return float(v) if isinstance(v, (int, float)) and math.isfinite(v) else None
+    return v if isinstance(v, str) else None
+
+
+def _value(v, hint, rule: dict, path: tuple):
+    """The checked value of the field at `path` (arrays as tuples, integers as floats where a
+    number is wanted); ConfigError if its type or range is wrong."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (types.UnionType, typing.Union):
+        return None if v is None else _value(v, args[0], rule, path)
+    if dataclasses.is_dataclass(hint):
+        return v if isinstance(v, hint) else _build(hint, v, path)
+    if origin is tuple:
+        if not isinstance(v, (list, tuple)) or (args[-1] is not Ellipsis and len(v) != len(args)):
+            raise _invalid(path, v, _describe(hint, rule))
+        if dataclasses.is_dataclass(args[0]):
+            return tuple(_value(x, args[0], {}, path + (i,)) for i, x in enumerate(v))
+        try:
+            return tuple(_value(x, args[0], rule.get("each", {}), path + (i,)) for i, x in enumerate(v))
+        except ConfigError:
+            raise _invalid(path, v, _describe(hint, rule)) from None
+    out = _scalar(v, hint)
+    if out is None or not _in_range(out, rule):
+        raise _invalid(path, v, _describe(hint, rule))
+    return out
+
+
+def _build(cls, d, path: tuple):
+    """Instantiate dataclass `cls` from the table `d` at `path`, every key checked."""
     if not isinstance(d, dict):
-        raise ConfigError(f"[{where}] must be a table, got {type(d).__name__}")
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(d) - names)
+        raise _invalid(path, d, "a table")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - set(fields))
     if unknown:
-        raise ConfigError(f"unknown key(s) {unknown} in [{where}]; known: {sorted(names)}")
-    kw = {}
-    for k, v in d.items():
-        hint = hints[k]
-        key = f"{where}.{k}" if where else k
-        if dataclasses.is_dataclass(hint):
-            kw[k] = _build(hint, v, key)
-        elif k == "stages":
-            if not isinstance(v, list) or not v:
-                raise ConfigError(f"{key} must be a non-empty array of tables")
-            kw[k] = tuple(_build(Stage, s, f"{key}[{i}]") for i, s in enumerate(v))
-        elif isinstance(v, list):
-            kw[k] = tuple(v)
-        else:
-            kw[k] = v
-    try:
-        return cls(**kw)
-    except (TypeError, ValueError) as e:
-        raise ConfigError(f"[{where}]: {e}") from None
+        where = ("in " + (f"[{path[0]}]" if len(path) == 1 else _where(path))) if path else "at the top level"
+        err = ConfigError(f"unknown key(s) {unknown} {where}; known: {sorted(fields)}")
+        err.key = path + (unknown[0],)
+        raise err
+    missing = [k for k, f in fields.items() if k not in d and f.default is dataclasses.MISSING
+               and f.default_factory is dataclasses.MISSING]
+    if missing:
+        err = ConfigError(f"{_where(path)}: missing key(s) {missing}")
+        err.key = path
+        raise err
+    hints = typing.get_type_hints(cls)
+    return cls(**{k: _value(v, hints[k], dict(fields[k].metadata), path + (k,)) for k, v in d.items()})
+
+
+def validate(cfg: RunConfig) -> None:
+    """Raise ConfigError on a value of the wrong type or out of its range (a config built in
+    code, e.g. by dataclasses.replace, was not checked) or on keys that disagree."""
+    _agree(_build(RunConfig, to_dict(cfg), ()))
+
+
+def _agree(cfg: RunConfig) -> None:
+    """The rules that tie keys together."""
+    d, m, t = cfg.data, cfg.model, cfg.train
+    if d.source == "files" and not d.paths:
+        raise _invalid(("data", "paths"), [], "the trial files or folders (data.source = \"files\")")
+    if abs(sum(d.split) - 1) > 1e-6:
+        raise _invalid(("data", "split"), list(d.split), "three fractions summing to 1")
+    if m.d_model % m.n_heads:
+        raise _invalid(("model", "n_heads"), m.n_heads, f"a divisor of model.d_model ({m.d_model})")
+    if m.clock == "cadence" and "cadence" not in m.condition:
+        raise _invalid(("model", "clock"), m.clock, "\"none\" unless \"cadence\" is in model.condition")
+    for name in ("condition_mean", "condition_scale"):
+        if len(getattr(m, name)) != len(m.condition):
+            raise _invalid(("model", name), list(getattr(m, name)),
+                           f"one value per name of model.condition {list(m.condition)}")
+    if not t.stages:
+        raise _invalid(("train", "stages"), [], "at least one [[train.stages]]")
+    if t.spike_factor and not t.spike_factor > 1.0:
+        raise _invalid(("train", "spike_factor"), t.spike_factor, "0 (off) or a number > 1")
 
 
 def from_dict(d: dict) -> RunConfig:
-    """RunConfig from a nested dict (TOML document or a checkpoint's stored config)."""
-    cfg = _build(RunConfig, d, "")
-    validate(cfg)
+    """RunConfig from a nested dict (a TOML document or a checkpoint's stored config)."""
+    cfg = _build(RunConfig, d, ())
+    _agree(cfg)
     return cfg
 
 
@@ -176,23 +355,101 @@ def to_dict(cfg) -> dict:
     return clean(dataclasses.asdict(cfg))
 
 
-def load(path: str | Path) -> RunConfig:
-    """Read a run configuration from TOML file `path`."""
-    path = Path(path)
+# ------------------------------------------------------------------- files and inheritance
+
+def merge(base: dict, over: dict) -> dict:
+    """Tables of `over` merged into those of `base` key by key (over wins; arrays replaced)."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _leaves(d: dict, origin: Path, prefix: tuple = ()) -> dict:
+    """{key path: origin} for every key of `d`, in nested tables too (arrays are values)."""
+    out = {}
+    for k, v in d.items():
+        out[prefix + (k,)] = origin
+        if isinstance(v, dict):
+            out.update(_leaves(v, origin, prefix + (k,)))
+    return out
+
+
+@dataclass(frozen=True)
+class Document:
+    """A config file with its bases merged in: `tables` (the merged TOML) and `origins` (for
+    each key path, the file that set it)."""
+
+    path: Path
+    tables: dict
+    origins: dict
+
+    def config(self, overrides: dict | None = None, ignore: tuple = ()) -> RunConfig:
+        """The RunConfig of these tables, without the top-level tables in `ignore` (e.g. a
+        study's own), with `overrides` merged over them; errors name the file of the key."""
+        d = merge({k: v for k, v in self.tables.items() if k not in ignore}, overrides or {})
+        try:
+            return from_dict(d)
+        except ConfigError as e:
+            raise ConfigError(f"{self.origin(getattr(e, 'key', ()))}: {e}") from None
+
+    def origin(self, key: tuple) -> Path:
+        """The file that set `key` (or the table holding it); this document's file if none did."""
+        for n in range(len(key), 0, -1):
+            if key[:n] in self.origins:
+                return self.origins[key[:n]]
+        return self.path
+
+
+def _base_path(base, including: Path) -> Path:
+    """Where `base = "..."` in file `including` points: next to it, else a shipped config."""
+    if not isinstance(base, str) or not base:
+        raise ConfigError(f"{including}: base = {_show(base)}: expected a config file name")
+    near = including.parent / base
+    if near.is_file():
+        return near
+    try:
+        return resources.path(f"configs/{base}")
+    except FileNotFoundError:
+        raise ConfigError(f"{including}: base = {_show(base)}: no file {near} and no shipped "
+                          f"config of that name (gaitdrake/resources/configs/)") from None
+
+
+def _parse(path: Path) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such config file")
     try:
-        d = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {e.start})") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: invalid TOML ({e})") from None
-    try:
-        return from_dict(d)
-    except ConfigError as e:
-        raise ConfigError(f"{path}: {e}") from None
 
+
+def read(path: str | Path, _chain: tuple = ()) -> Document:
+    """The config file `path` with its `base` chain merged in (module docstring)."""
+    path = Path(path)
+    chain = _chain + (path.resolve(),)
+    if path.resolve() in _chain:
+        raise ConfigError("config base cycle: " + " -> ".join(str(p) for p in chain))
+    d = _parse(path)
+    base = d.pop("base", None)
+    own = _leaves(d, path)
+    if base is None:
+        return Document(path, d, own)
+    parent = read(_base_path(base, path), chain)
+    return Document(path, merge(parent.tables, d), {**parent.origins, **own})
+
+
+def load(path: str | Path) -> RunConfig:
+    """The run configuration in TOML file `path` (bases merged, every key checked)."""
+    return read(path).config()
+
+
+# ------------------------------------------------------------------------------ writing
 
 def dumps(cfg: RunConfig) -> str:
-    """TOML text of `cfg` (written into each run folder as config.toml)."""
+    """TOML text of `cfg` (written into each run folder as config.toml; no `base`)."""
     d = to_dict(cfg)
     lines = [f"seed = {d.pop('seed')}"]
     for table, body in d.items():
@@ -213,59 +470,3 @@ def _toml_value(v) -> str:
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     return repr(v)
-
-
-def validate(cfg: RunConfig) -> None:
-    """Raise ConfigError on values that would fail later and less clearly."""
-    if cfg.data.source not in ("synth", "files"):
-        raise ConfigError(f"data.source must be 'synth' or 'files', got {cfg.data.source!r}")
-    if cfg.data.source == "files" and not cfg.data.paths:
-        raise ConfigError("data.paths is empty but data.source = 'files'")
-    if len(cfg.data.split) != 3 or abs(sum(cfg.data.split) - 1) > 1e-6:
-        raise ConfigError(f"data.split must be three fractions summing to 1, got {cfg.data.split}")
-    if cfg.model.kind not in ("physics", "kinematic"):
-        raise ConfigError(f"model.kind must be 'physics' or 'kinematic', got {cfg.model.kind!r}")
-    if cfg.model.controller not in ("pd", "mlp"):
-        raise ConfigError(f"model.controller must be 'pd' or 'mlp', got {cfg.model.controller!r}")
-    if cfg.model.scaling not in ("fit", "translation"):
-        raise ConfigError(f"model.scaling must be 'fit' or 'translation', got {cfg.model.scaling!r}")
-    if cfg.model.clock not in ("none", "latent", "cadence"):
-        raise ConfigError(f"model.clock must be 'none', 'latent' or 'cadence', got {cfg.model.clock!r}")
-    if cfg.model.clock == "cadence" and "cadence" not in cfg.model.condition:
-        raise ConfigError("model.clock = 'cadence' needs 'cadence' in model.condition")
-    if cfg.model.clock_harmonics < 1 or cfg.model.clock_cadence <= 0:
-        raise ConfigError("model.clock_harmonics must be >= 1 and model.clock_cadence > 0")
-    n = len(cfg.model.condition)
-    if len(cfg.model.condition_mean) != n or len(cfg.model.condition_scale) != n:
-        raise ConfigError(f"model.condition {cfg.model.condition} needs one condition_mean and "
-                          "one condition_scale per name")
-    for s in cfg.train.stages:
-        if s.length < 3 or s.epochs < 1:
-            raise ConfigError(f"train.stages: length must be >= 3 and epochs >= 1, got {s}")
-    if cfg.train.batch_size < 1 or cfg.train.lr <= 0:
-        raise ConfigError("train.batch_size must be >= 1 and train.lr > 0")
-    if cfg.train.lr_schedule not in ("constant", "cosine"):
-        raise ConfigError(f"train.lr_schedule must be 'constant' or 'cosine', got {cfg.train.lr_schedule!r}")
-    if not 0.0 <= cfg.train.lr_final <= 1.0:
-        raise ConfigError(f"train.lr_final must be a fraction in [0, 1], got {cfg.train.lr_final}")
-    if cfg.train.spike_factor and not cfg.train.spike_factor > 1.0:
-        raise ConfigError(f"train.spike_factor must be 0 (off) or > 1, got {cfg.train.spike_factor}")
-    if cfg.train.rewind_after < 0:
-        raise ConfigError(f"train.rewind_after must be >= 0 (0 = off), got {cfg.train.rewind_after}")
-    if not 0.0 < cfg.train.rewind_lr_factor <= 1.0:
-        raise ConfigError(f"train.rewind_lr_factor must be in (0, 1], got {cfg.train.rewind_lr_factor}")
-    if cfg.train.spike_window < 5:
-        raise ConfigError(f"train.spike_window must be >= 5, got {cfg.train.spike_window}")
-    if cfg.warm_start.windows and cfg.train.init_from:
-        raise ConfigError("train.init_from and warm_start.windows exclude each other: both set "
-                          "the initial weights")
-    if cfg.warm_start.windows and cfg.model.kind != "physics":
-        raise ConfigError("warm_start.windows > 0 needs model.kind = 'physics' (it imitates "
-                          "tracked torques)")
-    if cfg.loss.sigma_x <= 0 or cfg.loss.sigma_xdot <= 0:
-        raise ConfigError("loss.sigma_x and loss.sigma_xdot must be positive")
-    for name in ("w_limit", "w_power", "w_dtorque", "w_vgrf"):
-        if getattr(cfg.loss, name) < 0:
-            raise ConfigError(f"loss.{name} must be >= 0, got {getattr(cfg.loss, name)}")
-    if cfg.loss.vgrf_max <= 0:
-        raise ConfigError(f"loss.vgrf_max must be positive (body weights), got {cfg.loss.vgrf_max}")

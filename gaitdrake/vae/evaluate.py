@@ -17,11 +17,22 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from matplotlib import colormaps
+from matplotlib.figure import Figure
+from torch.utils.data import Subset
+from tqdm import tqdm
 
-from gaitdrake.errors import DivergenceError
-from gaitdrake.vae.loss import rmse_cm, rmse_cm_per_marker
-from gaitdrake.io.records import read_metrics
+from gaitdrake.audit.core import audit_rollout
+from gaitdrake.audit.report import write_report
 from gaitdrake.body.skeleton import MARKERS
+from gaitdrake.data.dataset import WindowDataset, prepare
+from gaitdrake.errors import ConfigError, DataError, DivergenceError
+from gaitdrake.io.c3d import write_c3d
+from gaitdrake.io.mocap import read_trials
+from gaitdrake.io.records import Trial, read_metrics
+from gaitdrake.vae.loss import rmse_cm, rmse_cm_per_marker
+from gaitdrake.vae.run import Dist, collate, load_model, make_physics, windows
+from gaitdrake.viz.recording import record_rollouts, run_losses
 
 
 @torch.no_grad()
@@ -32,10 +43,6 @@ def evaluate_windows(model, cfg, dataset, physics, *, keep: int = 0, progress: b
     [N] (trial index, start frame), failed (windows whose simulation diverged), rollouts: the
     first `keep` reconstructions as gaitdrake.io.records.Rollout (physics) or dicts (baseline)).
     """
-    from tqdm import tqdm
-
-    from gaitdrake.vae.train import collate
-
     B = cfg.train.batch_size
     out = {"rmse_cm": [], "per_marker_cm": [], "windows": [], "failed": 0, "rollouts": []}
     starts = range(0, len(dataset), B)
@@ -92,10 +99,9 @@ def summary(ev: dict) -> dict:
 
 
 def finalize(run_dir: Path, model, cfg, test_set, physics, pos) -> dict:
-    """Final test evaluation of a run; writes metrics.json, plots, reconstructions (+ .rrd and
-    the audit report when gaitdrake.viz.recording / gaitdrake.audit.core are installed)."""
-    from gaitdrake.vae.train import windows
-
+    """Final test evaluation of a run (pos: its gaitdrake.vae.train.Position); writes
+    metrics.json, loss.png, markers.png, reconstructions/, reconstructions.rrd and audit/.
+    A failure of the last two is reported in metrics.json["extras"]: it must not lose the run."""
     run_dir = Path(run_dir)
     model.eval()
     ds = windows(test_set, cfg.train.eval_length, cfg, cfg.train.test_windows, cfg.seed)
@@ -133,10 +139,6 @@ def finalize(run_dir: Path, model, cfg, test_set, physics, pos) -> dict:
 
 def _extras(run_dir: Path, rollouts: list) -> dict:
     """The Rerun recording and the physics audit of the final test reconstructions."""
-    from gaitdrake.audit.core import audit_rollout
-    from gaitdrake.audit.report import write_report
-    from gaitdrake.viz.recording import record_rollouts, run_losses
-
     if not rollouts:
         return {}
     names = [f"test_{i:02d}" for i in range(len(rollouts))]
@@ -150,10 +152,6 @@ def record_epoch(run_dir: Path, model, cfg, dataset, physics, epoch: int, n: int
     """RUN_DIR/recordings/epoch_NNN.rrd: the first n validation windows reconstructed (posterior
     mean, gradient-free physics) beside their data, with the training curves so far.
     None for the kinematic baseline, which has no simulated state to record."""
-    from torch.utils.data import Subset
-
-    from gaitdrake.viz.recording import record_rollouts, run_losses
-
     ev = evaluate_windows(model, cfg, Subset(dataset, range(min(n, len(dataset)))), physics, keep=n)
     rollouts = [r for r in ev["rollouts"] if not isinstance(r, dict)]
     if not rollouts:
@@ -165,17 +163,12 @@ def record_epoch(run_dir: Path, model, cfg, dataset, physics, epoch: int, n: int
 
 
 def plot_run(run_dir: Path, recon: list, dt: float) -> None:
-    """loss.png (training loss, validation RMSE) and markers.png (measured vs reconstructed
-    marker trajectories of one test window)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    """loss.png (training loss, validation RMSE) and, with a reconstruction, markers.png."""
     recs = read_metrics(run_dir / "metrics.jsonl")[0]
     tr = [r for r in recs if r["kind"] == "train" and "loss" in r]
     va = [r for r in recs if r["kind"] == "val" and r["val_rmse_cm"] is not None]
-    fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
+    fig = Figure(figsize=(10, 3.5))  # no pyplot: no GUI backend, no global figure state
+    ax = fig.subplots(1, 2)
     ax[0].plot([r["iteration"] for r in tr], [r["loss"] for r in tr], lw=0.8)
     ax[0].set(xlabel="iteration", ylabel="loss (−ELBO per datum + reg.)", yscale="symlog")
     ax[1].plot([r["iteration"] for r in tr], [r["rmse_cm"] for r in tr], lw=0.8, label="train (sampled z)")
@@ -184,36 +177,34 @@ def plot_run(run_dir: Path, recon: list, dt: float) -> None:
     ax[1].legend()
     fig.tight_layout()
     fig.savefig(run_dir / "loss.png", dpi=110)
-    plt.close(fig)
-    if not recon:
-        return
-    r = recon[0]
-    x_hat = r["x_hat"] if isinstance(r, dict) else r.markers
-    meas = r["measured"] if isinstance(r, dict) else r.measured
+    if recon:
+        plot_markers(run_dir / "markers.png", recon[0], dt)
+
+
+def plot_markers(path: Path, recon, dt: float) -> None:
+    """Measured vs reconstructed trajectories of six markers of one window (a Rollout with
+    `measured`, or the baseline's dict of x_hat and measured)."""
+    x_hat = recon["x_hat"] if isinstance(recon, dict) else recon.markers
+    meas = recon["measured"] if isinstance(recon, dict) else recon.measured
     t = np.arange(x_hat.shape[0]) * dt
     show = [MARKERS.index(m) for m in ("LASI", "LKNE", "LANK", "RHEE", "RTOE", "C7")]
-    fig, ax = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
+    fig = Figure(figsize=(9, 7))
+    ax = fig.subplots(3, 1, sharex=True)
     for a, axis in enumerate("xyz"):
-        for j, col in zip(show, plt.cm.tab10.colors):
+        for j, col in zip(show, colormaps["tab10"].colors):
             ax[a].plot(t, meas[:, j, a], color=col, lw=2, alpha=0.5)
             ax[a].plot(t, x_hat[:, j, a], "--", color=col, lw=1, label=MARKERS[j] if a == 0 else None)
         ax[a].set_ylabel(f"{axis} (m)")
     ax[0].legend(ncol=6, fontsize=7, title="thick: measured, dashed: reconstructed", title_fontsize=7)
     ax[-1].set_xlabel("time (s)")
     fig.tight_layout()
-    fig.savefig(run_dir / "markers.png", dpi=110)
-    plt.close(fig)
+    fig.savefig(path, dpi=110)
 
 
 def evaluate_run(run_dir, paths: list, *, physics=None, progress: bool = True) -> dict:
     """`gaitdrake evaluate`: RMSE of a trained run on the trials in `paths` (any format
     gaitdrake.io.mocap reads). Windows of the run's eval_length frames (shorter trials: one window
     of their own length). Returns summary() plus per_sequence: [{source, start, rmse_cm}]."""
-    from gaitdrake.data.dataset import WindowDataset, prepare
-    from gaitdrake.errors import DataError
-    from gaitdrake.io.mocap import read_trials
-    from gaitdrake.vae.train import load_model, make_physics, Dist
-
     model, cfg, _ = load_model(run_dir)
     trials = [t for p in paths for t in read_trials(p)]
     prepared = prepare(trials, dt=cfg.model.dt)
@@ -243,10 +234,6 @@ def synthesize(run_dir, n: int, out_dir, *, condition: dict | None = None, frame
     gradients; each written as OUT/sample_XX.npz (Rollout) and OUT/sample_XX.c3d. Returns paths.
     A sample whose simulation diverges is not written: the others are, and then a
     DivergenceError names every diverged sample and where it left the bounds."""
-    from gaitdrake.errors import ConfigError
-    from gaitdrake.io.records import Trial
-    from gaitdrake.vae.train import load_model, make_physics, Dist
-
     model, cfg, _ = load_model(run_dir)
     if cfg.model.kind != "physics":
         raise ConfigError(f"{run_dir}: synthesis needs a physics model (this run is {cfg.model.kind!r})")
@@ -271,8 +258,6 @@ def synthesize(run_dir, n: int, out_dir, *, condition: dict | None = None, frame
     finally:
         if own:
             physics.close()
-    from gaitdrake.io.c3d import write_c3d
-
     paths = []
     for i, r in rolls.items():
         p = r.save(out_dir / f"sample_{i:02d}.npz")

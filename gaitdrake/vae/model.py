@@ -9,19 +9,18 @@
 Shapes: B batch, T frames (T − 1 simulator steps of dt), M = 20 markers (skeleton.MARKERS order).
 The physics boundary (states, torques, markers) is float64; the networks are float32.
 
-Controller "mlp" (the default: on the built-in corpus it reached 8.98 cm against 9.22-9.62 cm
-for "pd" after the same 80-90 iterations, studies/reconstruction.py): u = τ_max tanh(MLP(s, z, t)).
-Controller "pd": joint targets
-q*(z, t[, c]) strictly inside the joint limits plus a state-feedback feedforward τ_ff(s, z, t),
+Controller "mlp" (the default; studies/reconstruction.py compares the two):
+u = τ_max tanh(MLP(s, z, t)). Controller "pd": joint targets q*(z, t[, c]) strictly inside the
+joint limits plus a state-feedback feedforward τ_ff(s, z, t),
 u = τ_max tanh((k_p (q* − q) − k_d q̇ + τ_ff) / τ_max). At initialisation the heads output
 (almost) zero: the PD policy holds the standing pose, the MLP policy applies no torque.
 
 Gait clock (`clock`, physics model): "none" gives the controller sinusoids of the time since
-the window's start only, so it must infer the gait phase from the state. "latent" adds the
-harmonics sin/cos(k φ_t), k = 1..clock_harmonics, of a gait phase φ_t = φ₀(z) + 2π f(z) t with
-the stride frequency f = (clock_cadence / 120) exp(0.35 tanh(a(z))) Hz (a step is half a
-stride; cadence in steps/min). "cadence" takes f = cadence / 120 from the condition instead, so
-that a requested cadence sets the rate of the controller's clock directly (style transfer).
+the window's start only, so it must infer the gait phase from the state. "cadence" adds the
+harmonics sin/cos(k φ_t), k = 1..clock_harmonics, of a gait phase φ_t = φ₀(z) + 2π f t whose
+stride frequency f = cadence / 120 Hz (a step is half a stride; cadence in steps/min) comes from
+the condition, so that a requested cadence sets the rate of the controller's clock (style
+transfer).
 
 kind = "kinematic": the same encoder, decoder = MLP(z, PE(t)[, c]) → marker positions around the
 standing template, then the same scaling fit; no physics.
@@ -33,63 +32,13 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from pydrake.multibody.tree import JacobianWrtVariable
 from torch import nn
 
 from gaitdrake.body import scaling
-from gaitdrake.body.skeleton import PELVIS_MARKERS
-
-
-
-@dataclass(frozen=True)
-class ModelConfig:
-    """kind: "physics" | "kinematic"; controller: "pd" | "mlp".
-
-    z_dim: latent size. d_model/n_heads/n_layers/d_ff: encoder. hidden/depth: MLPs.
-    t_freqs, t_period_min/max (s): sinusoidal features of time for the decoder.
-    kp (N m/rad): PD gain of the strongest joint (others ∝ their torque limit); kd (N m s/rad):
-        explicit damping on top of the model's implicit 10 N m s/rad. ff_fraction: bound of the
-        feedforward torque as a fraction of each joint's limit.
-    init_rpy_max (rad), init_qd_max (rad/s), init_w_max (rad/s), init_v_max (m/s) [x, y, z],
-        init_clearance_max (m): bounds of the initial state around standing.
-    condition: names of batch fields used as condition (e.g. ("cadence",)), standardised by
-        condition_mean / condition_scale.
-    scaling: "fit" (α, β, γ by gaitdrake.body.scaling) or "translation" (γ only, α = β = 1).
-    clock: "none" | "latent" | "cadence" (module docstring); clock_harmonics: harmonics of the
-        gait phase; clock_cadence (steps/min): the centre of the latent clock's cadence range.
-    height_m, mass_kg, dt (s): the simulated subject and time step.
-    """
-
-    kind: str = "physics"
-    controller: str = "mlp"
-    z_dim: int = 8
-    d_model: int = 64
-    n_heads: int = 4
-    n_layers: int = 2
-    d_ff: int = 128
-    dropout: float = 0.0
-    hidden: int = 128
-    depth: int = 2
-    t_freqs: int = 6
-    t_period_min: float = 0.25
-    t_period_max: float = 4.0
-    kp: float = 2000.0
-    kd: float = 0.0
-    ff_fraction: float = 0.3
-    init_rpy_max: float = 0.3
-    init_qd_max: float = 3.0
-    init_w_max: float = 1.0
-    init_v_max: tuple[float, float, float] = (2.0, 0.5, 0.5)
-    init_clearance_max: float = 0.02
-    condition: tuple[str, ...] = ()
-    condition_mean: tuple[float, ...] = ()
-    condition_scale: tuple[float, ...] = ()
-    scaling: str = "fit"
-    clock: str = "none"
-    clock_harmonics: int = 3
-    clock_cadence: float = 110.0
-    height_m: float = 1.75
-    mass_kg: float = 75.0
-    dt: float = 0.005
+from gaitdrake.body.skeleton import MARKERS, PELVIS_MARKERS, MarkerKinematics, Subject
+from gaitdrake.body.skeleton import load as load_skeleton
+from gaitdrake.vae.config import ModelConfig
 
 
 def mlp(n_in: int, n_out: int, hidden: int, depth: int, last_gain: float = 1e-2) -> nn.Sequential:
@@ -161,14 +110,12 @@ class Encoder(nn.Module):
         return mu, logvar.clamp(-12.0, 6.0)
 
 
-class _LowestFootPoint(torch.autograd.Function):
+class LowestFootPoint(torch.autograd.Function):
     """q [B, 21] f64 -> [B] height of the lowest foot-sphere point (m), with its exact gradient
     (translational Jacobian of the lowest point; piecewise smooth, exact almost everywhere)."""
 
     @staticmethod
     def forward(ctx, q, kin):
-        from pydrake.multibody.tree import JacobianWrtVariable
-
         plant, pctx, spheres = kin
         out = np.empty(q.shape[0])
         J = np.empty((q.shape[0], q.shape[1]))
@@ -231,7 +178,7 @@ class Initializer(nn.Module):
         q[:, L.base_rpy_q] = q[:, L.base_rpy_q] + self.cfg.init_rpy_max * torch.tanh(h[:, 15:18])
         q0 = q.clone()
         q0[:, L.base_xyz_q[2]] = 0.0
-        lowest = _LowestFootPoint.apply(q0, self._kin)  # with the pelvis origin at z = 0
+        lowest = LowestFootPoint.apply(q0, self._kin)  # with the pelvis origin at z = 0
         clearance = self.cfg.init_clearance_max * torch.sigmoid(h[:, 18] - 4.0)
         q[:, L.base_xyz_q[2]] = clearance - lowest
         v = self.v_max * torch.tanh(h[:, 19:])
@@ -239,36 +186,28 @@ class Initializer(nn.Module):
 
 
 class GaitClock(nn.Module):
-    """(z [B, z_dim][, c [B, C]]) -> (φ₀ [B] rad, f [B] Hz): the gait phase φ_t = φ₀ + 2π f t
-    of the controller's clock (module docstring). φ₀ is the angle of a 2-vector decoded from z
-    (it starts at (1, 0), away from the origin where the angle is undefined)."""
+    """(z [B, z_dim], c [B, C]) -> (φ₀ [B] rad, f [B] Hz): the gait phase φ_t = φ₀ + 2π f t of
+    the controller's clock, f = cadence / 120 Hz from the (standardised) condition c. φ₀ is the
+    angle of a 2-vector decoded from z (it starts at (1, 0), away from the origin where the
+    angle is undefined)."""
 
     def __init__(self, cfg: ModelConfig, n_cond: int):
         super().__init__()
         self.cfg = cfg
         self.offset = nn.Linear(cfg.z_dim + n_cond, 2)
-        if cfg.clock == "latent":
-            self.rate = nn.Linear(cfg.z_dim + n_cond, 1)
-            nn.init.zeros_(self.rate.weight)
-            nn.init.zeros_(self.rate.bias)
         with torch.no_grad():
             self.offset.weight.mul_(0.1)
             self.offset.bias.copy_(torch.tensor([1.0, 0.0]))
-        if cfg.clock == "cadence":
-            self.k_cad = list(cfg.condition).index("cadence")
+        self.k_cad = list(cfg.condition).index("cadence")
 
-    def forward(self, z, c=None):
-        inp = z if c is None else torch.cat([z, c], -1)
-        o = self.offset(inp)
+    def forward(self, z, c):
+        o = self.offset(torch.cat([z, c], -1))
         phi0 = torch.atan2(o[:, 1], o[:, 0])
-        if self.cfg.clock == "cadence":
-            k = self.k_cad
-            cadence = c[:, k] * self.cfg.condition_scale[k] + self.cfg.condition_mean[k]
-        else:
-            cadence = self.cfg.clock_cadence * torch.exp(0.35 * torch.tanh(self.rate(inp)[:, 0]))
+        k = self.k_cad
+        cadence = c[:, k] * self.cfg.condition_scale[k] + self.cfg.condition_mean[k]
         return phi0, cadence / 120.0
 
-    def features(self, z, t, c=None):
+    def features(self, z, t, c):
         """t [B] s -> [B, 2 clock_harmonics] sin/cos(k φ_t), k = 1..clock_harmonics."""
         phi0, f = self(z, c)
         k = torch.arange(1, self.cfg.clock_harmonics + 1, dtype=torch.float32)
@@ -380,10 +319,8 @@ class GaitVAE(nn.Module):
 
     def __init__(self, cfg: ModelConfig, skeleton=None):
         super().__init__()
-        from gaitdrake.body.skeleton import MARKERS, MarkerKinematics, Subject, load
-
         if skeleton is None:
-            skeleton = load(Subject(cfg.height_m, cfg.mass_kg), cfg.dt)
+            skeleton = load_skeleton(Subject(cfg.height_m, cfg.mass_kg), cfg.dt)
         self.cfg, self.skeleton = cfg, skeleton
         n_cond = len(cfg.condition)
         if len(cfg.condition_mean) != n_cond or len(cfg.condition_scale) != n_cond:
