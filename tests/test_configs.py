@@ -1,5 +1,6 @@
 """gaitdrake.vae.config: the shipped run configs load, `base` inheritance, every key type- and
 range-checked with one line naming the file, table and key, and no torch import."""
+import dataclasses
 import subprocess
 import sys
 import tomllib
@@ -153,15 +154,15 @@ def test_a_chain_of_bases_and_a_cycle(tmp_path):
     ("train", "batch_size = 2.5", "[train] batch_size = 2.5: expected an integer >= 1"),
     ("train", "workers = -1", "[train] workers = -1: expected an integer >= 0"),
     ("train", 'lr_schedule = "step"', '[train] lr_schedule = "step": expected one of "constant", "cosine"'),
-    ("train", "lr_final = 1.5", "[train] lr_final = 1.5: expected a number >= 0 and <= 1"),
+    ("train", "lr_final = 1.5", "[train] lr_final = 1.5: expected a number in [0, 1]"),
     ("train", "spike_factor = 0.5", "[train] spike_factor = 0.5: expected 0 (off) or a number > 1"),
-    ("train", "rewind_lr_factor = 0", "[train] rewind_lr_factor = 0: expected a number > 0 and <= 1"),
+    ("train", "rewind_lr_factor = 0", "[train] rewind_lr_factor = 0: expected a number in (0, 1]"),
     ("train", "stages = []", "[train] stages = []: expected at least one [[train.stages]]"),
     ("train", "stages = [{length = 2, epochs = 1}]", "[train] stages[0].length = 2: expected an integer >= 3"),
     ("train", "stages = [{epochs = 1}]", "[train] stages[0]: missing key(s) ['length']"),
     ("loss", "learn_sigma = 1", "[loss] learn_sigma = 1: expected true or false"),
     ("loss", "w_vgrf = -1.0", "[loss] w_vgrf = -1.0: expected a number >= 0"),
-    ("data", "split = [0.5, 0.5]", "[data] split = [0.5, 0.5]: expected an array of 3 numbers, each >= 0 and <= 1"),
+    ("data", "split = [0.5, 0.5]", "[data] split = [0.5, 0.5]: expected an array of 3 numbers, each in [0, 1]"),
     ("data", "split = [0.5, 0.25, 0.5]", "[data] split = [0.5, 0.25, 0.5]: expected three fractions summing to 1"),
     ("data", "paths = [1]", "[data] paths = [1]: expected an array of strings"),
     ("model", 'kind = "physical"', '[model] kind = "physical": expected one of "physics", "kinematic"'),
@@ -213,8 +214,6 @@ def test_damaged_files_are_one_line_errors(tmp_path):
 
 
 def test_validate_checks_a_config_built_in_code():
-    import dataclasses
-
     cfg = C.load(DEMO)
     with pytest.raises(C.ConfigError, match=r"\[train\] lr = \"fast\": expected a number > 0"):
         C.validate(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, lr="fast")))

@@ -6,12 +6,15 @@ import math
 import numpy as np
 import pytest
 import torch
+from scipy.stats import norm
 
-from gaitdrake.vae.loss import gaussian_nll, kl_normal, rmse_cm
-from gaitdrake.vae.config import ModelConfig
-from gaitdrake.vae.model import GaitVAE, LowestFootPoint
+from gaitdrake.body.skeleton import GRAVITY, MARKERS, MarkerKinematics
 from gaitdrake.io.records import Trial
-from gaitdrake.body.skeleton import MARKERS, MarkerKinematics
+from gaitdrake.physics.bridge import Physics
+from gaitdrake.vae import config as C
+from gaitdrake.vae.config import LossConfig, ModelConfig
+from gaitdrake.vae.loss import LearnedNoise, elbo_loss, gaussian_nll, kl_normal, regularisers, rmse_cm
+from gaitdrake.vae.model import Decoded, GaitClock, GaitVAE, LowestFootPoint
 
 TINY = dict(z_dim=4, d_model=16, n_heads=2, n_layers=1, d_ff=32, hidden=16, depth=1)
 
@@ -186,8 +189,6 @@ def test_pd_controller_holds_standing_at_init(skeleton):
 def test_gait_clock_runs_at_the_requested_cadence():
     """clock = "cadence": f = cadence / 120 Hz whatever z; the harmonics are those of
     φ₀ + 2π f t."""
-    from gaitdrake.vae.model import GaitClock
-
     cfg = ModelConfig(clock="cadence", clock_harmonics=2, **CADENCE, **TINY)
     clock = GaitClock(cfg, 1)
     g = torch.Generator().manual_seed(0)
@@ -202,8 +203,6 @@ def test_gait_clock_runs_at_the_requested_cadence():
 
 
 def test_clock_config_is_validated():
-    from gaitdrake.vae import config as C
-
     base = {"model": {"kind": "physics", **TINY}, "train": {"stages": [{"length": 8, "epochs": 1}]}}
     with pytest.raises(C.ConfigError, match=r"\[model\] clock = \"sundial\""):
         C.from_dict({**base, "model": {**base["model"], "clock": "sundial"}})
@@ -212,8 +211,6 @@ def test_clock_config_is_validated():
 
 
 def test_gaussian_nll_and_kl_against_references():
-    from scipy.stats import norm
-
     g = torch.Generator().manual_seed(0)
     x, xh = torch.randn(2, 4, 20, 3, generator=g, dtype=torch.float64), torch.randn(2, 4, 20, 3, generator=g, dtype=torch.float64)
     mask = torch.rand(2, 4, 20, generator=g) > 0.3
@@ -227,8 +224,6 @@ def test_gaussian_nll_and_kl_against_references():
 
 
 def test_physics_decode_shapes(skeleton):
-    from gaitdrake.physics.bridge import Physics
-
     torch.manual_seed(0)
     model = GaitVAE(ModelConfig(kind="physics", **TINY), skeleton)
     b = random_batch(B=2, T=4)
@@ -244,10 +239,6 @@ def test_physics_decode_shapes(skeleton):
 def test_vgrf_regulariser_is_the_squared_excess_over_the_threshold(skeleton):
     """A centre of mass on a parabola of vertical acceleration a has F_z = m (g + a); the
     penalty is relu(1 + a/g − vgrf_max)², zero below the threshold, and its gradient flows."""
-    from gaitdrake.vae.loss import regularisers
-    from gaitdrake.vae.model import Decoded
-    from gaitdrake.body.skeleton import GRAVITY
-
     dt, T = skeleton.dt, 12
     t = torch.arange(T, dtype=torch.float64) * dt
     a = torch.tensor([2.0 * GRAVITY, 0.1 * GRAVITY], dtype=torch.float64)  # 3 and 1.1 BW
@@ -266,10 +257,6 @@ def test_vgrf_regulariser_is_the_squared_excess_over_the_threshold(skeleton):
 def test_learned_noise_converges_to_the_residual_scale(skeleton):
     """learn_sigma: minimising the loss over log σ alone gives σ² = mean squared residual of the
     valid entries (the Gaussian maximum-likelihood estimate), for x and ẋ separately."""
-    from gaitdrake.vae.config import LossConfig
-    from gaitdrake.vae.loss import LearnedNoise, elbo_loss
-    from gaitdrake.vae.model import Decoded
-
     b = random_batch(B=3, T=8, seed=4, drop=0.3)
     g = torch.Generator().manual_seed(9)
     m = b["mask"][..., None]

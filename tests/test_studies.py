@@ -7,7 +7,12 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "studies"))
+from reconstruction import variants  # noqa: E402
 from style_transfer import cadence_of, foot_strikes  # noqa: E402
+
+from gaitdrake import resources  # noqa: E402
+from gaitdrake.errors import ConfigError  # noqa: E402
+from gaitdrake.vae import config as C  # noqa: E402
 
 DT, W = 0.005, 735.0
 
@@ -50,12 +55,8 @@ def test_touchdown_chatter_is_one_strike_and_short_lifts_are_none():
 def test_the_reconstruction_study_trains_each_variant_by_the_demo_recipe():
     """studies/configs/reconstruction.toml: the demo's config with only the model kind and
     controller varied, so its MLP row is the demo's run."""
-    from reconstruction import variants
-
-    from gaitdrake.vae import config as C
-
     configs = Path(__file__).resolve().parent.parent / "studies" / "configs"
-    demo = C.load(configs / "demo.toml")
+    demo = C.load(resources.path("configs/demo.toml"))
     got = variants(configs / "reconstruction.toml")
     assert [(c.model.kind, c.model.controller) for _, c in got] == [
         ("physics", "pd"), ("physics", "mlp"), ("kinematic", "mlp")]
@@ -66,16 +67,19 @@ def test_the_reconstruction_study_trains_each_variant_by_the_demo_recipe():
     mlp = got[1][1]
     assert mlp.model == demo.model
     assert mlp.train == type(demo.train)(**{**demo.train.__dict__, "record_every": 0})
+    assert got[0][1].model.kp == 125.0
     for _, c in variants(configs / "reconstruction_5ms.toml"):
         C.validate(c)
 
 
-def test_a_study_base_that_does_not_exist_is_a_config_error(tmp_path):
-    from reconstruction import variants
-
-    from gaitdrake.errors import ConfigError
-
+def test_a_study_variant_with_a_bad_value_names_the_study_file(tmp_path):
     p = tmp_path / "study.toml"
-    p.write_text('[study]\nbase = "nope.toml"\n\n[[study.variants]]\nname = "a"\n')
+    p.write_text('base = "nope.toml"\n\n[[study.variants]]\nname = "a"\n')
     with pytest.raises(ConfigError, match="nope.toml"):
+        variants(p)
+    p.write_text('base = "demo.toml"\n\n[[study.variants]]\nname = "a"\nmodel = { kind = "physic" }\n')
+    with pytest.raises(ConfigError, match=r"study\.toml: \[model\] kind = \"physic\": expected one of"):
+        variants(p)
+    p.write_text('base = "demo.toml"\n')
+    with pytest.raises(ConfigError, match="no \\[\\[study.variants\\]\\]"):
         variants(p)

@@ -7,14 +7,23 @@ import socket
 import numpy as np
 import pytest
 import torch
+import torch.distributed as dist
+import torch.multiprocessing as mp
 
+from gaitdrake.body.skeleton import MarkerKinematics
+from gaitdrake.cli.main import main
 from gaitdrake.data.dataset import prepare, split_by_subject
-from gaitdrake.errors import DivergenceError
+from gaitdrake.errors import ConfigError, DivergenceError
+from gaitdrake.io.c3d import write_c3d
+from gaitdrake.io.records import Rollout, read_metrics
+from gaitdrake.physics.bridge import Physics
 from gaitdrake.vae import config as C
 from gaitdrake.vae import run as R
 from gaitdrake.vae import train as T
+from gaitdrake.vae.evaluate import evaluate_run, evaluate_windows, synthesize
 from gaitdrake.vae.loss import LearnedNoise
 from gaitdrake.vae.model import GaitVAE
+from gaitdrake.viz.recording import read_recording
 
 from test_model import TINY, assert_close_f32, make_trials
 
@@ -38,8 +47,6 @@ def _batch(data, length=6, n=4):
 
 @pytest.mark.parametrize("kind", ["kinematic", "physics"])
 def test_a_few_steps_lower_the_loss_deterministically(data, kind):
-    from gaitdrake.physics.bridge import Physics
-
     cfg = tiny_cfg(kind)
     batch = _batch(data, length=4 if kind == "physics" else 8)
 
@@ -140,9 +147,6 @@ def _free_port() -> int:
 def _rank_gradients(rank, world, port, batch, cfg_dict, out):
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank),
                       WORLD_SIZE=str(world))
-    import torch.distributed as dist
-
-    from gaitdrake.physics.bridge import Physics
 
     d = R.init_distributed()
     cfg = C.from_dict(cfg_dict)
@@ -162,8 +166,6 @@ def _shard(batch: dict, rank: int, world: int) -> dict:
 
 
 def _one_process_gradients(cfg, batch) -> dict:
-    from gaitdrake.physics.bridge import Physics
-
     torch.manual_seed(0)
     model = GaitVAE(cfg.model)
     with Physics(workers=0) as ph:
@@ -177,8 +179,6 @@ def test_two_gloo_ranks_equal_one_process(data, tmp_path):
     What a wrong all-reduce would leave differs by a fraction of each tensor's norm: rank 0's
     own half-batch gradients (no reduction), or their sum over ranks (no division by the world
     size); the same criterion rejects both here."""
-    import torch.multiprocessing as mp
-
     cfg = tiny_cfg("physics")
     batch = _batch(data, length=3, n=4)
     batch = {k: v for k, v in batch.items() if torch.is_tensor(v)}
@@ -205,12 +205,6 @@ def _differs(a, b) -> bool:
 
 
 def test_evaluate_and_synthesize_on_a_tiny_run(data, skeleton, tmp_path):
-    from gaitdrake.body.skeleton import MarkerKinematics
-    from gaitdrake.cli.main import main
-    from gaitdrake.io.c3d import write_c3d
-    from gaitdrake.io.records import Rollout
-    from gaitdrake.vae.evaluate import evaluate_run, synthesize
-
     cfg = tiny_cfg("physics", stages=[{"length": 4, "epochs": 1}], eval_length=6, batches_per_epoch=1)
     run = tmp_path / "run"
     res = T.train(cfg, run, data=data, progress=False)
@@ -263,8 +257,6 @@ class DivergesFrom:
 
 
 def test_training_writes_recordings_at_the_chosen_interval(data, tmp_path):
-    from gaitdrake.viz.recording import read_recording
-
     cfg = tiny_cfg("physics", stages=[{"length": 4, "epochs": 2}], eval_length=6,
                    batches_per_epoch=1, record_every=2)
     run = tmp_path / "run"
@@ -276,8 +268,6 @@ def test_training_writes_recordings_at_the_chosen_interval(data, tmp_path):
 
 
 def test_config_rejects_unknown_scaling_and_unmatched_condition_statistics():
-    from gaitdrake.errors import ConfigError
-
     with pytest.raises(ConfigError, match=r"\[model\] scaling"):
         C.from_dict({"model": {"scaling": "fitt"}})
     with pytest.raises(ConfigError, match=r"\[model\] condition_scale = \[\]: expected one value"):
@@ -285,8 +275,6 @@ def test_config_rejects_unknown_scaling_and_unmatched_condition_statistics():
 
 
 def test_resume_refuses_a_different_config_and_accepts_the_same(data, tmp_path):
-    from gaitdrake.errors import ConfigError
-
     cfg = tiny_cfg()
     run = tmp_path / "run"
     T.train(cfg, run, data=data, progress=False, finalize=False, stop_after_epochs=1)
@@ -321,8 +309,6 @@ def test_truncating_metrics_on_resume_drops_a_torn_line_and_later_rows(tmp_path)
 
 
 def test_read_metrics_keeps_rows_and_counts_torn_lines(tmp_path):
-    from gaitdrake.io.records import read_metrics
-
     path = tmp_path / "metrics.jsonl"
     path.write_text('{"kind": "train", "iteration": 1, "loss": 3.0}\n'
                     '[1, 2]\n'
@@ -444,8 +430,6 @@ def test_a_validation_where_every_window_diverged_scores_none(data):
 def test_one_diverged_window_costs_only_its_own_score(data):
     """evaluate_windows retries a diverged batch window by window: its batch-mates keep their
     scores (equal, to float32 rounding, to those of the batched evaluation)."""
-    from gaitdrake.vae.evaluate import evaluate_windows
-
     cfg = tiny_cfg()
     torch.manual_seed(0)
     model = GaitVAE(cfg.model).eval()

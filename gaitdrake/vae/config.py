@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import tomllib
 import types
 import typing
@@ -27,10 +28,26 @@ from gaitdrake import resources
 from gaitdrake.errors import ConfigError
 
 
-def _key(default, **rule):
-    """A config field with its range rule: gt, ge, le (numbers), one_of (allowed values) and
-    each (a rule for every element of an array)."""
-    return field(default=default, metadata=rule)
+_RANGE = re.compile(r"(?P<each>each )?(?:(?P<op>>=|>|<=|<) (?P<x>\S+)"
+                    r"|in (?P<open>[\[(])(?P<lo>[^,]+), (?P<hi>[^\])]+)(?P<close>[\])]))")
+
+
+def _key(default, rule: str | tuple | None = None):
+    """A config field and its rule: a tuple of the allowed values, or a range in words, "> 0",
+    ">= 1", "in [0, 1)", prefixed "each " for every element of an array. The words are also
+    what an error message says was expected."""
+    if isinstance(rule, tuple):
+        return field(default=default, metadata={"one_of": rule})
+    if rule is None:
+        return field(default=default)
+    m = _RANGE.fullmatch(rule)
+    if m["op"]:
+        bounds = {{">=": "ge", ">": "gt", "<=": "le", "<": "lt"}[m["op"]]: float(m["x"])}
+    else:
+        bounds = {"ge" if m["open"] == "[" else "gt": float(m["lo"]),
+                  "le" if m["close"] == "]" else "lt": float(m["hi"])}
+    bounds["text"] = rule.removeprefix("each ")
+    return field(default=default, metadata={"each": bounds} if m["each"] else bounds)
 
 
 @dataclass(frozen=True)
@@ -43,11 +60,11 @@ class DataConfig:
     cache_dir: where the built-in corpus is written as C3D once and read back ("" = in memory).
     """
 
-    source: str = _key("synth", one_of=("synth", "files"))
+    source: str = _key("synth", ("synth", "files"))
     paths: tuple[str, ...] = ()
-    split: tuple[float, float, float] = _key((0.7, 0.15, 0.15), each={"ge": 0, "le": 1})
-    split_seed: int = _key(0, ge=0)
-    stride: int = _key(0, ge=0)
+    split: tuple[float, float, float] = _key((0.7, 0.15, 0.15), "each in [0, 1]")
+    split_seed: int = _key(0, ">= 0")
+    stride: int = _key(0, ">= 0")
     cache_dir: str = ""
 
 
@@ -70,36 +87,46 @@ class ModelConfig:
     height_m, mass_kg, dt (s): the simulated subject and time step.
     """
 
-    kind: str = _key("physics", one_of=("physics", "kinematic"))
-    controller: str = _key("mlp", one_of=("mlp", "pd"))
-    z_dim: int = _key(8, ge=1)
-    d_model: int = _key(64, ge=1)
-    n_heads: int = _key(4, ge=1)
-    n_layers: int = _key(2, ge=1)
-    d_ff: int = _key(128, ge=1)
-    dropout: float = _key(0.0, ge=0, lt=1)
-    hidden: int = _key(128, ge=1)
-    depth: int = _key(2, ge=0)
-    t_freqs: int = _key(6, ge=1)
-    t_period_min: float = _key(0.25, gt=0)
-    t_period_max: float = _key(4.0, gt=0)
-    kp: float = _key(2000.0, ge=0)
-    kd: float = _key(0.0, ge=0)
-    ff_fraction: float = _key(0.3, ge=0, le=1)
-    init_rpy_max: float = _key(0.3, ge=0)
-    init_qd_max: float = _key(3.0, ge=0)
-    init_w_max: float = _key(1.0, ge=0)
-    init_v_max: tuple[float, float, float] = _key((2.0, 0.5, 0.5), each={"ge": 0})
-    init_clearance_max: float = _key(0.02, ge=0)
+    kind: str = _key("physics", ("physics", "kinematic"))
+    controller: str = _key("mlp", ("mlp", "pd"))
+    z_dim: int = _key(8, ">= 1")
+
+    # the encoder
+    d_model: int = _key(64, ">= 1")
+    n_heads: int = _key(4, ">= 1")
+    n_layers: int = _key(2, ">= 1")
+    d_ff: int = _key(128, ">= 1")
+    dropout: float = _key(0.0, "in [0, 1)")
+
+    # the decoder's networks and their time features
+    hidden: int = _key(128, ">= 1")
+    depth: int = _key(2, ">= 0")
+    t_freqs: int = _key(6, ">= 1")
+    t_period_min: float = _key(0.25, "> 0")
+    t_period_max: float = _key(4.0, "> 0")
+
+    # the controller's gains and the bounds of the initial state
+    kp: float = _key(2000.0, ">= 0")
+    kd: float = _key(0.0, ">= 0")
+    ff_fraction: float = _key(0.3, "in [0, 1]")
+    init_rpy_max: float = _key(0.3, ">= 0")
+    init_qd_max: float = _key(3.0, ">= 0")
+    init_w_max: float = _key(1.0, ">= 0")
+    init_v_max: tuple[float, float, float] = _key((2.0, 0.5, 0.5), "each >= 0")
+    init_clearance_max: float = _key(0.02, ">= 0")
+
+    # the condition, the gait clock, the scaling fit
     condition: tuple[str, ...] = ()
     condition_mean: tuple[float, ...] = ()
-    condition_scale: tuple[float, ...] = _key((), each={"gt": 0})
-    scaling: str = _key("fit", one_of=("fit", "translation"))
-    clock: str = _key("none", one_of=("none", "cadence"))
-    clock_harmonics: int = _key(3, ge=1)
-    height_m: float = _key(1.75, gt=0)
-    mass_kg: float = _key(75.0, gt=0)
-    dt: float = _key(0.005, gt=0)
+    condition_scale: tuple[float, ...] = _key((), "each > 0")
+    clock: str = _key("none", ("none", "cadence"))
+    clock_harmonics: int = _key(3, ">= 1")
+    scaling: str = _key("fit", ("fit", "translation"))
+
+    # the simulated subject and time step
+    height_m: float = _key(1.75, "> 0")
+    mass_kg: float = _key(75.0, "> 0")
+    dt: float = _key(0.005, "> 0")
 
 
 @dataclass(frozen=True)
@@ -115,24 +142,24 @@ class LossConfig:
         (from the simulated centre of mass; gaitdrake.vae.loss). 0 turns it off.
     """
 
-    sigma_x: float = _key(0.01, gt=0)
-    sigma_xdot: float = _key(0.1, gt=0)
+    sigma_x: float = _key(0.01, "> 0")
+    sigma_xdot: float = _key(0.1, "> 0")
+    kl_weight: float = _key(1.0, ">= 0")
+    kl_warmup: int = _key(0, ">= 0")
+    w_limit: float = _key(10.0, ">= 0")
+    w_power: float = _key(1e-3, ">= 0")
+    w_dtorque: float = _key(1e-2, ">= 0")
+    w_vgrf: float = _key(0.0, ">= 0")
+    vgrf_max: float = _key(1.3, "> 0")
     learn_sigma: bool = False
-    kl_weight: float = _key(1.0, ge=0)
-    kl_warmup: int = _key(0, ge=0)
-    w_limit: float = _key(10.0, ge=0)
-    w_power: float = _key(1e-3, ge=0)
-    w_dtorque: float = _key(1e-2, ge=0)
-    w_vgrf: float = _key(0.0, ge=0)
-    vgrf_max: float = _key(1.3, gt=0)
 
 
 @dataclass(frozen=True)
 class Stage:
     """One curriculum stage: windows of `length` frames (length − 1 simulator steps) for `epochs`."""
 
-    length: int = _key(dataclasses.MISSING, ge=3)
-    epochs: int = _key(dataclasses.MISSING, ge=1)
+    length: int = _key(dataclasses.MISSING, ">= 3")
+    epochs: int = _key(dataclasses.MISSING, ">= 1")
 
 
 @dataclass(frozen=True)
@@ -165,29 +192,31 @@ class TrainConfig:
     """
 
     stages: tuple[Stage, ...] = (Stage(20, 2), Stage(50, 2), Stage(100, 2))
-    batch_size: int = _key(8, ge=1)
-    lr: float = _key(1e-3, gt=0)
-    weight_decay: float = _key(0.0, ge=0)
-    grad_clip: float = _key(1.0, gt=0)
-    batches_per_epoch: int = _key(0, ge=0)
-    workers: int | None = _key(None, ge=0)
-    budget_seconds: float = _key(0.0, ge=0)
-    val_windows: int = _key(0, ge=0)
-    test_windows: int = _key(0, ge=0)
-    eval_length: int = _key(100, ge=3)
-    record_every: int = _key(0, ge=0)
-    lr_schedule: str = _key("constant", one_of=("constant", "cosine"))
-    lr_final: float = _key(0.1, ge=0, le=1)
+    batch_size: int = _key(8, ">= 1")
+    lr: float = _key(1e-3, "> 0")
+    lr_schedule: str = _key("constant", ("constant", "cosine"))
+    lr_final: float = _key(0.1, "in [0, 1]")
+    weight_decay: float = _key(0.0, ">= 0")
+    grad_clip: float = _key(1.0, "> 0")
+    batches_per_epoch: int = _key(0, ">= 0")
+    workers: int | None = _key(None, ">= 0")
+    budget_seconds: float = _key(0.0, ">= 0")
+    val_windows: int = _key(0, ">= 0")
+    test_windows: int = _key(0, ">= 0")
+    eval_length: int = _key(100, ">= 3")
+    record_every: int = _key(0, ">= 0")
+    spike_factor: float = _key(0.0, ">= 0")
+    spike_window: int = _key(20, ">= 5")
+    rewind_after: int = _key(25, ">= 0")
+    rewind_lr_factor: float = _key(0.5, "in (0, 1]")
     init_from: str = ""
-    spike_factor: float = _key(0.0, ge=0)
-    spike_window: int = _key(20, ge=5)
-    rewind_after: int = _key(25, ge=0)
-    rewind_lr_factor: float = _key(0.5, gt=0, le=1)
 
 
 @dataclass(frozen=True)
 class RunConfig:
-    seed: int = _key(0, ge=0)
+    """A whole run: `seed` (of the weights, the data order and the noise) and the four tables."""
+
+    seed: int = _key(0, ">= 0")
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
@@ -196,12 +225,17 @@ class RunConfig:
 
 # ------------------------------------------------------------------------- checking values
 
-def _invalid(path: tuple, value, expected: str) -> ConfigError:
-    """ConfigError `[table] key = value: expected ...`; `.key` is the key's path (the loader
-    adds the file that set it)."""
-    err = ConfigError(f"{_where(path)} = {_show(value)}: expected {expected}")
+def _error(path: tuple, message: str) -> ConfigError:
+    """ConfigError whose `.key` is the path of the key at fault (the loader adds the file that
+    set it)."""
+    err = ConfigError(message)
     err.key = path
     return err
+
+
+def _invalid(path: tuple, value, expected: str) -> ConfigError:
+    """`[table] key = value: expected ...`"""
+    return _error(path, f"{_where(path)} = {_show(value)}: expected {expected}")
 
 
 def _where(path: tuple) -> str:
@@ -243,8 +277,7 @@ def _describe(hint, rule: dict) -> str:
 def _limits(rule: dict) -> str:
     if "one_of" in rule:
         return "one of " + ", ".join(_toml_value(v) for v in rule["one_of"])
-    ops = (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<="))
-    return " and ".join(f"{op} {rule[k]:g}" for k, op in ops if k in rule)
+    return rule.get("text", "")
 
 
 def _in_range(v, rule: dict) -> bool:
@@ -262,7 +295,11 @@ def _scalar(v, hint):
     if hint is int:
         return v if isinstance(v, int) else None
     if hint is float:
-        return float(v) if isinstance(v, (int, float)) and math.isfinite(v) else None
+        try:
+            f = float(v) if isinstance(v, (int, float)) else math.nan
+        except OverflowError:  # an integer beyond float range
+            return None
+        return f if math.isfinite(f) else None
     return v if isinstance(v, str) else None
 
 
@@ -297,15 +334,11 @@ def _build(cls, d, path: tuple):
     unknown = sorted(set(d) - set(fields))
     if unknown:
         where = ("in " + (f"[{path[0]}]" if len(path) == 1 else _where(path))) if path else "at the top level"
-        err = ConfigError(f"unknown key(s) {unknown} {where}; known: {sorted(fields)}")
-        err.key = path + (unknown[0],)
-        raise err
+        raise _error(path + (unknown[0],), f"unknown key(s) {unknown} {where}; known: {sorted(fields)}")
     missing = [k for k, f in fields.items() if k not in d and f.default is dataclasses.MISSING
                and f.default_factory is dataclasses.MISSING]
     if missing:
-        err = ConfigError(f"{_where(path)}: missing key(s) {missing}")
-        err.key = path
-        raise err
+        raise _error(path, f"{_where(path)}: missing key(s) {missing}")
     hints = typing.get_type_hints(cls)
     return cls(**{k: _value(v, hints[k], dict(fields[k].metadata), path + (k,)) for k, v in d.items()})
 
@@ -386,19 +419,22 @@ class Document:
 
     def config(self, overrides: dict | None = None, ignore: tuple = ()) -> RunConfig:
         """The RunConfig of these tables, without the top-level tables in `ignore` (e.g. a
-        study's own), with `overrides` merged over them; errors name the file of the key."""
+        study's own), with `overrides` (set by this document's file) merged over them; an
+        error names the file that set the key."""
         d = merge({k: v for k, v in self.tables.items() if k not in ignore}, overrides or {})
+        origins = {**self.origins, **_leaves(overrides or {}, self.path)}
         try:
             return from_dict(d)
         except ConfigError as e:
-            raise ConfigError(f"{self.origin(getattr(e, 'key', ()))}: {e}") from None
+            raise ConfigError(f"{_origin(origins, getattr(e, 'key', ()), self.path)}: {e}") from None
 
-    def origin(self, key: tuple) -> Path:
-        """The file that set `key` (or the table holding it); this document's file if none did."""
-        for n in range(len(key), 0, -1):
-            if key[:n] in self.origins:
-                return self.origins[key[:n]]
-        return self.path
+
+def _origin(origins: dict, key: tuple, default: Path) -> Path:
+    """The file that set `key` (or the innermost table holding it), else `default`."""
+    for n in range(len(key), 0, -1):
+        if key[:n] in origins:
+            return origins[key[:n]]
+    return default
 
 
 def _base_path(base, including: Path) -> Path:
