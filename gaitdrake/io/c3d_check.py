@@ -324,18 +324,25 @@ def _check_sizes(path: Path, h: Header, params: dict[tuple[str, str], Parameter]
     per_frame = word * (4 * points + channels * ratio)
     start = int(get("POINT", "DATA_START", h.data_block))
     for what, block in (("POINT:DATA_START", start), ("header data block", h.data_block)):
-        if block <= h.param_block or (block - 1) * BLOCK > size:
-            raise _bad(path, f"{what} {block} is not a block after the parameter section "
-                             f"(block {h.param_block}) inside the file ({size // BLOCK + 1} "
-                             "blocks)")
+        _check_start(path, what, block, h, size)
     have = size - (start - 1) * BLOCK
     if frames and per_frame and per_frame > have:
         raise _bad(path, f"data: one frame of {points} points and {channels} analog channels "
                          f"x {ratio} needs {per_frame} bytes; the file holds {have} after block "
-                         f"{start}")
+                         f"{start}: it is truncated or its counts are damaged")
     if frames > MAX_HEADER_FRAMES and frames * per_frame > have:
         raise _bad(path, f"parameter POINT:FRAMES announces {frames} frames; the file holds "
                          f"{have // per_frame if per_frame else 0}")
+
+
+def _check_start(path: Path, what: str, block: float, h: Header, size: int) -> None:
+    """A data section's first block: after the parameter section, and inside the file."""
+    if block <= h.param_block:
+        raise _bad(path, f"{what} {block:g} is not a block after the parameter section (block "
+                         f"{h.param_block})")
+    if (block - 1) * BLOCK > size:
+        raise _bad(path, f"{what} {block:g} is beyond the end of the file ({size} bytes): the "
+                         "file is truncated")
 
 
 def _frames(path: Path, h: Header, params, points: int, channels: int) -> int:
@@ -377,9 +384,9 @@ def _check_rotation(path: Path, h: Header, params, frames: int, size: int) -> No
     if frames == 0 or not (math.isfinite(ratio) and 0 <= ratio <= MAX_ANALOG_RATIO) or used < 0:
         raise _bad(path, f"ROTATION group with {used:g} rotations x {ratio:g} per frame for "
                          f"{frames} frames")
-    if not h.param_block < start <= size // BLOCK + 1:
-        raise _bad(path, f"ROTATION:DATA_START {start:g} is not a block after the parameter "
-                         "section inside the file")
+    if used == 0:
+        return  # ezc3d writes an empty ROTATION group; there is nothing to read
+    _check_start(path, "ROTATION:DATA_START", start, h, size)
     if used * int(ratio) * 16 * 4 > size - (int(start) - 1) * BLOCK:
         raise _bad(path, f"ROTATION data of one frame ({used:g} x {int(ratio)} matrices) does "
                          f"not fit in the file after block {start:g}")
