@@ -1,8 +1,10 @@
 """`make demo`, the main job: train the physics VAE on the built-in synthetic corpus with the
 curriculum for a few minutes, evaluate it on held-out subjects and write OUT/:
 
-    config.toml, checkpoint.pt, metrics.jsonl, metrics.json (test_rmse_cm_mean/sd, per marker,
-    budget), loss.png, markers.png, reconstructions/*.npz (Rollouts with `measured`),
+    config.toml, checkpoint.pt, metrics.jsonl, metrics.json (test_rmse_cm_mean/sd over the
+    eval_length windows, per marker, budget; test_2s and test_whole: the same test subjects over
+    2 s windows and whole trials, each {rmse_cm_mean, rmse_cm_sd, windows, diverged, ...} as
+    gaitdrake.vae.evaluate.evaluate_lengths defines them), loss.png, markers.png, reconstructions/*.npz (Rollouts with `measured`),
     reconstructions.rrd (Rerun), audit/ (physics-consistency report), reconstruction.png
     (stick figure), samples/ (prior samples simulated, .npz + .c3d)
 
@@ -22,10 +24,10 @@ import numpy as np
 from tqdm import tqdm
 
 from gaitdrake import resources
-from gaitdrake.errors import DivergenceError, GaitdrakeError
+from gaitdrake.errors import GaitdrakeError
 from gaitdrake.io.records import Rollout
 from gaitdrake.vae import config
-from gaitdrake.vae.evaluate import synthesize
+from gaitdrake.vae.evaluate import add_length_metrics, synthesize_samples
 from gaitdrake.vae.train import train
 from gaitdrake.viz.stickfigure import stick_figure_png
 
@@ -65,13 +67,15 @@ def simulate_hold(skeleton, seconds: float, kp: float) -> dict:
 
 
 def run(cfg, out: Path, *, resume: bool = False, samples: int = 2) -> dict:
-    """Train + evaluate (gaitdrake.vae.train.train), then a stick figure of a test reconstruction and
-    `samples` prior samples. Returns the final metrics."""
+    """Train + evaluate (gaitdrake.vae.train.train), the test RMSE over 2 s windows and whole
+    trials (added to metrics.json), then a stick figure of a test reconstruction and `samples`
+    prior samples. Returns the final metrics."""
     out.mkdir(parents=True, exist_ok=True)
     if not resume:
         for name in RUN_FILES:
             (out / name).unlink(missing_ok=True)
     metrics = train(cfg, out, resume=resume)
+    metrics |= add_length_metrics(out, seconds=(2.0,), whole=True)
     recon = out / "reconstructions" / "test_00.npz"
     if recon.exists() and cfg.model.kind == "physics":
         stick_figure_png(out / "reconstruction.png", Rollout.load(recon))
@@ -79,10 +83,10 @@ def run(cfg, out: Path, *, resume: bool = False, samples: int = 2) -> dict:
         cond = None
         if cfg.model.condition:
             cond = dict(zip(cfg.model.condition, cfg.model.condition_mean))
-        try:
-            synthesize(out, samples, out / "samples", condition=cond)
-        except DivergenceError as e:  # the trained run and its evaluation stand
-            print(f"warning: {e}")
+        rep = synthesize_samples(out, samples, out / "samples", condition=cond)
+        for s in rep["samples"]:  # the trained run and its evaluation stand
+            if s["diverged"]:
+                print(f"warning: {s['name']} diverged ({s['reason']}); {s['frames']} frames written")
     return metrics
 
 
@@ -113,6 +117,11 @@ def _demo(args) -> int:
     print(f"held-out test RMSE {m['test_rmse_cm_mean']:.2f} ± {m['test_rmse_cm_sd']:.2f} cm "
           f"after {m['budget']['iterations']} iterations / {m['budget']['seconds']:.0f} s; "
           f"wrote {args.out}/")
+    for key, what in (("test_2s", "2 s windows"), ("test_whole", "whole trials")):
+        b = m[key]
+        rmse = "none simulated" if b["rmse_cm_mean"] is None else \
+            f"{b['rmse_cm_mean']:.2f} ± {b['rmse_cm_sd']:.2f} cm"
+        print(f"  over {what}: {rmse} ({b['windows']} windows, {b['diverged']} diverged)")
     return 0
 
 

@@ -1,8 +1,19 @@
 """`gaitdrake train`, `gaitdrake evaluate` and `gaitdrake synthesize`.
 
     gaitdrake train --config FILE.toml --out RUN_DIR [--resume]
-    gaitdrake evaluate RUN_DIR --data PATH... [--json] [--out FILE.json]
-    gaitdrake synthesize RUN_DIR --n N [--condition cadence=110] [--frames T] [--seed S] --out DIR
+    gaitdrake evaluate RUN_DIR --data PATH... [--window-s S [--stride-s S] | --whole] [--json] [--out FILE.json]
+    gaitdrake synthesize RUN_DIR --n N [--condition cadence=110] [--frames T] [--seed S] --out DIR [--json]
+
+`evaluate` JSON keys (gaitdrake.vae.evaluate.summary and evaluate_run): windows, diverged,
+rmse_cm_mean, rmse_cm_sd (over the windows that simulated throughout), rmse_to_divergence_cm_mean,
+rmse_to_divergence_cm_sd (over every window, a diverged one scored over its frames before the
+divergence), frames_simulated_fraction, per_marker_rmse_cm, n_windows, failed_windows,
+window_frames (null with --whole), dt, per_sequence [{source, start, frames, rmse_cm,
+rmse_to_divergence_cm, diverged_step}], divergences [{source, start, frames, step, time_s,
+reason}]. A diverged window is counted, not an error.
+`synthesize` writes what it can: a diverged sample's frames before its divergence; its JSON
+(--json): out, n, frames, dt, written, diverged, samples [{name, frames, diverged, step, time_s,
+reason, npz, c3d}]. Both exit 0 when the command ran, diverged or not.
 
 Data-parallel training: `torchrun --nproc_per_node=K -m gaitdrake.cli.main train ...` (gloo).
 The config is read and checked before torch and Drake are imported (they are imported when a
@@ -26,7 +37,14 @@ def register(sub) -> None:
     e = sub.add_parser("evaluate", help="marker RMSE (cm) of a trained run on trial files")
     e.add_argument("run_dir", type=Path)
     e.add_argument("--data", nargs="+", required=True, help="C3D/TRC/.mat trial files or folders")
-    e.add_argument("--json", action="store_true", help="print JSON")
+    how = e.add_mutually_exclusive_group()
+    how.add_argument("--window-s", type=float, metavar="S",
+                     help="windows of S seconds (default: the run's eval_length frames)")
+    how.add_argument("--whole", action="store_true",
+                     help="each whole trial, first to last frame, as one window")
+    e.add_argument("--stride-s", type=float, metavar="S",
+                   help="seconds between window starts (default: the window length)")
+    e.add_argument("--json", action="store_true", help="print JSON (keys: see the module help)")
     e.add_argument("--out", type=Path, help="also write the JSON result here")
     e.set_defaults(func=_evaluate)
 
@@ -38,6 +56,7 @@ def register(sub) -> None:
     s.add_argument("--frames", type=int, help="frames per sample (default: the run's eval_length)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", type=Path, required=True, help="output folder (.npz and .c3d)")
+    s.add_argument("--json", action="store_true", help="print the JSON report of every sample")
     s.set_defaults(func=_synthesize)
 
 
@@ -69,26 +88,46 @@ def _parse_condition(items: list[str]) -> dict:
 def _evaluate(args) -> int:
     from gaitdrake.vae.evaluate import evaluate_run  # heavy: when the command runs
 
-    res = evaluate_run(args.run_dir, args.data)
+    res = evaluate_run(args.run_dir, args.data, window_s=args.window_s, stride_s=args.stride_s,
+                       whole=args.whole)
     if args.out:
         args.out.write_text(json.dumps(res, indent=2))
     if args.json:
         print(json.dumps(res, indent=2))
         return 0
-    print(f"{res['n_windows']} windows of {res['window_frames']} frames: marker RMSE "
-          f"{res['rmse_cm_mean']:.2f} ± {res['rmse_cm_sd']:.2f} cm"
-          + (f" ({res['failed_windows']} diverged)" if res["failed_windows"] else ""))
+    what = ("whole trials" if res["window_frames"] is None else
+            f"windows of {res['window_frames']} frames ({res['window_frames'] * res['dt']:g} s)")
+    print(f"{res['windows']} {what}, {res['diverged']} diverged: marker RMSE "
+          f"{_cm(res, 'rmse_cm')} over the {res['n_windows']} that simulated; "
+          f"{_cm(res, 'rmse_to_divergence_cm')} over all up to any divergence "
+          f"({100 * res['frames_simulated_fraction']:.0f}% of frames simulated)")
     for s in res["per_sequence"]:
-        print(f"  {s['source']} @ frame {s['start']}: {s['rmse_cm']:.2f} cm")
+        r = "diverged" if s["rmse_cm"] is None else f"{s['rmse_cm']:.2f} cm"
+        print(f"  {s['source']} @ frame {s['start']} ({s['frames']} frames): {r}")
+    for d in res["divergences"]:
+        print(f"  diverged: {d['source']} @ frame {d['start']}: {d['reason']}")
     print("per marker (cm): " + " ".join(f"{m}={v:.1f}" for m, v in res["per_marker_rmse_cm"].items()
                                           if v is not None))
     return 0
 
 
-def _synthesize(args) -> int:
-    from gaitdrake.vae.evaluate import synthesize  # heavy: when the command runs
+def _cm(res: dict, key: str) -> str:
+    """"m ± sd cm" of res[key_mean], res[key_sd]; "-" when no window was scored."""
+    mean, sd = res[f"{key}_mean"], res[f"{key}_sd"]
+    return "-" if mean is None else f"{mean:.2f} ± {sd:.2f} cm"
 
-    paths = synthesize(args.run_dir, args.n, args.out, condition=_parse_condition(args.condition) or None,
-                       frames=args.frames, seed=args.seed)
-    print(f"wrote {len(paths)} files to {args.out}")
+
+def _synthesize(args) -> int:
+    from gaitdrake.vae.evaluate import synthesize_samples  # heavy: when the command runs
+
+    rep = synthesize_samples(args.run_dir, args.n, args.out, frames=args.frames, seed=args.seed,
+                             condition=_parse_condition(args.condition) or None)
+    if args.json:
+        print(json.dumps(rep, indent=2))
+        return 0
+    for s in rep["samples"]:
+        wrote = f"{s['frames']} frames" if s["frames"] else "nothing written"
+        print(f"{s['name']}: {wrote}" + (f"; diverged ({s['reason']})" if s["diverged"] else ""))
+    print(f"{rep['written']} of {rep['n']} samples written to {rep['out']} "
+          f"({rep['diverged']} diverged before {rep['frames']} frames)")
     return 0
