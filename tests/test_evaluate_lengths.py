@@ -3,12 +3,14 @@
 sample counted and scored up to its divergence, never raised, on a tiny trained run at 20 ms."""
 import json
 import math
+import re
 import shutil
 
 import numpy as np
 import pytest
 import torch
 
+from gaitdrake.cli import train as cli_train
 from gaitdrake.cli.main import main
 from gaitdrake.data.dataset import prepare, split_by_subject
 from gaitdrake.errors import DivergenceError
@@ -97,6 +99,8 @@ def test_window_s_and_whole_give_the_documented_windows_and_keys(run, long_c3d, 
     assert [s["frames"] for s in whole["per_sequence"]] == [150]
     assert set(whole["per_sequence"][0]) == SEQUENCE_KEYS
     assert whole["windows"] == whole["n_windows"] + whole["diverged"]
+    documented = re.findall(r"[a-z_0-9]+", cli_train.EVALUATE_KEYS)
+    assert EVALUATE_KEYS | SEQUENCE_KEYS | DIVERGENCE_KEYS <= set(documented)
 
 
 def test_bad_window_options_are_one_line_errors(run, long_c3d, capsys):
@@ -194,6 +198,8 @@ def test_diverged_samples_are_written_up_to_their_divergence(huge, tmp_path, cap
     assert main(["synthesize", str(huge), "--n", "4", "--frames", "150", "--out", str(out),
                  "--json"]) == 0
     rep = json.loads(capsys.readouterr().out)
+    documented = re.findall(r"[a-z_0-9]+", cli_train.SYNTHESIZE_KEYS)
+    assert set(rep) | SAMPLE_KEYS <= set(documented)
     assert rep["n"] == 4 and rep["frames"] == 150 and rep["dt"] == DT
     bad = [s for s in rep["samples"] if s["diverged"]]
     assert bad and rep["diverged"] == len(bad) and all(set(s) == SAMPLE_KEYS for s in rep["samples"])

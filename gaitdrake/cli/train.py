@@ -4,16 +4,8 @@
     gaitdrake evaluate RUN_DIR --data PATH... [--window-s S [--stride-s S] | --whole] [--json] [--out FILE.json]
     gaitdrake synthesize RUN_DIR --n N [--condition cadence=110] [--frames T] [--seed S] --out DIR [--json]
 
-`evaluate` JSON keys (gaitdrake.vae.evaluate.summary and evaluate_run): windows, diverged,
-rmse_cm_mean, rmse_cm_sd (over the windows that simulated throughout), rmse_to_divergence_cm_mean,
-rmse_to_divergence_cm_sd (over every window, a diverged one scored over its frames before the
-divergence), frames_simulated_fraction, per_marker_rmse_cm, n_windows, failed_windows,
-window_frames (null with --whole), dt, per_sequence [{source, start, frames, rmse_cm,
-rmse_to_divergence_cm, diverged_step}], divergences [{source, start, frames, step, time_s,
-reason}]. A diverged window is counted, not an error.
-`synthesize` writes what it can: a diverged sample's frames before its divergence; its JSON
-(--json): out, n, frames, dt, written, diverged, samples [{name, frames, diverged, step, time_s,
-reason, npz, c3d}]. Both exit 0 when the command ran, diverged or not.
+The JSON keys of `evaluate --json` and `synthesize --json` are in EVALUATE_KEYS and
+SYNTHESIZE_KEYS below (also shown by `--help`).
 
 Data-parallel training: `torchrun --nproc_per_node=K -m gaitdrake.cli.main train ...` (gloo).
 The config is read and checked before torch and Drake are imported (they are imported when a
@@ -21,10 +13,32 @@ command runs, so that `gaitdrake --help` and the other commands start fast).
 """
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 
 from gaitdrake.vae import config
+
+
+EVALUATE_KEYS = """JSON keys (--json, --out), stable:
+  windows      windows evaluated          diverged   how many diverged in simulation (counted,
+                                                     never an error: the command exits 0)
+  rmse_cm_mean, rmse_cm_sd   marker RMSE (cm) over the windows that simulated throughout
+                             (null if none did)
+  rmse_to_divergence_cm_mean, rmse_to_divergence_cm_sd   over every window, a diverged one
+                             scored over its frames before the divergence (optimistic)
+  frames_simulated_fraction  share of all window frames simulated before a divergence
+  per_marker_rmse_cm   {marker: cm} over the windows that simulated
+  n_windows, failed_windows  windows that simulated / diverged
+  window_frames (null with --whole), dt (s)
+  per_sequence  [{source, start, frames, rmse_cm (null if diverged), rmse_to_divergence_cm,
+                 diverged_step (null if not)}]
+  divergences   [{source, start, frames, step (simulator step that failed), time_s
+                 (simulated before it), reason}]"""
+
+SYNTHESIZE_KEYS = """JSON keys (--json): out, n, frames, dt, written, diverged, samples [{name, frames
+(written; 0 if none), diverged, step (simulator step that failed, or null), time_s, reason, npz,
+c3d}]. A diverged sample is written up to its last frame inside the bounds; the command exits 0."""
 
 
 def register(sub) -> None:
@@ -34,7 +48,8 @@ def register(sub) -> None:
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
     p.set_defaults(func=_train)
 
-    e = sub.add_parser("evaluate", help="marker RMSE (cm) of a trained run on trial files")
+    e = sub.add_parser("evaluate", help="marker RMSE (cm) of a trained run on trial files",
+                       epilog=EVALUATE_KEYS, formatter_class=argparse.RawDescriptionHelpFormatter)
     e.add_argument("run_dir", type=Path)
     e.add_argument("--data", nargs="+", required=True, help="C3D/TRC/.mat trial files or folders")
     how = e.add_mutually_exclusive_group()
@@ -44,11 +59,12 @@ def register(sub) -> None:
                      help="each whole trial, first to last frame, as one window")
     e.add_argument("--stride-s", type=float, metavar="S",
                    help="seconds between window starts (default: the window length)")
-    e.add_argument("--json", action="store_true", help="print JSON (keys: see the module help)")
+    e.add_argument("--json", action="store_true", help="print JSON (keys below)")
     e.add_argument("--out", type=Path, help="also write the JSON result here")
     e.set_defaults(func=_evaluate)
 
-    s = sub.add_parser("synthesize", help="sample gaits from the prior and simulate them")
+    s = sub.add_parser("synthesize", help="sample gaits from the prior and simulate them",
+                       epilog=SYNTHESIZE_KEYS)
     s.add_argument("run_dir", type=Path)
     s.add_argument("--n", type=int, default=4, help="number of samples")
     s.add_argument("--condition", action="append", default=[], metavar="NAME=VALUE",
