@@ -34,7 +34,8 @@ EVALUATE_KEYS = {"windows", "diverged", "rmse_cm_mean", "rmse_cm_sd", "rmse_to_d
                  "n_windows", "failed_windows", "window_frames", "dt", "per_sequence", "divergences"}
 SEQUENCE_KEYS = {"source", "start", "frames", "rmse_cm", "rmse_to_divergence_cm", "diverged_step"}
 DIVERGENCE_KEYS = {"source", "start", "frames", "step", "time_s", "reason"}
-SAMPLE_KEYS = {"name", "frames", "diverged", "step", "time_s", "reason", "npz", "c3d"}
+SAMPLE_KEYS = {"name", "frames", "diverged", "step", "time_s", "reason", "pelvis_z_min_m", "npz",
+               "c3d"}
 BLOCK_KEYS = {"rmse_cm_mean", "rmse_cm_sd", "windows", "diverged", "rmse_to_divergence_cm_mean",
               "rmse_to_divergence_cm_sd", "frames_simulated_fraction", "window_frames"}
 
@@ -193,7 +194,7 @@ def test_one_window_diverging_inside_a_batch_leaves_its_batch_mates_unchanged(ru
                                                             rel=1e-12)
 
 
-def test_diverged_samples_are_written_up_to_their_divergence(huge, tmp_path, capsys):
+def test_diverged_samples_are_written_up_to_their_divergence(huge, skeleton, tmp_path, capsys):
     out = tmp_path / "syn"
     assert main(["synthesize", str(huge), "--n", "4", "--frames", "150", "--out", str(out),
                  "--json"]) == 0
@@ -207,7 +208,8 @@ def test_diverged_samples_are_written_up_to_their_divergence(huge, tmp_path, cap
         frames = s["step"] + 1 if s["diverged"] else 150
         assert s["frames"] == (frames if frames >= 2 else 0)
         if s["frames"]:
-            assert Rollout.load(s["npz"]).x.shape == (frames, 42)
+            x = Rollout.load(s["npz"]).x
+            assert x.shape == (frames, 42) and s["pelvis_z_min_m"] == x[:, skeleton.layout.base_xyz_q[2]].min()
             assert main(["data", "inspect", s["c3d"]]) == 0
             assert f"{frames} frames" in capsys.readouterr().out
     # the frames before a divergence are the rollout's: the same draws over fewer frames

@@ -37,8 +37,9 @@ EVALUATE_KEYS = """JSON keys (--json, --out), stable:
                  (simulated before it), reason}]"""
 
 SYNTHESIZE_KEYS = """JSON keys (--json): out, n, frames, dt, written, diverged, samples [{name, frames
-(written; 0 if none), diverged, step (simulator step that failed, or null), time_s, reason, npz,
-c3d}]. A diverged sample is written up to its last frame inside the bounds; the command exits 0."""
+(written; 0 if none), diverged, step (simulator step that failed, or null), time_s, reason,
+pelvis_z_min_m (lowest pelvis height written: a body fallen through the floor, which only the
+feet touch, reads far below standing), npz, c3d}]. A diverged sample is written up to its last frame inside the bounds; the command exits 0."""
 
 
 def register(sub) -> None:
@@ -142,7 +143,8 @@ def _synthesize(args) -> int:
         print(json.dumps(rep, indent=2))
         return 0
     for s in rep["samples"]:
-        wrote = f"{s['frames']} frames" if s["frames"] else "nothing written"
+        wrote = (f"{s['frames']} frames, pelvis height >= {s['pelvis_z_min_m']:.2f} m"
+                 if s["frames"] else "nothing written")
         print(f"{s['name']}: {wrote}" + (f"; diverged ({s['reason']})" if s["diverged"] else ""))
     print(f"{rep['written']} of {rep['n']} samples written to {rep['out']} "
           f"({rep['diverged']} diverged before {rep['frames']} frames)")

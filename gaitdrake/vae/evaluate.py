@@ -337,7 +337,7 @@ def evaluate_run(run_dir, paths: list, *, window_s: float | None = None,
                                                    ev["rmse_to_divergence_cm"])]
     s["divergences"] = [{"source": name(d["trial"]), "start": d["start"], "frames": d["frames"],
                          "step": d["step"],
-                         "time_s": None if d["step"] is None else d["step"] * cfg.model.dt,
+                         "time_s": None if d["step"] is None else round(d["step"] * cfg.model.dt, 9),
                          "reason": d["reason"]} for d in ev["diverged"]]
     s["window_frames"], s["dt"] = length, cfg.model.dt
     return s
@@ -428,7 +428,9 @@ def synthesize_samples(run_dir, n: int, out_dir, *, condition: dict | None = Non
 
     Returns {out, n, frames, dt, written, diverged, samples: [{name, frames (written, 0 if
     not), diverged, step (the simulator step that failed, None), time_s (simulated before it),
-    reason (None), npz, c3d (paths or None)}]}."""
+    reason (None), pelvis_z_min_m (lowest height of the pelvis origin over the written frames:
+    a body fallen through the floor, which only the feet touch, reads well below the standing
+    height; None if nothing written), npz, c3d (paths or None)}]}."""
     model, cfg, _ = load_model(run_dir)
     if cfg.model.kind != "physics":
         raise ConfigError(f"{run_dir}: synthesis needs a physics model (this run is {cfg.model.kind!r})")
@@ -447,9 +449,11 @@ def synthesize_samples(run_dir, n: int, out_dir, *, condition: dict | None = Non
     finally:
         if own:
             physics.close()
+    z = model.skeleton.layout.base_xyz_q[2]
     for s in samples:
         _write_sample(out_dir, s)
-        s.pop("rollout")
+        r = s.pop("rollout")
+        s["pelvis_z_min_m"] = None if r is None else float(r.x[:, z].min())
     return {"out": str(out_dir), "n": n, "frames": frames, "dt": cfg.model.dt,
             "written": sum(s["frames"] > 0 for s in samples),
             "diverged": sum(s["diverged"] for s in samples), "samples": samples}
@@ -478,7 +482,7 @@ def _sample_rollouts(model, z, frames: int, physics, condition) -> list[dict]:
     x0, u = dec.state[:, 0].numpy(), dec.u.numpy()
     keep = [frames if s < 0 else int(s) + 1 for s in guard.step_of]
     out = [{"name": f"sample_{i:02d}", "diverged": bool(s >= 0), "step": int(s) if s >= 0 else None,
-            "time_s": float(s) * dt if s >= 0 else None, "reason": guard.reason[i] or None,
+            "time_s": round(float(s) * dt, 9) if s >= 0 else None, "reason": guard.reason[i] or None,
             "rollout": None} for i, s in enumerate(guard.step_of)]
     for length in sorted(set(keep)):
         rows = [i for i in range(n) if keep[i] == length]
