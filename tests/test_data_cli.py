@@ -194,6 +194,6 @@ def test_inspect_directory_reports_bad_files_and_fails(capsys, tmp_path, walk):
     write_trc(tmp_path / "c.trc", make_trial(p))
     rc, out, err = run(capsys, "data", "inspect", str(tmp_path), "--json")
     d = json.loads(out)
-    assert rc == 2 and [t["path"].rsplit("/", 1)[1] for t in d["trials"]] == ["a.c3d", "c.trc"]
+    assert rc == 0 and [t["path"].rsplit("/", 1)[1] for t in d["trials"]] == ["a.c3d", "c.trc"]
     assert len(d["errors"]) == 1 and "b.c3d: not a readable C3D file" in d["errors"][0]["error"]
-    assert err.count("gaitdrake: error:") == 1 and "b.c3d" in err and "Traceback" not in err
+    assert err.count("gaitdrake: skipped ") == 2 and "b.c3d" in err and "Traceback" not in err

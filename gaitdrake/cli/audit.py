@@ -1,8 +1,10 @@
 """`gaitdrake audit PATH... [--json] [--report DIR] [--mu 0.8] [--mapping FILE.toml] [--strict]`.
 
-Physics-consistency audit of rollouts and marker trials. Exit status: 0 when every input was
-audited (whatever the verdicts), 1 with --strict when some gait's overall verdict is "fail", 2 on
-unreadable input (one line on stderr, no traceback).
+Physics-consistency audit of rollouts and marker trials (files, or folders: their .npz, .c3d and
+.trc files). An unusable file is reported in one line on stderr and skipped, then a summary line.
+Exit status: 0 when some input was audited (whatever the verdicts); with --strict, 2 when any
+file was unusable, else 1 when some gait's overall verdict is "fail"; 2 when no input was usable
+(one line on stderr, no traceback).
 """
 from __future__ import annotations
 
@@ -12,12 +14,14 @@ from pathlib import Path
 # The audit library (Drake, matplotlib) is imported when the command runs, not when `gaitdrake`
 # builds its parser: every other subcommand would pay for it.
 
+AUDITED = (".npz", ".c3d", ".trc")  # the files of a folder that are audited
+
 
 def register(sub) -> None:
     p = sub.add_parser("audit", help="physics-consistency audit of rollouts (.npz) or marker "
                                      "trials (.c3d/.trc)")
     p.add_argument("paths", nargs="+", type=Path, metavar="PATH",
-                   help="rollout .npz, or .c3d/.trc marker trial")
+                   help="rollout .npz, .c3d/.trc marker trial, or a folder of them")
     p.add_argument("--json", action="store_true", help="print a JSON list, one object per input")
     p.add_argument("--report", type=Path, metavar="DIR",
                    help="write report.md, plots and OpenSim exports (.trc, .mot) into DIR")
@@ -25,7 +29,8 @@ def register(sub) -> None:
     p.add_argument("--mapping", type=Path, metavar="FILE.toml",
                    help="marker trials: TOML marker mapping (default: the protocol recognised)")
     p.add_argument("--strict", action="store_true",
-                   help="exit 1 when any gait's overall verdict is fail (for CI)")
+                   help="for CI: exit 2 when any file is unusable, 1 when any gait's overall "
+                        "verdict is fail")
     p.set_defaults(func=_run)
 
 
@@ -65,11 +70,19 @@ def _trial_line(m: dict) -> str:
 def _run(args) -> int:
     from gaitdrake.audit.core import audit_path
     from gaitdrake.audit.report import write_report
+    from gaitdrake.io.mocap import BATCH_ERRORS, check_usable, expand, finish_batch, reason_of
 
     if not args.mu > 0:
         raise ValueError(f"--mu must be positive, got {args.mu}")
     read = {"mapping": args.mapping} if args.mapping is not None else {}
-    results = [audit_path(p, mu=args.mu, **read) for p in args.paths]
+    skipped: list = []
+    results = []
+    for p in expand(args.paths, AUDITED, skipped):
+        try:
+            results.append(audit_path(p, mu=args.mu, **read))
+        except BATCH_ERRORS as e:
+            skipped.append((str(p), reason_of(e, p)))
+    check_usable(skipped, len(results) + len(skipped))
     if args.json:
         print(json.dumps([r.to_json() for r in results], indent=2))
     else:
@@ -82,5 +95,6 @@ def _run(args) -> int:
         path = write_report(args.report, results)
         if not args.json:
             print(f"wrote {path}")
+    finish_batch(skipped, len(results) + len(skipped), strict=args.strict)
     failed = any(r.verdicts["overall"] == "fail" for r in results)
     return 1 if args.strict and failed else 0

@@ -14,8 +14,12 @@ def register(sub) -> None:
 
     ins = dsub.add_parser("inspect", help="what a .c3d/.trc/.mat file (or a directory) holds, "
                                           "as the reader converts it")
-    ins.add_argument("path", help="a .c3d, .trc or Lencioni SubjectN.mat file, or a directory")
+    ins.add_argument("paths", nargs="+", metavar="PATH",
+                     help="a .c3d, .trc or Lencioni SubjectN.mat file, or a directory (several "
+                          "allowed: an unusable file is reported on stderr and skipped)")
     ins.add_argument("--json", action="store_true", help="print the full JSON summary")
+    ins.add_argument("--strict", action="store_true",
+                     help="exit 2 when any file of a batch is unusable (default: skip it)")
     ins.add_argument("--mapping", help="TOML marker mapping {model_marker = \"file label\"}")
     ins.add_argument("--vertical", help="lab vertical axis, e.g. +Y (default: detected)")
     ins.add_argument("--forward", help="lab walking direction, e.g. -Z (default: detected)")
@@ -39,18 +43,23 @@ def register(sub) -> None:
 
 def _inspect(args) -> int:
     from gaitdrake.data.inspect import inspect
+    from gaitdrake.io.mocap import check_usable, finish_batch, reason_of
 
-    d = inspect(args.path, mapping=args.mapping, vertical=args.vertical, forward=args.forward,
+    paths = args.paths[0] if len(args.paths) == 1 else args.paths
+    d = inspect(paths, mapping=args.mapping, vertical=args.vertical, forward=args.forward,
                 belt_speed=args.belt_speed, treadmill=args.treadmill, grf=args.grf)
-    errors = d.get("errors", [])
+    batch = "trials" in d  # a .mat file, a directory or several paths
+    skipped = [(e["path"], reason_of(e["error"], e["path"])) for e in d.get("errors", [])]
+    if batch:
+        check_usable(skipped, len(d["trials"]) + len(skipped))
     if args.json:
         print(json.dumps(d, indent=2))
     else:
         for t in d.get("trials", [d]):
             _print_summary(t)
-    for e in errors:
-        print(f"gaitdrake: error: {e['error']}", file=sys.stderr)
-    return 2 if errors else 0
+    if batch:  # each skipped file and a summary on stderr; --strict: exit 2 if any
+        finish_batch(skipped, len(d["trials"]) + len(skipped), strict=args.strict)
+    return 0
 
 
 def _print_summary(d: dict) -> None:

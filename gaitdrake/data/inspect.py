@@ -15,24 +15,19 @@ from gaitdrake.io.plates import peaks_bw
 from gaitdrake.io.records import Trial
 
 
-def inspect(path: str | Path, **kw) -> dict:
-    """The JSON of `gaitdrake data inspect`: one trial's summary for a .c3d/.trc file, or
-    {"path", "trials": [summary, ...], "errors": [{"path", "error"}]} for a .mat file or a
-    directory (a directory's unreadable files are listed under "errors", the rest summarized).
+def inspect(path, **kw) -> dict:
+    """The JSON of `gaitdrake data inspect`: one trial's summary for one .c3d/.trc file (an
+    unusable one raises DataError), or {"path", "trials": [summary, ...], "errors": [{"path",
+    "error"}]} for a .mat file, a directory or a list of paths ("path": the list). An unusable
+    file of a batch is listed under "errors" (its one-line message), the rest summarized.
     Keywords as read_trial."""
-    path = Path(path)
-    if not path.is_dir():
-        pairs = mocap.convert_all(path, **kw)
-        if path.suffix.lower() in (".c3d", ".trc"):
-            return summarize(*pairs[0])
-        return {"path": str(path), "trials": [summarize(t, c) for t, c in pairs], "errors": []}
-    trials, errors = [], []
-    for f in mocap.supported_files(path):
-        try:
-            trials += [summarize(t, c) for t, c in mocap.convert_all(f, **kw)]
-        except DataError as e:
-            errors.append({"path": str(f), "error": str(e)})
-    return {"path": str(path), "trials": trials, "errors": errors}
+    paths = [Path(p) for p in path] if isinstance(path, (list, tuple)) else [Path(path)]
+    if len(paths) == 1 and paths[0].suffix.lower() in (".c3d", ".trc") and not paths[0].is_dir():
+        return summarize(*mocap.convert_all(paths[0], **kw)[0])
+    batch = mocap.convert_batch(paths, **kw)
+    return {"path": str(paths[0]) if len(paths) == 1 else [str(p) for p in paths],
+            "trials": [summarize(t, c) for t, c in batch.pairs],
+            "errors": [{"path": f, "error": f"{f}: {e}"} for f, e in batch.skipped]}
 
 
 def summarize(trial: Trial, conv: Conversion) -> dict:

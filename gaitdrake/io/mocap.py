@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import sys
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,7 +29,7 @@ from typing import Sequence
 import numpy as np
 
 from gaitdrake import resources
-from gaitdrake.errors import DataError
+from gaitdrake.errors import DataError, GaitdrakeError
 from gaitdrake.io.c3d import read_c3d
 from gaitdrake.io.lab import LabRecording
 from gaitdrake.io.lencioni import read_lencioni
@@ -465,20 +466,22 @@ def read_trial(path: str | Path, *, mapping: dict | str | Path | None = None,
 
 def read_trials(path: str | Path, **kw) -> list[Trial]:
     """A file (.c3d/.trc -> [one Trial]; Lencioni SubjectN.mat -> every Walking trial) or a
-    directory (every supported file in it, sorted by name). Keywords as for read_trial."""
+    directory (every supported file in it, sorted by name). Keywords as for read_trial. The
+    first unusable file raises DataError naming it (read_batch skips and reports instead)."""
     return [t for t, _ in convert_all(Path(path), **kw)]
 
 
-def supported_files(directory: Path) -> list[Path]:
-    files = sorted(f for f in directory.iterdir() if f.suffix.lower() in SUPPORTED and f.is_file())
+def supported_files(directory: Path, suffixes: Sequence[str] = SUPPORTED) -> list[Path]:
+    """The files of `directory` whose suffix is in `suffixes`, sorted by name (DataError if none)."""
+    files = sorted(f for f in directory.iterdir() if f.suffix.lower() in suffixes and f.is_file())
     if not files:
-        raise DataError(f"{directory}: no {'/'.join(SUPPORTED)} files in this directory")
+        raise DataError(f"{directory}: no {'/'.join(suffixes)} files in this directory")
     return files
 
 
 def convert_all(path: Path, grf: str | Path | None = None, **kw) -> list[tuple[Trial, Conversion]]:
     """(Trial, Conversion) for a file or every supported file of a directory; keywords as
-    read_trial."""
+    read_trial. The first unusable file raises DataError naming it."""
     if path.is_dir():
         if grf is not None:
             raise DataError(f"{path}: --grf goes with one .trc file, not a directory")
@@ -491,3 +494,134 @@ def convert_all(path: Path, grf: str | Path | None = None, **kw) -> list[tuple[T
     for f in files:
         out += [to_trial(rec, **kw) for rec in _recordings(f, grf)]
     return out
+
+
+# ----------------------------------------------------------------------------- batches
+
+# What makes one input of a batch unusable (reported and skipped); anything else is a bug and
+# propagates.
+BATCH_ERRORS = (GaitdrakeError, OSError, ValueError)
+
+
+@dataclass
+class Batch:
+    """What a batch of inputs gave.
+
+    pairs: (Trial, Conversion) of every usable recording, in input order (a directory's files
+    sorted by name); skipped: (input, reason) of each unusable one, the reason without the
+    input's name (input: a path, or a Lencioni recording "Subject.mat#...").
+    """
+
+    pairs: list = field(default_factory=list)
+    skipped: list = field(default_factory=list)
+
+    @property
+    def trials(self) -> list[Trial]:
+        return [t for t, _ in self.pairs]
+
+    @property
+    def total(self) -> int:
+        """Inputs tried: the usable recordings and the skipped inputs."""
+        return len(self.pairs) + len(self.skipped)
+
+
+def expand(paths: Sequence[str | Path], suffixes: Sequence[str] = SUPPORTED,
+           skipped: list | None = None) -> list[Path]:
+    """Files of `paths` (each a file, kept whatever its suffix, or a directory: its files with a
+    suffix in `suffixes`, sorted by name). A path that does not exist or a directory without
+    such files is appended to `skipped` as (path, reason); DataError if `skipped` is None."""
+    out: list[Path] = []
+    for p in map(Path, paths):
+        try:
+            if p.is_dir():
+                out += supported_files(p, suffixes)
+            elif p.exists():
+                out.append(p)
+            else:
+                raise DataError(f"{p}: no such file or directory")
+        except DataError as e:
+            if skipped is None:
+                raise
+            skipped.append((str(p), reason_of(e, p)))
+    return out
+
+
+def reason_of(error: BaseException, name) -> str:
+    """The error's message without a leading "<name>: " (the batch line names the input)."""
+    text = str(error).strip() or type(error).__name__
+    text = text.splitlines()[0]
+    for prefix in (f"{name}: ", f"{Path(str(name)).name}: "):
+        if text.startswith(prefix):
+            return text[len(prefix):]
+    return text
+
+
+def convert_batch(paths: Sequence[str | Path], grf: str | Path | None = None, **kw) -> Batch:
+    """Every usable recording of `paths` (files and directories, see expand) -> Batch; an
+    unusable file or recording (BATCH_ERRORS) is skipped with its reason. Keywords as read_trial."""
+    batch = Batch()
+    files = expand(paths, skipped=batch.skipped)
+    if grf is not None and len(files) != 1:
+        raise DataError(f"--grf goes with one .trc file, not {len(files)} files")
+    for f in files:
+        try:
+            recs = _recordings(f, grf)
+        except BATCH_ERRORS as e:
+            batch.skipped.append((str(f), reason_of(e, f)))
+            continue
+        for rec in recs:
+            try:
+                batch.pairs.append(to_trial(rec, **kw))
+            except BATCH_ERRORS as e:
+                batch.skipped.append((rec.source or str(f), reason_of(e, rec.source or f)))
+    return batch
+
+
+def read_batch(paths: Sequence[str | Path], *, strict: bool = False, report: bool = True,
+               **kw) -> Batch:
+    """convert_batch(paths, **kw), then finish_batch: each skipped input reported on stderr,
+    DataError when none is usable or (strict) any is not."""
+    batch = convert_batch(paths, **kw)
+    finish_batch(batch.skipped, batch.total, strict=strict, report=report)
+    return batch
+
+
+def finish_batch(skipped: Sequence[tuple[str, str]], total: int, *, strict: bool = False,
+                 report: bool = True) -> None:
+    """End a batch that skipped `skipped` [(input, reason)] of `total` inputs: check_usable,
+    then (report) one line per skipped input on stderr ("gaitdrake: skipped INPUT: reason") and
+    a summary line (how many, grouped by reason); then, when strict and some input was skipped,
+    DataError."""
+    check_usable(skipped, total)
+    if not skipped:
+        return
+    why = skip_summary(skipped)
+    if report:
+        for name, reason in skipped:
+            print(f"gaitdrake: skipped {name}: {reason}", file=sys.stderr)
+        print(f"gaitdrake: skipped {len(skipped)} of {total} inputs ({why}); "
+              f"went on with the other {total - len(skipped)}", file=sys.stderr)
+    if strict:
+        raise DataError(f"--strict: {len(skipped)} of {total} inputs unusable ({why})")
+
+
+def check_usable(skipped: Sequence[tuple[str, str]], total: int) -> None:
+    """DataError in one line when no input of the batch is usable (or there was none): the
+    input's own message when there was one input, else the count by reason and the first."""
+    if total == 0:
+        raise DataError("no input given")
+    if len(skipped) < total:
+        return
+    if len(skipped) == 1:
+        raise DataError(f"{skipped[0][0]}: {skipped[0][1]}")
+    raise DataError(f"none of the {len(skipped)} inputs is usable ({skip_summary(skipped)}); "
+                    f"first: {skipped[0][0]}: {skipped[0][1]}")
+
+
+def skip_summary(skipped: Sequence[tuple[str, str]]) -> str:
+    """"2 truncated C3D, 1 not a readable C3D file": counts by the reason's first clause."""
+    kinds: dict[str, int] = {}
+    for _, reason in skipped:
+        kind = reason.split(":")[0].split(" (")[0].strip()[:60] or "unreadable"
+        kinds[kind] = kinds.get(kind, 0) + 1
+    return ", ".join(f"{n} {k}" for k, n in sorted(kinds.items(), key=lambda kv: (-kv[1], kv[0])))

@@ -103,6 +103,25 @@ def record_trial(path, trial: Trial, name: str = "trial", *,
     return path
 
 
+def record_trials(path, trials: Sequence[Trial], names: Sequence[str], *,
+                  application_id: str = "gaitdrake") -> Path:
+    """Write an .rrd of several measured trials, each its own entity tree (as record_trial)."""
+    path = _check_out_path(path)
+    trials = list(trials)
+    if not trials:
+        raise DataError(f"{path}: no trials to record")
+    names = _names(names, len(trials), "trial", path)
+    with _open(path, application_id) as rec:
+        for trial, name in zip(trials, names):
+            log_trial(rec, trial, name)
+        _log_ground(rec, [t.p_WM for t in trials])
+        kinds = ["marker_height"]
+        if any(t.force_plates is not None for t in trials):
+            kinds.append("grf" if all(t.mass_kg for t in trials) else "grf_n")
+        rec.send_blueprint(make_blueprint(names, kinds, events=any(t.events for t in trials)))
+    return path
+
+
 def log_rollout(rec, rollout: Rollout, root: str) -> None:
     """Log one rollout on `rec` (an rr.RecordingStream) under `world/<root>` and `plots/<root>`.
 

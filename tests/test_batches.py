@@ -1,0 +1,200 @@
+"""Batches (issue 27): a folder or a list of files with one damaged file among good ones.
+
+`data inspect`, `audit` and `view` report each unusable file in one line on stderr
+("gaitdrake: skipped FILE: reason"), go on with the good ones, end with a summary line and exit
+0; with --strict they exit 2; when no file is usable, one line and exit 2. The damaged files are
+a copy of a real recording with the byte that used to crash the C3D library changed (the shared
+data; a damaged copy of our own C3D output where it is absent) and a truncated C3D; the good
+files are synthetic walking trials written as C3D and TRC.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gaitdrake.cli import main as cli
+from gaitdrake.errors import DataError
+from gaitdrake.io import mocap
+from gaitdrake.io.c3d import write_c3d
+from gaitdrake.io.trc import write_trc
+from gaitdrake.viz.recording import read_recording
+
+from test_model import make_trials
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "PiG_Motion-FlatFoot-Full.c3d"
+GOOD = ("s0.c3d", "s1.trc")
+BAD = ("bad.c3d", "trunc.c3d")
+
+
+def _damage(src: Path) -> bytes:
+    """The real recording with byte 10530 set to 0xFC (a parameter's dimension count made
+    negative: the byte that crashed the C3D library); without the shared data, junk."""
+    if not src.exists():
+        return b"junk" * 100
+    b = bytearray(src.read_bytes())
+    b[10530] = 0xFC
+    return bytes(b)
+
+
+def _folder(root: Path, trials) -> Path:
+    """GOOD written from the first two trials (subjects s0, s1), then BAD."""
+    root.mkdir(parents=True, exist_ok=True)
+    write_c3d(root / GOOD[0], trials[0])
+    write_trc(root / GOOD[1], trials[1])
+    (root / BAD[0]).write_bytes(_damage(REAL))
+    whole = (root / GOOD[0]).read_bytes()
+    (root / BAD[1]).write_bytes(whole[: len(whole) * 2 // 3])
+    return root
+
+
+@pytest.fixture(scope="module")
+def trials(skeleton):
+    return make_trials(skeleton, n_subjects=4, seconds=0.6)
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory, trials) -> Path:
+    return _folder(tmp_path_factory.mktemp("batch"), trials)
+
+
+def run(capsys, *argv):
+    rc = cli.main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def assert_reports_skipped(err: str, folder: Path, total: int) -> None:
+    """One "skipped" line naming each damaged file, then the summary line; no traceback."""
+    lines = err.strip().splitlines()
+    for name in BAD:
+        assert sum(line.startswith(f"gaitdrake: skipped {folder / name}: ") for line in lines) == 1
+    assert any(line.startswith(f"gaitdrake: skipped {len(BAD)} of {total} inputs (")
+               and "truncated C3D" in line for line in lines), err
+    assert "Traceback" not in err and not any(n in err for n in GOOD)
+
+
+def assert_strict_fails(rc: int, err: str, folder: Path) -> None:
+    assert rc == 2 and "Traceback" not in err
+    assert err.strip().splitlines()[-1].startswith("gaitdrake: error: --strict: 2 of 4 inputs")
+    assert all(str(folder / n) in err for n in BAD)
+
+
+# ----------------------------------------------------------------------------- library
+
+
+def test_convert_batch_keeps_the_good_and_names_the_damaged(folder, trials):
+    batch = mocap.convert_batch([folder])
+    assert [Path(t.source).name for t in batch.trials] == sorted(GOOD)
+    assert batch.trials[0].subject == trials[0].subject  # (a TRC file names no subject)
+    for t, ref in zip(batch.trials, trials[:2]):  # the model frame is the trials' own frame
+        ref_p = ref.p_WM[:, [ref.marker_names.index(m) for m in t.marker_names]]
+        assert t.num_frames == ref.num_frames and np.abs(t.p_WM - ref_p).max() < 1e-3
+    assert [Path(p).name for p, _ in batch.skipped] == list(BAD) and batch.total == 4
+    reasons = dict((Path(p).name, r) for p, r in batch.skipped)
+    assert reasons["trunc.c3d"].startswith("truncated C3D") and str(folder) not in reasons["bad.c3d"]
+    with pytest.raises(DataError, match="bad.c3d"):
+        mocap.read_trials(folder)  # one file or a directory without the batch: the first error
+
+
+def test_read_batch_reports_and_checks(folder, capsys):
+    batch = mocap.read_batch([folder / GOOD[1], folder / BAD[0]])
+    assert [Path(t.source).name for t in batch.trials] == [GOOD[1]]
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[0].startswith(f"gaitdrake: skipped {folder / BAD[0]}: not a readable C3D file")
+    assert err[1].startswith("gaitdrake: skipped 1 of 2 inputs (1 not a readable C3D file)")
+    with pytest.raises(DataError, match="--strict: 1 of 2 inputs unusable"):
+        mocap.read_batch([folder / GOOD[1], folder / BAD[0]], strict=True)
+    with pytest.raises(DataError, match=r"none of the 2 inputs is usable \(1 not a readable C3D"):
+        mocap.read_batch([folder / b for b in BAD])
+    with pytest.raises(DataError, match="nothing.c3d: no such file"):
+        mocap.read_batch([folder / "nothing.c3d"])
+
+
+# ----------------------------------------------------------------------------- data inspect
+
+
+def test_inspect_folder(capsys, folder):
+    rc, out, err = run(capsys, "data", "inspect", folder, "--json")
+    d = json.loads(out)
+    assert rc == 0 and set(d) >= {"path", "trials", "errors"} and d["path"] == str(folder)
+    assert [Path(t["path"]).name for t in d["trials"]] == sorted(GOOD)
+    assert [Path(e["path"]).name for e in d["errors"]] == list(BAD)
+    assert d["errors"][1]["error"].startswith(f"{folder / BAD[1]}: truncated C3D")
+    assert_reports_skipped(err, folder, 4)
+    rc, out, err = run(capsys, "data", "inspect", folder)  # the text summary of the good ones
+    assert rc == 0 and all(f"{folder / n}: 60 frames" in out for n in GOOD)
+    assert_reports_skipped(err, folder, 4)
+
+
+def test_inspect_list_strict_and_all_bad(capsys, folder):
+    rc, out, err = run(capsys, "data", "inspect", *(folder / n for n in (*GOOD, *BAD)), "--json")
+    assert rc == 0 and len(json.loads(out)["trials"]) == 2 and json.loads(out)["path"][0] == str(folder / GOOD[0])
+    assert_reports_skipped(err, folder, 4)
+    rc, _, err = run(capsys, "data", "inspect", folder, "--strict")
+    assert_strict_fails(rc, err, folder)
+    rc, out, err = run(capsys, "data", "inspect", *(folder / n for n in BAD), "--json")
+    assert rc == 2 and out == "" and len(err.strip().splitlines()) == 1
+    assert err.startswith("gaitdrake: error: none of the 2 inputs is usable")
+
+
+# ----------------------------------------------------------------------------- audit and view
+
+
+def test_audit_folder(capsys, folder):
+    rc, out, err = run(capsys, "audit", folder, "--json")
+    res = json.loads(out)
+    assert rc == 0 and sorted(r["name"] for r in res) == sorted(GOOD)
+    assert_reports_skipped(err, folder, 4)
+    rc, out, err = run(capsys, "audit", *(folder / n for n in GOOD), "--json")
+    assert rc == 0 and err == "" and json.loads(out) == res  # as if only the good ones were given
+    rc, _, err = run(capsys, "audit", folder / BAD[1], folder / BAD[0])
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "none of the 2 inputs" in err
+
+
+def test_audit_strict(capsys, folder):
+    rc, out, err = run(capsys, "audit", folder, "--strict", "--json")
+    assert_strict_fails(rc, err, folder)
+
+
+def test_view_folder(capsys, folder, tmp_path):
+    out_rrd = tmp_path / "x.rrd"
+    rc, out, err = run(capsys, "view", folder, "--out", out_rrd)
+    assert rc == 0 and out.startswith(f"wrote {out_rrd}: 2 trial(s)")
+    assert_reports_skipped(err, folder, 4)
+    roots = {e.split("/")[1] for e in read_recording(out_rrd) if e.startswith("world/")
+             and "/markers" in e}
+    assert roots == {Path(n).stem for n in GOOD}
+    rc, _, err = run(capsys, "view", folder, "--out", tmp_path / "y.rrd", "--strict")
+    assert_strict_fails(rc, err, folder)
+    rc, _, err = run(capsys, "view", folder / BAD[0], folder / BAD[1], "--out", tmp_path / "z.rrd")
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and not (tmp_path / "z.rrd").exists()
+
+
+def test_view_single_damaged_file_is_one_line(capsys, folder, tmp_path):
+    rc, _, err = run(capsys, "view", folder / BAD[0], "--out", tmp_path / "b.rrd")
+    assert rc == 2 and err.strip().splitlines() == [err.strip()]
+    assert err.startswith(f"gaitdrake: error: {folder / BAD[0]}: not a readable C3D file")
+
+
+# ----------------------------------------------------------------------------- training
+
+
+@pytest.fixture(scope="module")
+def train_folder(tmp_path_factory, trials) -> Path:
+    """Four good trials (subjects s0-s3; s1 in a TRC file, which names no subject) and the
+    two damaged files."""
+    root = _folder(tmp_path_factory.mktemp("train"), trials)
+    write_c3d(root / "s2.c3d", trials[2])
+    write_c3d(root / "s3.c3d", trials[3])
+    return root
+
+
+def test_training_data_skips_the_damaged_file(train_folder, trials, capsys):
+    """The loader training and evaluation use (vae.run.load_data): the good trials, the damaged
+    ones named on stderr."""
+    batch = mocap.read_batch([train_folder])
+    assert [t.subject for t in batch.trials] == ["s0", "", "s2", "s3"]  # s1.trc: no subject
+    assert_reports_skipped(capsys.readouterr().err, train_folder, 6)
