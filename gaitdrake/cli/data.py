@@ -1,8 +1,11 @@
-"""`gaitdrake data inspect PATH [--json]` and `gaitdrake data synth --out DIR ...`."""
+"""`gaitdrake data inspect PATH... [--json] [--strict]` and `gaitdrake data synth --out DIR ...`.
+
+Several paths, a directory or a Lencioni .mat file are a batch: an unusable file is listed
+under "errors" of the JSON, reported in one line on stderr and skipped, then a summary line
+(exit 0 when one file was usable; --strict: exit 2 when any was not)."""
 from __future__ import annotations
 
 import json
-import sys
 
 # The readers and the synthetic corpus (Drake, scipy) are imported when the command runs, not
 # when `gaitdrake` builds its parser: every other subcommand would pay for them.

@@ -1,8 +1,10 @@
-"""`gaitdrake view PATH [--out FILE.rrd] [--last N] [--png FILE.png] [--mapping FILE.toml] [--spawn]`.
+"""`gaitdrake view PATH... [--out FILE.rrd] [--last N] [--png FILE.png] [--mapping FILE.toml] [--strict] [--spawn]`.
 
-PATH is a motion-capture trial (.c3d/.trc), a rollout (.npz) or a training run folder, whose
-newest `reconstructions/*.npz` (by modification time, then name) are recorded side by side,
-with the run's metrics.jsonl curves as training losses.
+PATH is a motion-capture trial (.c3d/.trc), a rollout (.npz), a training run folder, whose
+newest `reconstructions/*.npz` (by modification time, then name) are recorded side by side
+with the run's metrics.jsonl curves as training losses, a folder of rollouts or of trials, or
+several trial or rollout files (with --out). An unusable file among several is reported in one
+line on stderr and skipped (--strict: exit 2), then a summary line.
 """
 from __future__ import annotations
 
