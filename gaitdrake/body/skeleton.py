@@ -28,6 +28,7 @@ from pydrake.multibody.tree import JacobianWrtVariable, JointIndex, RpyFloatingJ
 from pydrake.systems.framework import DiagramBuilder
 
 from gaitdrake import resources
+from gaitdrake.body import segments
 from gaitdrake.io.markers import MARKERS, PELVIS_MARKERS  # noqa: F401 (part of the skeleton's API)
 
 REFERENCE_HEIGHT_M = 1.75
@@ -63,16 +64,23 @@ TORQUE_LIMITS_NM = {
 
 @dataclass(frozen=True)
 class Subject:
-    """Body size of the simulated subject: height_m (m), mass_kg (kg)."""
+    """Body size of the simulated subject: height_m (m), mass_kg (kg), and optionally a
+    calibrated body (see `gaitdrake.body.segments`): segment_scales ((name, factor), ...)
+    relative to the height-scaled model, marker_offsets ((marker, dx, dy, dz), ...) in m in the
+    marker's body frame. Empty = the height- and mass-scaled model."""
 
     height_m: float = REFERENCE_HEIGHT_M
     mass_kg: float = REFERENCE_MASS_KG
+    segment_scales: tuple[tuple[str, float], ...] = ()
+    marker_offsets: tuple[tuple[str, float, float, float], ...] = ()
 
     def __post_init__(self):
         if not (0.5 <= self.height_m <= 2.5):
             raise ValueError(f"subject height {self.height_m} m is outside 0.5-2.5 m")
         if not (10.0 <= self.mass_kg <= 250.0):
             raise ValueError(f"subject mass {self.mass_kg} kg is outside 10-250 kg")
+        segments.check(dict(self.segment_scales),
+                       {m[0]: tuple(m[1:]) for m in self.marker_offsets}, MARKERS)
 
     @property
     def length_scale(self) -> float:
@@ -115,6 +123,9 @@ def scaled_sdf(subject: Subject) -> str:
         scale_text(el, km * kl**2)
     for el in root.iter(f"{drake_ns}point_contact_stiffness"):
         scale_text(el, km)
+    if subject.segment_scales or subject.marker_offsets:
+        segments.apply(root, dict(subject.segment_scales),
+                       {m[0]: tuple(m[1:]) for m in subject.marker_offsets})
     return ET.tostring(root, encoding="unicode")
 
 

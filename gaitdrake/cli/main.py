@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "gaitdrake.cli.audit",
     "gaitdrake.cli.data",
     "gaitdrake.cli.train",
+    "gaitdrake.cli.calibrate",
 )
 
 
