@@ -33,7 +33,7 @@ from gaitdrake.body.skeleton import MARKERS
 from gaitdrake.data.dataset import WindowDataset, prepare
 from gaitdrake.errors import ConfigError, DataError, DivergenceError
 from gaitdrake.io.c3d import write_c3d
-from gaitdrake.io.mocap import read_trials
+from gaitdrake.io.mocap import read_batch
 from gaitdrake.io.records import Trial, read_metrics
 from gaitdrake.vae.loss import rmse_cm, rmse_cm_per_marker
 from gaitdrake.vae.run import (DivergenceGuard, Dist, WholeTrials, collate, divergence_reason,
@@ -317,7 +317,7 @@ def evaluate_run(run_dir, paths: list, *, window_s: float | None = None,
     (simulated before the divergence), reason}]. A diverged window is counted, never raised.
     """
     model, cfg, _ = load_model(run_dir)
-    trials = [t for p in paths for t in read_trials(p)]
+    trials = read_batch(paths).trials  # unusable files: reported on stderr, skipped
     prepared = prepare(trials, dt=cfg.model.dt)
     ds, length = _evaluation_windows(prepared, cfg, paths, window_s, stride_s, whole)
     own = physics is None

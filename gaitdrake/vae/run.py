@@ -21,7 +21,7 @@ from gaitdrake.body.skeleton import Subject
 from gaitdrake.data.dataset import WindowDataset, prepare, split_by_subject
 from gaitdrake.data.synth import default_corpus
 from gaitdrake.errors import DataError, DivergenceError
-from gaitdrake.io.mocap import read_trials
+from gaitdrake.io.mocap import read_batch
 from gaitdrake.physics.bridge import Physics
 from gaitdrake.vae import config as config_mod
 from gaitdrake.vae.model import GaitVAE
@@ -56,7 +56,7 @@ def load_data(cfg) -> tuple[list, list, list]:
     if cfg.data.source == "synth":
         trials = default_corpus(cfg.data.cache_dir or None)
     else:
-        trials = [t for p in cfg.data.paths for t in read_trials(p)]
+        trials = read_batch(cfg.data.paths).trials  # unusable files: reported on stderr, skipped
     prepared = prepare(trials, dt=cfg.model.dt)
     return split_by_subject(prepared, cfg.data.split, cfg.data.split_seed)
 
