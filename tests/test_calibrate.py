@@ -12,6 +12,7 @@ from gaitdrake.body.calibrate import Calibration, TreeModel, calibrate
 from gaitdrake.body.ik import trial_ik
 from gaitdrake.body.skeleton import MARKERS, MarkerKinematics, Subject, load, scaled_sdf
 from gaitdrake.body.subject import read_subject, write_subject
+from gaitdrake.cli.main import main
 from gaitdrake.errors import DataError
 from gaitdrake.io.mocap import read_trial
 from gaitdrake.io.records import Trial
@@ -141,3 +142,27 @@ def test_real_pig_static_calibration_lowers_walking_ik_error():
     assert before > 0.04  # the height-scaled model: 4.47 cm
     assert after.marker_rmse_m < 0.5 * before  # calibrated on the static trial: 0.87 cm
     assert after.converged[after.analysed].mean() > 0.95
+
+
+@pytest.mark.skipif(not (REAL / "PiG_Calibration-FlatFoot-Full.c3d").exists(),
+                    reason="shared real trials not present")
+def test_cli_writes_a_subject_the_loader_reads(tmp_path, capsys):
+    out = tmp_path / "subject.toml"
+    rc = main(["calibrate", str(REAL / "PiG_Calibration-FlatFoot-Full.c3d"), "--out", str(out),
+               "--walk-frames", "4", "--mass", "50"])
+    assert rc == 0
+    subject, meta = read_subject(out)
+    assert subject.mass_kg == 50.0 and subject.height_m == pytest.approx(1.505)
+    assert meta["protocol"].startswith("Vicon Plug-in-Gait")
+    assert dict(subject.segment_scales).keys() == set(segments.SCALE_NAMES)
+    assert str(out) in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["calibrate", "missing.c3d", "--out", "s.toml"], "missing.c3d"),
+    (["calibrate", "missing.c3d", "--out", "s.toml", "--frames", "0"], "--frames"),
+])
+def test_cli_bad_input_is_one_line_exit_2(tmp_path, capsys, argv, message):
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
