@@ -1,6 +1,6 @@
 """Batches (issue 27): a folder or a list of files with one damaged file among good ones.
 
-`data inspect`, `audit` and `view` report each unusable file in one line on stderr
+`data inspect`, `audit`, `view`, training's data loading and `evaluate` report each unusable file in one line on stderr
 ("gaitdrake: skipped FILE: reason"), go on with the good ones, end with a summary line and exit
 0; with --strict they exit 2; when no file is usable, one line and exit 2. The damaged files are
 a copy of a real recording with the byte that used to crash the C3D library changed (the shared
@@ -19,10 +19,14 @@ from gaitdrake.cli import main as cli
 from gaitdrake.errors import DataError
 from gaitdrake.io import mocap
 from gaitdrake.io.c3d import write_c3d
+from gaitdrake.io.records import read_metrics
 from gaitdrake.io.trc import write_trc
+from gaitdrake.vae import config as C
+from gaitdrake.vae import run as R
+from gaitdrake.vae import train as T
 from gaitdrake.viz.recording import read_recording
 
-from test_model import make_trials
+from test_model import TINY, make_trials
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "PiG_Motion-FlatFoot-Full.c3d"
 GOOD = ("s0.c3d", "s1.trc")
@@ -198,3 +202,37 @@ def test_training_data_skips_the_damaged_file(train_folder, trials, capsys):
     batch = mocap.read_batch([train_folder])
     assert [t.subject for t in batch.trials] == ["s0", "", "s2", "s3"]  # s1.trc: no subject
     assert_reports_skipped(capsys.readouterr().err, train_folder, 6)
+
+
+def _files_cfg(paths):
+    t = {"batch_size": 2, "lr": 3e-3, "stages": [{"length": 8, "epochs": 1}], "eval_length": 8,
+         "workers": 0, "batches_per_epoch": 2, "val_windows": 2, "test_windows": 2}
+    return C.from_dict({"seed": 3, "model": {"kind": "kinematic", **TINY}, "train": t,
+                        "data": {"source": "files", "paths": [str(p) for p in paths],
+                                 "split": [0.5, 0.25, 0.25], "stride": 6}})
+
+
+def test_training_on_a_folder_with_a_damaged_file(train_folder, tmp_path, capsys):
+    """A run whose data folder holds the damaged files trains on the good ones: its data are
+    those of the good files alone, and a tiny run completes."""
+    cfg = _files_cfg([train_folder])
+    got = R.load_data(cfg)
+    assert_reports_skipped(capsys.readouterr().err, train_folder, 6)
+    good = sorted(f for f in train_folder.iterdir() if f.name not in BAD)
+    ref = R.load_data(_files_cfg(good))
+    assert capsys.readouterr().err == ""
+    for a, b in zip(got, ref):
+        assert [p.subject for p in a] == [p.subject for p in b] and len(a) > 0
+        for pa, pb in zip(a, b):
+            np.testing.assert_array_equal(pa.mask, pb.mask)
+    result = T.train(cfg, tmp_path / "run", progress=False, finalize=False)
+    assert np.isfinite(result["val_rmse_cm"])
+    rows, _ = read_metrics(tmp_path / "run" / "metrics.jsonl")
+    assert sum(r["kind"] == "train" for r in rows) == 2  # batches_per_epoch, one epoch
+    assert "bad.c3d" in capsys.readouterr().err
+    rc, out, err = run(capsys, "evaluate", tmp_path / "run", "--data", train_folder, "--json")
+    assert rc == 0 and json.loads(out)["windows"] > 0
+    assert_reports_skipped(err, train_folder, 6)
+    rc, out, err = run(capsys, "evaluate", tmp_path / "run", "--data", *(train_folder / n for n in BAD))
+    assert rc == 2 and out == "" and err.startswith("gaitdrake: error: none of the 2 inputs")
+    assert len(err.strip().splitlines()) == 1
