@@ -31,8 +31,9 @@ SUBJECTS = {
 }
 
 
-def ik_figures(trial, skeleton=None) -> dict:
-    """IK of `trial` -> {rmse_cm, max_marker_rmse_cm, max_marker, converged_fraction, per marker}."""
+def ik_figures(trial, skeleton=None, fitted=()) -> dict:
+    """IK of `trial` -> {rmse_cm, max_marker_rmse_cm, max_marker, converged_fraction, per marker,
+    held_out_rmse_cm: over the analysed frames not among `fitted` (the calibration's frames)}."""
     skeleton = skeleton or load(subject_of(trial))
     r = trial_ik(trial, skeleton)
     ok = r.analysed
@@ -45,9 +46,12 @@ def ik_figures(trial, skeleton=None) -> dict:
         if e.size:
             per[m] = float(np.sqrt(np.mean(e**2)) * 100)
     worst = max(per, key=per.get)
+    held = np.ones(len(err), bool)
+    held[np.searchsorted(np.flatnonzero(ok), [i for i in fitted if ok[i]])] = False
+    e = err[held][np.isfinite(err[held])]
     return {"rmse_cm": r.marker_rmse_m * 100, "max_marker_rmse_cm": per[worst],
             "max_marker": worst, "converged_fraction": float(r.converged[ok].mean()),
-            "per_marker_rmse_cm": per}
+            "held_out_rmse_cm": float(np.sqrt(np.mean(e**2)) * 100), "per_marker_rmse_cm": per}
 
 
 def run_subject(data: Path, static_name: str, walk_name: str) -> dict:
@@ -57,7 +61,7 @@ def run_subject(data: Path, static_name: str, walk_name: str) -> dict:
         cal = calibrate(static, w)
         out[label] = {"calibration_s": cal.seconds, "fit_rmse_cm": cal.rmse_m * 100,
                       "frames": list(cal.frames), "iterations": cal.iterations,
-                      "scales": cal.scales, **ik_figures(walk, load(cal.subject))}
+                      "scales": cal.scales, **ik_figures(walk, load(cal.subject), cal.walk_frames_used)}
     return out
 
 
@@ -74,7 +78,8 @@ def main() -> int:
             f = r[label]
             print(f"{name:14s} {label:12s} rmse {f['rmse_cm']:5.2f} cm  max marker "
                   f"{f['max_marker_rmse_cm']:5.2f} cm ({f['max_marker']})  converged "
-                  f"{100 * f['converged_fraction']:5.1f} %"
+                  f"{100 * f['converged_fraction']:5.1f} %  held-out rmse "
+                  f"{f['held_out_rmse_cm']:5.2f} cm"
                   + (f"  calibration {f['calibration_s']:.1f} s" if label != "before" else ""))
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))

@@ -102,7 +102,8 @@ def _axis_rotation(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
 class Calibration:
     """A fitted body. scales {SCALE_NAMES: factor}, offsets {marker: [3] m, body frame},
     height_m, mass_kg, protocol (marker set label), rmse_m: marker RMSE over the fitted frames,
-    seconds: solve time, frames: (static, walking) frames used, iterations."""
+    seconds: solve time, frames: (static, walking) frames used, iterations, walk_frames_used:
+    the walking trial's frame indices fitted (to score IK on the others)."""
 
     scales: dict[str, float]
     offsets: dict[str, np.ndarray]
@@ -114,6 +115,7 @@ class Calibration:
     frames: tuple[int, int] = (0, 0)
     iterations: int = 0
     sources: tuple[str, ...] = field(default_factory=tuple)
+    walk_frames_used: tuple[int, ...] = ()
 
     @property
     def subject(self) -> Subject:
@@ -288,11 +290,11 @@ def calibrate(static_trial, walk_trial=None, *, frames: int = 8, walk_frames: in
     target = target[pick_frames(target, frames)]
     s, d, q, rmse, it = _fit(model, target, initial_poses(base, target), np.ones(NS),
                              np.zeros((NM, 3)), weights, max_iterations)
-    n_walk = 0
+    used = np.zeros(0, dtype=int)
     if walk_trial is not None:
         walk = model_targets(walk_trial)
-        walk = walk[pick_frames(walk, walk_frames)]
-        n_walk = walk.shape[0]
+        used = pick_frames(walk, walk_frames)
+        walk = walk[used]
         staged = Calibration(_scale_dict(s), _offset_dict(d), base.height_m, base.mass_kg)
         q_walk = initial_poses(staged.subject, walk, calibrated=True)
         s, d, q, rmse, it2 = _fit(model, np.concatenate([target, walk]),
@@ -301,7 +303,8 @@ def calibrate(static_trial, walk_trial=None, *, frames: int = 8, walk_frames: in
     sources = tuple(t.source for t in (static_trial, walk_trial) if t is not None)
     return Calibration(_scale_dict(s), _offset_dict(d), base.height_m, base.mass_kg,
                        protocol=protocol_of(static_trial), rmse_m=rmse, seconds=time.perf_counter() - t0,
-                       frames=(target.shape[0], n_walk), iterations=it, sources=sources)
+                       frames=(target.shape[0], len(used)), iterations=it, sources=sources,
+                       walk_frames_used=tuple(int(i) for i in used))
 
 
 def _scale_dict(s: np.ndarray) -> dict[str, float]:
