@@ -70,8 +70,14 @@ def read_input(path: Path):
 
 
 def summary(result, trial, cycles: int | None) -> dict:
-    """The track.json content for a TrackResult of `trial`."""
-    from gaitdrake.body.skeleton import GRAVITY, JOINTS
+    """The track.json content for a TrackResult of `trial`.
+
+    markers_tracked: the trial's model markers (only these, where measured, enter the fit);
+    markers_missing: the model's markers the trial lacks; grf_vs_plates (trials with force
+    plates; None without): gaitdrake.track.plates.grf_vs_plates over the tracked frames.
+    """
+    from gaitdrake.body.skeleton import GRAVITY, JOINTS, MARKERS
+    from gaitdrake.track.plates import grf_vs_plates
 
     ro = result.rollout
     weight = ro.mass_kg * GRAVITY
@@ -92,6 +98,13 @@ def summary(result, trial, cycles: int | None) -> dict:
         "peak_vertical_grf_bw": float(fz.max() / weight) if fz.size else 0.0,
         "first_frame": ro.meta.get("first_frame"),
         "last_frame": ro.meta.get("last_frame"),
+        "t0_s": ro.meta.get("t0_s"),
+        "ik_segments_s": [[a * ro.dt, (b - 1) * ro.dt] for a, b in ro.meta.get("segments", [])],
+        "markers_tracked": [n for j, n in enumerate(ro.marker_names) if ro.measured is not None
+                            and np.isfinite(ro.measured[:, j]).all(axis=1).any()],
+        "markers_missing": [m for m in MARKERS if m not in ro.marker_names],
+        "grf_vs_plates": (None if trial.force_plates is None else
+                          grf_vs_plates(ro, trial.force_plates, ro.meta.get("t0_s", 0.0), weight)),
     }
 
 
@@ -150,5 +163,10 @@ def _track(args) -> int:
               f"marker RMSE {info['marker_rmse_cm']:.2f} cm "
               f"(warm start {info['initial_rmse_cm']:.2f} cm), {info['seconds']:.1f} s, "
               f"converged={info['converged']}")
+        g = info["grf_vs_plates"]
+        if g is not None and g["samples"]:
+            print(f"simulated vs plate vertical GRF: RMSE {g['rmse_pct_bw']['z']:.1f} % BW, "
+                  f"r = {g['correlation']['z']}, {g['samples']} samples "
+                  f"({g['unmatched_samples']} with no simulated foot on the plate)")
         print(f"wrote {args.out}/tracked.npz, track.json, tracked.rrd")
     return 0

@@ -170,12 +170,30 @@ def check_markers(p_WM: np.ndarray, mask: np.ndarray, marker_names) -> tuple[np.
 
 # ------------------------------------------------------------------------ initial guess
 
-def ik_states(skeleton: Skeleton, p_WM: np.ndarray, mask: np.ndarray, marker_names) -> np.ndarray:
+def ik_segments(skeleton: Skeleton, p_WM: np.ndarray, mask: np.ndarray,
+                marker_names) -> tuple[np.ndarray, tuple[tuple[int, int], ...]]:
     """Initial guess from gaitdrake.body.ik: p_WM [T, M, 3] (m), mask [T, M] at the physics rate ->
-    x_ik [T, 42] = [q, v] (smoothed IK angles and their generalized velocities)."""
+    (x_ik [T, 42] = [q, v], the smoothed IK angles and their generalized velocities, NaN outside
+    the analysed segments; the segments (start, stop) in frames, stop exclusive)."""
     res = solve_ik(np.where(mask[..., None], p_WM, np.nan), mask, 1.0 / skeleton.dt, skeleton,
                    marker_names=tuple(marker_names))
-    return np.concatenate([res.q, res.v], axis=1)
+    return np.concatenate([res.q, res.v], axis=1), res.segments
+
+
+def ik_states(skeleton: Skeleton, p_WM: np.ndarray, mask: np.ndarray, marker_names) -> np.ndarray:
+    """ik_segments' states x_ik [T, 42] for markers that form one analysed segment; raises
+    DataError naming the segments when the IK leaves any frame unanalysed (a gap: track a range
+    inside one segment, as track_trial does)."""
+    x_ik, segments = ik_segments(skeleton, p_WM, mask, marker_names)
+    if not np.isfinite(x_ik).all():
+        raise DataError(f"track: the markers do not form one analysed IK segment (segments "
+                        f"{_frames_text(segments)} of frames 0-{len(x_ik) - 1}); track a range "
+                        f"inside one")
+    return x_ik
+
+
+def _frames_text(segments) -> str:
+    return ", ".join(f"{a}-{b - 1}" for a, b in segments) or "none"
 
 
 # ------------------------------------------------------------------------------ the shooting
@@ -283,6 +301,10 @@ def track_shooting(physics, p_WM: np.ndarray, mask: np.ndarray, marker_names,
     idx = torch.from_numpy(np.array([MARKERS.index(n) for n in marker_names]))
     if x_ik is None:
         x_ik = ik_states(physics.skeleton, meas, mask, marker_names)
+    elif (np.shape(x_ik) != (meas.shape[0], physics.skeleton.layout.nx)
+          or not np.isfinite(x_ik).all()):
+        raise DataError(f"track: the IK states must be finite, of shape ({meas.shape[0]}, "
+                        f"{physics.skeleton.layout.nx}); got {np.shape(x_ik)}")
     T = meas.shape[0] - 1
     n = T - skip if keep is None else min(keep, T - skip)
     if n < 1 or skip < 0:  # before any optimisation, not after it
@@ -371,13 +393,18 @@ def track_markers(p_WM: np.ndarray, mask: np.ndarray, marker_names, *, physics=N
 
 def track_trial(trial: Trial, *, physics=None, config: TrackConfig = TrackConfig(),
                 cycles: int | None = None, progress: bool = False) -> TrackResult:
-    """Track a measured Trial: resample to the physics time step, keep the first `cycles` gait
-    cycles (all frames when None; up to `config.lead_in` frames before and `config.overlap`
-    after them are tracked as lead-in and look-ahead but neither returned nor scored), and fit.
+    """Track a measured Trial: resample to the physics time step, solve the IK over the whole
+    trial (gaitdrake.body.ik: analysed segments between long marker gaps), keep the first
+    `cycles` gait cycles that lie inside one analysed segment (the longest segment when cycles is
+    None; up to `config.lead_in` frames before and `config.overlap` after them, within the
+    segment, are tracked as lead-in and look-ahead but neither returned nor scored), and fit.
+    Only the trial's own markers, where measured (trial.mask), enter the fit.
 
     physics: a gaitdrake.physics.bridge.Physics for the trial's subject (built from trial.height_m /
     trial.mass_kg, or the reference subject, when None); progress: show a progress bar. The
-    result's rollout.meta records the frame range used.
+    result's rollout.meta records the frame range used ("first_frame", "last_frame", at the
+    physics rate, and "t0_s", the time of the first returned frame), "segments" (the IK's, in
+    physics-rate frames) and "source". Raises DataError (one line) when no cycle fits in a segment.
     """
     if trial.num_frames == 0:
         raise DataError(f"{trial.source or 'trial'}: no frames")
@@ -388,18 +415,22 @@ def track_trial(trial: Trial, *, physics=None, config: TrackConfig = TrackConfig
         dt = physics.skeleton.dt
         if abs(trial.rate_hz * dt - 1.0) > 1e-9:
             trial = resample(trial, dt)
-        first, last = 0, trial.num_frames - 1
+        x_ik, segments = ik_segments(physics.skeleton, trial.p_WM, trial.mask, trial.marker_names)
         if cycles is not None:
-            first, last = cycle_frames(trial, cycles)
-        # frames around the cycles, when there are any, give the first window a lead-in and the
-        # last one its look-ahead; neither is returned nor scored
-        start = max(0, first - config.lead_in)
-        end = min(trial.num_frames - 1, last + config.overlap)
+            (first, last), (seg_a, seg_b) = cycle_frames(trial, cycles, segments)
+        else:
+            seg_a, seg_b = max(segments, key=lambda ab: ab[1] - ab[0])
+            first, last = seg_a, seg_b - 1
+        # frames around the cycles, when the segment has them, give the first window a lead-in
+        # and the last one its look-ahead; neither is returned nor scored
+        start = max(seg_a, first - config.lead_in)
+        end = min(seg_b - 1, last + config.overlap)
         sl = slice(start, end + 1)
         result = track_markers(trial.p_WM[sl], trial.mask[sl], trial.marker_names,
-                               physics=physics, config=config, keep=last - first,
+                               physics=physics, config=config, x_ik=x_ik[sl], keep=last - first,
                                skip=first - start, progress=progress)
-        result.rollout.meta.update({"first_frame": first, "last_frame": last,
+        result.rollout.meta.update({"first_frame": first, "last_frame": last, "t0_s": first * dt,
+                                    "segments": [list(ab) for ab in segments],
                                     "source": trial.source})
         return result
     finally:
@@ -407,21 +438,59 @@ def track_trial(trial: Trial, *, physics=None, config: TrackConfig = TrackConfig
             physics.close()
 
 
-def cycle_frames(trial: Trial, cycles: int) -> tuple[int, int]:
-    """First and last frame spanning the first `cycles` gait cycles of `trial`.
+def _stride_runs(trial: Trial, cycles: int) -> list[tuple[int, int]]:
+    """Every run of `cycles` consecutive strides of one foot (detect_cycles) as (first, last)
+    frames, sorted by start (the earliest first, its side the one that strikes first on a tie)."""
+    found = detect_cycles(trial)
+    runs = []
+    for side in dict.fromkeys(c.side for c in found):
+        same = [c for c in found if c.side == side]
+        for i in range(len(same) - cycles + 1):
+            first = int(math.floor(same[i].start_s * trial.rate_hz + 1e-9))
+            last = int(math.ceil(same[i + cycles - 1].end_s * trial.rate_hz - 1e-9))
+            runs.append((max(0, first), min(trial.num_frames - 1, last)))
+    return sorted(runs, key=lambda fl: fl[0])
 
-    A gait cycle is a stride of gaitdrake.data.cycles.detect_cycles; consecutive strides of the side
-    that strikes first are taken, so N cycles are N back-to-back strides of one foot. Raises
-    DataError when the trial has fewer.
+
+def _plate_loaded_frames(trial: Trial) -> np.ndarray:
+    """[T] bool: frames of `trial` at which some force plate is loaded (all False without plates)."""
+    fp = trial.force_plates
+    if fp is None or fp.grf.size == 0:
+        return np.zeros(trial.num_frames, dtype=bool)
+    idx = np.rint(trial.times() * fp.rate_hz).astype(int)
+    inside = idx < fp.grf.shape[1]
+    out = np.zeros(trial.num_frames, dtype=bool)
+    out[inside] = fp.loaded[:, idx[inside]].any(axis=0)
+    return out
+
+
+def cycle_frames(trial: Trial, cycles: int, segments=None) -> tuple:
+    """The first `cycles` back-to-back gait cycles of `trial` that lie inside one analysed
+    segment.
+
+    A gait cycle is a stride of gaitdrake.data.cycles.detect_cycles; N cycles are N consecutive
+    strides of one foot. Of the runs that fit in a segment, the one with the most frames on a
+    loaded force plate is taken (trial.force_plates; the earliest on a tie, so the first run
+    without plates). segments: the IK's analysed (start, stop) frame ranges, stop exclusive
+    (None: the whole trial is one).
+    Returns ((first, last) frames, (start, stop) of the segment holding them). Raises DataError
+    when the trial has fewer strides, or none of its runs fits inside one segment.
     """
     if cycles < 1:
         raise DataError(f"track: the number of cycles must be >= 1, got {cycles}")
-    found = detect_cycles(trial)
-    side = found[0].side if found else None
-    same = [c for c in found if c.side == side]
-    if len(same) < cycles:
-        raise DataError(f"{trial.source or 'trial'}: asked for {cycles} gait cycle(s), found "
-                        f"{len(same)} complete stride(s) of one foot")
-    first = int(math.floor(same[0].start_s * trial.rate_hz + 1e-9))
-    last = int(math.ceil(same[cycles - 1].end_s * trial.rate_hz - 1e-9))
-    return max(0, first), min(trial.num_frames - 1, last)
+    name = trial.source or "trial"
+    runs = _stride_runs(trial, cycles)
+    if not runs:
+        n = max((sum(c.side == s for c in detect_cycles(trial)) for s in "lr"), default=0)
+        raise DataError(f"{name}: asked for {cycles} gait cycle(s), found {n} complete "
+                        f"stride(s) of one foot")
+    segments = ((0, trial.num_frames),) if segments is None else tuple(segments)
+    fits = [((first, last), (a, b)) for first, last in runs for a, b in segments
+            if a <= first and last < b]
+    if fits:
+        on_plates = _plate_loaded_frames(trial)
+        return max(fits, key=lambda f: on_plates[f[0][0]:f[0][1] + 1].sum())  # first of the max
+    dt = 1.0 / trial.rate_hz
+    raise DataError(f"{name}: no run of {cycles} gait cycle(s) lies inside one analysed IK "
+                    f"segment (segments {', '.join(f'{a * dt:.2f}-{(b - 1) * dt:.2f} s' for a, b in segments)};"
+                    f" cycles start at {', '.join(f'{f * dt:.2f}' for f, _ in runs)} s)")
