@@ -99,7 +99,7 @@ def test_calibrated_plant_keeps_the_subject_mass():
 def test_recovers_known_scales_and_offsets():
     truth = true_body()
     sk = load(truth.subject)
-    cal = calibrate(trial_of(sk, poses(sk, 8)), frames=8)
+    cal = calibrate(trial_of(sk, poses(sk, 8)), frames=8, floor=False)
     for name, s in truth.scales.items():
         assert cal.scales[name] == pytest.approx(s, rel=0.02), name
     err_mm = {m: 1000 * np.abs(cal.offsets[m] - truth.offsets[m]).max() for m in MARKERS}
@@ -142,6 +142,7 @@ def test_real_pig_static_calibration_lowers_walking_ik_error():
     assert before > 0.04  # the height-scaled model: 4.47 cm
     assert after.marker_rmse_m < 0.5 * before  # calibrated on the static trial: 0.87 cm
     assert after.converged[after.analysed].mean() > 0.95
+    assert cal.floor_rms_m < 0.005  # the standing feet's contact spheres on the floor
 
 
 @pytest.mark.skipif(not (REAL / "PiG_Calibration-FlatFoot-Full.c3d").exists(),

@@ -3,7 +3,10 @@
 
 Unknowns: θ = [s (9, `segments.SCALE_NAMES`), d (20 × 3 marker offsets, m, body frame),
 q_f (21 per frame)]. Cost (bounded nonlinear least squares)
-    (1/F) Σ_f Σ_m ‖p_m(q_f; s, d) − p̂_fm‖²  +  λ_d Σ_m ‖d_m‖²  +  λ_s Σ_k (s_k − 1)²
+    (1/F) Σ_f Σ_m ‖p_m(q_f; s, d) − p̂_fm‖²  +  (w_floor/F) Σ_{f standing} Σ_c z_c(q_f; s)²
+      +  λ_d Σ_m ‖d_m‖²  +  λ_s Σ_k (s_k − 1)²
+where z_c is the height of the lowest point of foot contact sphere c (8 spheres): the static
+frames stand on both feet, so the scaled feet are put on the floor (z = 0).
 s.t.  SCALE_BOUNDS on s, |d| ≤ MAX_OFFSET_M, joint limits on q. The offsets are regularised toward
 the protocol's nominal placement (d = 0) and the scales toward the height-scaled model (s = 1).
 Solved by Levenberg-Marquardt: each step a box-constrained QP in Δθ through Drake's
@@ -54,6 +57,8 @@ class TreeModel:
         self.marker_body = [f.body().name() for f in sk.marker_frames]
         self.marker_nominal = np.stack([f.GetFixedPoseInBodyFrame().translation()
                                         for f in sk.marker_frames])
+        self.spheres = [(plant.get_body(f.body_index).name(), f.p_BS, f.radius)
+                        for f in sk.foot_spheres]
 
     def body_poses(self, q: np.ndarray, scales: np.ndarray):
         """q [F, 21], scales [9] -> ({body: R_WB [F, 3, 3]}, {body: p_WB [F, 3]})."""
@@ -79,6 +84,19 @@ class TreeModel:
             Rm[:, m] = R[body]
         return p, Rm
 
+    def points(self, q: np.ndarray, scales: np.ndarray, offsets: np.ndarray):
+        """As `markers`, with the lowest points of the 8 foot contact spheres (centre minus
+        radius along world z) appended: (p [F, 28, 3], R_WB of the 20 markers [F, 20, 3, 3])."""
+        p, Rm = self.markers(q, scales, offsets)
+        R, o = self.body_poses(q, scales)
+        s = dict(zip(segments.SCALE_NAMES, scales))
+        low = np.empty((q.shape[0], len(self.spheres), 3))
+        for i, (body, p_BS, radius) in enumerate(self.spheres):
+            k = segments.axis_scales(body, s)
+            low[:, i] = o[body] + R[body] @ (k * p_BS)
+            low[:, i, 2] -= radius * float(np.cbrt(np.prod(k)))
+        return np.concatenate([p, low], axis=1), Rm
+
 
 def _rpy_matrix(rpy: np.ndarray) -> np.ndarray:
     """[F, 3] roll, pitch, yaw -> [F, 3, 3] Rz(yaw) Ry(pitch) Rx(roll) (Drake's RollPitchYaw)."""
@@ -103,7 +121,8 @@ class Calibration:
     """A fitted body. scales {SCALE_NAMES: factor}, offsets {marker: [3] m, body frame},
     height_m, mass_kg, protocol (marker set label), rmse_m: marker RMSE over the fitted frames,
     seconds: solve time, frames: (static, walking) frames used, iterations, walk_frames_used:
-    the walking trial's frame indices fitted (to score IK on the others)."""
+    the walking trial's frame indices fitted (to score IK on the others), floor_rms_m: RMS
+    height of the foot spheres' lowest points over the standing frames (m)."""
 
     scales: dict[str, float]
     offsets: dict[str, np.ndarray]
@@ -116,6 +135,7 @@ class Calibration:
     iterations: int = 0
     sources: tuple[str, ...] = field(default_factory=tuple)
     walk_frames_used: tuple[int, ...] = ()
+    floor_rms_m: float = float("nan")
 
     @property
     def subject(self) -> Subject:
@@ -164,11 +184,17 @@ def initial_poses(subject: Subject, target: np.ndarray, calibrated: bool = False
 
 class BodyFit:
     """The bounded least-squares problem of the module docstring over target [F, 20, 3] (NaN =
-    unseen), solved from q0 [F, 21], scales0 [9], offsets0 [20, 3]."""
+    unseen), solved from q0 [F, 21], scales0 [9], offsets0 [20, 3]. on_floor [F] bool: frames
+    standing on both feet, whose 8 foot spheres' lowest points are drawn to the floor (z = 0)
+    with floor_weight per sphere (relative to one marker coordinate)."""
 
     def __init__(self, model: TreeModel, target: np.ndarray, *, offset_weight: float,
-                 scale_weight: float):
+                 scale_weight: float, on_floor: np.ndarray | None = None,
+                 floor_weight: float = 1.0):
         self.model, self.target = model, target
+        self.on_floor = (np.zeros(target.shape[0], bool) if on_floor is None
+                         else np.asarray(on_floor, bool))
+        self.w_floor = np.sqrt(floor_weight)
         self.F = target.shape[0]
         self.seen = np.isfinite(target).all(axis=2)  # [F, 20]
         self.lam_d, self.lam_s = offset_weight, scale_weight
@@ -194,35 +220,38 @@ class BodyFit:
 
     def residuals(self, x: np.ndarray) -> np.ndarray:
         s, d, q = self.split(x)
-        p, _ = self.model.markers(q, s, d)
-        r_data = ((p - self.target)[self.seen] / np.sqrt(self.F)).ravel()
-        return np.concatenate([r_data, np.sqrt(self.lam_d) * d.ravel(),
+        p, _ = self.model.points(q, s, d)
+        r_data = ((p[:, :NM] - self.target)[self.seen] / np.sqrt(self.F)).ravel()
+        r_floor = self.w_floor * p[self.on_floor, NM:, 2].ravel() / np.sqrt(self.F)
+        return np.concatenate([r_data, r_floor, np.sqrt(self.lam_d) * d.ravel(),
                                np.sqrt(self.lam_s) * (s - 1.0)])
 
     def jacobian(self, x: np.ndarray) -> np.ndarray:
         """[rows of `residuals`, n] (central differences in s and q, exact in d)."""
         s, d, q = self.split(x)
-        full = np.zeros((self.F, NM, 3, self.n))
+        full = np.zeros((self.F, NM + len(self.model.spheres), 3, self.n))
         _, Rm = self.model.markers(q, s, d)
         for m in range(NM):
             full[:, m, :, NS + 3 * m:NS + 3 * m + 3] = Rm[:, m]
         for k in range(NS):
             e = np.zeros(NS)
             e[k] = _FD_STEP
-            full[..., k] = (self.model.markers(q, s + e, d)[0]
-                            - self.model.markers(q, s - e, d)[0]) / (2 * _FD_STEP)
+            full[..., k] = (self.model.points(q, s + e, d)[0]
+                            - self.model.points(q, s - e, d)[0]) / (2 * _FD_STEP)
         cols = NS + 3 * NM + np.arange(self.F) * self.nq
         for i in range(self.nq):
             dq = np.zeros_like(q)
             dq[:, i] = _FD_STEP
-            dp = (self.model.markers(q + dq, s, d)[0]
-                  - self.model.markers(q - dq, s, d)[0]) / (2 * _FD_STEP)
+            dp = (self.model.points(q + dq, s, d)[0]
+                  - self.model.points(q - dq, s, d)[0]) / (2 * _FD_STEP)
             full[np.arange(self.F), :, :, cols + i] = dp
-        J_data = full[self.seen].reshape(-1, self.n) / np.sqrt(self.F)
+        J_data = full[:, :NM][self.seen].reshape(-1, self.n) / np.sqrt(self.F)
+        J_floor = (self.w_floor * full[self.on_floor, NM:, 2].reshape(-1, self.n)
+                   / np.sqrt(self.F))
         J_reg = np.zeros((3 * NM + NS, self.n))
         J_reg[:3 * NM, NS:NS + 3 * NM] = np.sqrt(self.lam_d) * np.eye(3 * NM)
         J_reg[3 * NM:, :NS] = np.sqrt(self.lam_s) * np.eye(NS)
-        return np.vstack([J_data, J_reg])
+        return np.vstack([J_data, J_floor, J_reg])
 
     def step(self, x: np.ndarray, r: np.ndarray, J: np.ndarray, mu: float, trust: float):
         """One damped Gauss-Newton step within the bounds and the trust box; None on failure."""
@@ -259,6 +288,15 @@ class BodyFit:
                     break
         return x, it
 
+    def floor_rms(self, x: np.ndarray) -> float:
+        """RMS height (m) of the foot spheres' lowest points over the standing frames (NaN
+        without any)."""
+        if not self.on_floor.any():
+            return float("nan")
+        s, d, q = self.split(x)
+        z = self.model.points(q[self.on_floor], s, d)[0][:, NM:, 2]
+        return float(np.sqrt(np.mean(z**2)))
+
     def rmse(self, x: np.ndarray) -> float:
         """Marker RMSE (m) over the visible markers of every frame at θ = x."""
         s, d, q = self.split(x)
@@ -266,30 +304,34 @@ class BodyFit:
         return float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
 
 
-def _fit(model, target, q0, s0, d0, weights, max_iterations):
-    fit = BodyFit(model, target, offset_weight=weights[0], scale_weight=weights[1])
+def _fit(model, target, q0, s0, d0, weights, max_iterations, on_floor=None):
+    fit = BodyFit(model, target, offset_weight=weights[0], scale_weight=weights[1],
+                  on_floor=on_floor, floor_weight=weights[2])
     x, it = fit.solve(np.concatenate([s0, d0.ravel(), q0.ravel()]), max_iterations)
     s, d, q = fit.split(x)
-    return s, d, q, fit.rmse(x), it
+    return s, d, q, (fit.rmse(x), fit.floor_rms(x)), it
 
 
 def calibrate(static_trial, walk_trial=None, *, frames: int = 8, walk_frames: int = 24,
               height_m: float | None = None, mass_kg: float | None = None,
-              offset_weight: float = 1e-2, scale_weight: float = 1e-4,
-              max_iterations: int = 60) -> Calibration:
+              offset_weight: float = 1e-2, scale_weight: float = 1e-4, floor: bool = True,
+              floor_weight: float = 1.0, max_iterations: int = 60) -> Calibration:
     """Fit the body of `static_trial`'s subject (a Trial) over `frames` static frames, then, with
     `walk_trial`, refine body and poses together over those frames plus `walk_frames` frames of
     the walk. height_m / mass_kg override the trial's (reference values when neither knows).
-    offset_weight λ_d, scale_weight λ_s: see the module docstring."""
+    offset_weight λ_d, scale_weight λ_s: see the module docstring. floor: the static frames
+    stand on both feet, so every foot sphere's lowest point is drawn to the floor z = 0 with
+    floor_weight (False for a `static_trial` that is not a standing trial)."""
     t0 = time.perf_counter()
     base = subject_of(static_trial)
     base = Subject(height_m or base.height_m, mass_kg or base.mass_kg)
     model = TreeModel(base)
-    weights = (offset_weight, scale_weight)
+    weights = (offset_weight, scale_weight, floor_weight)
     target = model_targets(static_trial)
     target = target[pick_frames(target, frames)]
-    s, d, q, rmse, it = _fit(model, target, initial_poses(base, target), np.ones(NS),
-                             np.zeros((NM, 3)), weights, max_iterations)
+    on_floor = np.full(target.shape[0], floor)
+    s, d, q, (rmse, floor_rms), it = _fit(model, target, initial_poses(base, target), np.ones(NS),
+                             np.zeros((NM, 3)), weights, max_iterations, on_floor)
     used = np.zeros(0, dtype=int)
     if walk_trial is not None:
         walk = model_targets(walk_trial)
@@ -297,12 +339,13 @@ def calibrate(static_trial, walk_trial=None, *, frames: int = 8, walk_frames: in
         walk = walk[used]
         staged = Calibration(_scale_dict(s), _offset_dict(d), base.height_m, base.mass_kg)
         q_walk = initial_poses(staged.subject, walk, calibrated=True)
-        s, d, q, rmse, it2 = _fit(model, np.concatenate([target, walk]),
-                                  np.concatenate([q, q_walk]), s, d, weights, max_iterations)
+        s, d, q, (rmse, floor_rms), it2 = _fit(model, np.concatenate([target, walk]),
+                                  np.concatenate([q, q_walk]), s, d, weights, max_iterations,
+                                  np.concatenate([on_floor, np.zeros(len(used), bool)]))
         it += it2
     sources = tuple(t.source for t in (static_trial, walk_trial) if t is not None)
     return Calibration(_scale_dict(s), _offset_dict(d), base.height_m, base.mass_kg,
-                       protocol=protocol_of(static_trial), rmse_m=rmse, seconds=time.perf_counter() - t0,
+                       protocol=protocol_of(static_trial), rmse_m=rmse, floor_rms_m=floor_rms, seconds=time.perf_counter() - t0,
                        frames=(target.shape[0], len(used)), iterations=it, sources=sources,
                        walk_frames_used=tuple(int(i) for i in used))
 

@@ -42,7 +42,8 @@ def _run(args) -> int:
         cal = calibrate(read_trial(args.static, mapping=args.mapping), walk, frames=args.frames,
                         walk_frames=args.walk_frames, height_m=args.height, mass_kg=args.mass)
     else:
-        cal = calibrate(walk, frames=args.walk_frames, height_m=args.height, mass_kg=args.mass)
+        cal = calibrate(walk, frames=args.walk_frames, height_m=args.height, mass_kg=args.mass,
+                        floor=False)
     write_subject(args.out, cal.subject, cal.protocol, cal.sources)
     if args.json:
         print(json.dumps({"out": str(args.out), "height_m": cal.height_m, "mass_kg": cal.mass_kg,
