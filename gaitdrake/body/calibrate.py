@@ -5,9 +5,9 @@ Unknowns: θ = [s (9, `segments.SCALE_NAMES`), d (20 × 3 marker offsets, m, bod
 q_f (21 per frame)]. Cost (bounded nonlinear least squares)
     (1/F) Σ_f Σ_m ‖p_m(q_f; s, d) − p̂_fm‖²  +  (w_floor/F) Σ_{f standing} Σ_c z_c(q_f; s)²
       +  λ_d Σ_m ‖d_m‖²  +  λ_s Σ_k (s_k − 1)²
-where z_c is the height of the lowest point of foot contact sphere c (8 spheres): the static
-frames stand on both feet, so the scaled feet are put on the floor (z = 0).
-s.t.  SCALE_BOUNDS on s, |d| ≤ MAX_OFFSET_M, joint limits on q. The offsets are regularised toward
+s.t.  SCALE_BOUNDS on s, |d| ≤ MAX_OFFSET_M, joint limits on q, where z_c is the height of the
+lowest point of foot contact sphere c (8 spheres): the static frames stand on both feet, so the
+scaled feet are put on the floor (z = 0). The offsets are regularised toward
 the protocol's nominal placement (d = 0) and the scales toward the height-scaled model (s = 1).
 Solved by Levenberg-Marquardt: each step a box-constrained QP in Δθ through Drake's
 MathematicalProgram (Clarabel). The marker model is a vectorised forward kinematics of the
@@ -24,7 +24,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydrake.math import RollPitchYaw
 from pydrake.solvers import ClarabelSolver, MathematicalProgram
 
 from gaitdrake.body import segments
