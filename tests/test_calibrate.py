@@ -96,15 +96,23 @@ def test_calibrated_plant_keeps_the_subject_mass():
                                   * k**3 / pelvis_volume, rel=1e-9)
 
 
-def test_recovers_known_scales_and_offsets():
+@pytest.mark.parametrize("offset_weight, scale_weight", [(1e-2, 1e-4), (1e-4, 1e-6)])
+def test_recovers_known_scales_and_offsets(offset_weight, scale_weight):
+    """At the default regularisation (biased toward the nominal body: errors up to 1.5 % and
+    1.9 mm here) and at a weak one (noise-free data needs no more)."""
     truth = true_body()
     sk = load(truth.subject)
-    cal = calibrate(trial_of(sk, poses(sk, 8)), frames=8, floor=False)
+    cal = calibrate(trial_of(sk, poses(sk, 8)), frames=8, floor=False,
+                    offset_weight=offset_weight, scale_weight=scale_weight)
     for name, s in truth.scales.items():
         assert cal.scales[name] == pytest.approx(s, rel=0.02), name
     err_mm = {m: 1000 * np.abs(cal.offsets[m] - truth.offsets[m]).max() for m in MARKERS}
     assert max(err_mm.values()) < 2.0, err_mm
     assert cal.rmse_m < 1e-3
+    if offset_weight < 1e-3:  # the parts the markers observe, to a quarter of the tolerance
+        assert max(err_mm[m] for m in OBSERVED_MARKERS) < 0.5
+        for name in ("pelvis_width", "pelvis_height", "thigh_l", "thigh_r", "shank_l", "shank_r"):
+            assert cal.scales[name] == pytest.approx(truth.scales[name], rel=0.005), name
 
 
 def test_subject_toml_round_trip(tmp_path):
