@@ -67,7 +67,7 @@ def run_subject(data: Path, static_name: str, walk_name: str) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", type=Path, default=Path("/work/shared/data/real"))
+    ap.add_argument("--data", type=Path, default=Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "real")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     results = {"machine": platform.processor() or platform.machine(), "subjects": {}}

@@ -27,8 +27,9 @@ from gaitdrake.vae import train as T
 from gaitdrake.viz.recording import read_recording
 
 from test_model import TINY, make_trials
+from real_data import REAL as REAL_DATA
 
-REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "PiG_Motion-FlatFoot-Full.c3d"
+REAL = REAL_DATA / "PiG_Motion-FlatFoot-Full.c3d"
 GOOD = ("s0.c3d", "s1.trc")
 BAD = ("bad.c3d", "trunc.c3d")
 
@@ -236,3 +237,5 @@ def test_training_on_a_folder_with_a_damaged_file(train_folder, tmp_path, capsys
     rc, out, err = run(capsys, "evaluate", tmp_path / "run", "--data", *(train_folder / n for n in BAD))
     assert rc == 2 and out == "" and err.startswith("gaitdrake: error: none of the 2 inputs")
     assert len(err.strip().splitlines()) == 1
+    rc, out, err = run(capsys, "evaluate", tmp_path / "run", "--data", train_folder, "--strict")
+    assert rc == 2 and out == "" and "bad.c3d" in err

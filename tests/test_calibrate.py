@@ -2,7 +2,8 @@
 built from a calibrated Subject; a synthetic subject with known segment scales and marker offsets
 is recovered; subject.toml round-trips and rejects bad files; on the real Plug-in-Gait subject,
 calibrating on the static trial lowers the IK marker error of the walking trial."""
-from pathlib import Path
+
+import json
 
 import numpy as np
 import pytest
@@ -17,7 +18,7 @@ from gaitdrake.errors import DataError
 from gaitdrake.io.mocap import read_trial
 from gaitdrake.io.records import Trial
 
-REAL = Path("/work/shared/data/real")
+from real_data import REAL
 BASE = Subject(1.6, 60.0)
 # Segments with child joints (their scales move joint centres the markers see) and the markers on
 # them; the foot and trunk have no child joint, so their scale and their markers' offsets are
@@ -165,6 +166,23 @@ def test_cli_writes_a_subject_the_loader_reads(tmp_path, capsys):
     assert meta["protocol"].startswith("Vicon Plug-in-Gait")
     assert dict(subject.segment_scales).keys() == set(segments.SCALE_NAMES)
     assert str(out) in capsys.readouterr().out
+
+
+@pytest.mark.skipif(not (REAL / "PiG_Motion-FlatFoot-Full.c3d").exists(),
+                    reason="shared real trials not present")
+def test_audit_on_the_calibrated_subject(tmp_path, capsys):
+    """`gaitdrake audit --subject` uses the calibrated body: the walk's IK error falls from the
+    height-and-mass skeleton's (~4.5 cm) to the calibrated one's (~0.8 cm, benchmarks/calibrate.py)."""
+    out = tmp_path / "subject.toml"
+    assert main(["calibrate", str(REAL / "PiG_Motion-FlatFoot-Full.c3d"), "--static",
+                 str(REAL / "PiG_Calibration-FlatFoot-Full.c3d"), "--walk-frames", "4",
+                 "--out", str(out)]) == 0
+    capsys.readouterr()
+    rmse = {}
+    for how, extra in (("generic", []), ("calibrated", ["--subject", str(out)])):
+        main(["audit", str(REAL / "PiG_Motion-FlatFoot-Full.c3d"), "--json", *extra])
+        rmse[how] = json.loads(capsys.readouterr().out)[0]["ik_marker_rmse_cm"]
+    assert rmse["generic"] > 3.5 and rmse["calibrated"] < 0.5 * rmse["generic"]
 
 
 @pytest.mark.parametrize("argv, message", [

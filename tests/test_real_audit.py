@@ -18,7 +18,6 @@ Each file's audit is checked against figures a biomechanist can verify by hand:
 import contextlib
 import io
 import json
-import os
 from dataclasses import replace
 from functools import lru_cache
 from pathlib import Path
@@ -31,8 +30,7 @@ from gaitdrake.io.c3d import write_c3d
 from gaitdrake.io.mocap import read_trial
 from gaitdrake.viz.recording import read_recording
 
-REPO = Path(__file__).resolve().parent.parent
-REAL = Path(os.environ.get("GAITDRAKE_REAL_DATA", REPO.parent / "shared" / "data" / "real"))
+from real_data import REAL
 if not REAL.is_dir():
     pytest.skip(f"no real recordings at {REAL} (set GAITDRAKE_REAL_DATA to the folder of "
                 "../shared/data/real)", allow_module_level=True)

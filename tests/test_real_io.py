@@ -10,9 +10,7 @@ both feet of a standing subject carry one body weight.
 from __future__ import annotations
 
 import json
-import os
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,8 +19,8 @@ from gaitdrake.cli import main as cli
 from gaitdrake.io import mocap
 from gaitdrake.io.trc import read_trc
 
-ROOT = Path(__file__).resolve().parent.parent
-REAL = Path(os.environ.get("GAITDRAKE_REAL_DATA", ROOT.parent / "shared" / "data" / "real"))
+from real_data import REAL
+
 FILES = sorted(f.name for f in REAL.glob("*") if f.suffix.lower() in (".c3d", ".trc")) \
     if REAL.is_dir() else []
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,7 +21,8 @@ from gaitdrake.io.records import ForcePlates, Rollout, Trial
 from gaitdrake.track.plates import grf_vs_plates
 from gaitdrake.track.shooting import TrackConfig, cycle_frames, track_trial
 
-REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+from real_data import REAL
+
 PIG = REAL / "PiG_Motion-FlatFoot-Full.c3d"
 ISB = REAL / "2014001_C5_01.c3d"
 pytestmark = pytest.mark.skipif(not (PIG.is_file() and ISB.is_file()),

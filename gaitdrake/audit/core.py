@@ -649,9 +649,11 @@ def audit_trial(trial, *, mu: float = 0.8, name: str | None = None, skeleton=Non
                        rate_hz=trial.rate_hz, mass_kg=sk.mass_kg, events=tuple(trial.events))
 
 
-def audit_path(path, *, mu: float = 0.8, **read_options) -> AuditResult:
-    """Audit a file: `.npz` (our Rollout) or `.c3d`/`.trc` (marker trial, read by
-    `gaitdrake.io.mocap.read_trial` with `read_options`, e.g. mapping=FILE.toml)."""
+def audit_path(path, *, mu: float = 0.8, skeleton=None, **read_options) -> AuditResult:
+    """Audit a file: `.npz` (our Rollout, on the skeleton it was simulated with) or `.c3d`/`.trc`
+    (marker trial, read by `gaitdrake.io.mocap.read_trial` with `read_options`, e.g.
+    mapping=FILE.toml; on `skeleton`, e.g. a calibrated subject's, else scaled by the trial's
+    height and mass)."""
     path = Path(path)
     if not path.exists():
         raise DataError(f"{path}: no such file")
@@ -659,5 +661,6 @@ def audit_path(path, *, mu: float = 0.8, **read_options) -> AuditResult:
     if suffix == ".npz":
         return audit_rollout(Rollout.load(path), mu=mu, name=path.name)
     if suffix in (".c3d", ".trc"):
-        return audit_trial(read_trial(path, **read_options), mu=mu, name=path.name)
+        return audit_trial(read_trial(path, **read_options), mu=mu, name=path.name,
+                           skeleton=skeleton)
     raise DataError(f"{path}: unsupported file type {suffix!r} (expected .npz, .c3d or .trc)")

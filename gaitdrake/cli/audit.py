@@ -28,6 +28,9 @@ def register(sub) -> None:
     p.add_argument("--mu", type=float, default=0.8, help="friction coefficient (default 0.8)")
     p.add_argument("--mapping", type=Path, metavar="FILE.toml",
                    help="marker trials: TOML marker mapping (default: the protocol recognised)")
+    p.add_argument("--subject", type=Path, metavar="subject.toml",
+                   help="marker trials: the calibrated body written by `gaitdrake calibrate` "
+                        "(default: the skeleton scaled by the trial's height and mass)")
     p.add_argument("--strict", action="store_true",
                    help="for CI: exit 2 when any file is unusable, 1 when any gait's overall "
                         "verdict is fail")
@@ -70,16 +73,19 @@ def _trial_line(m: dict) -> str:
 def _run(args) -> int:
     from gaitdrake.audit.core import audit_path
     from gaitdrake.audit.report import write_report
+    from gaitdrake.body.skeleton import load
+    from gaitdrake.body.subject import read_subject
     from gaitdrake.io.mocap import BATCH_ERRORS, check_usable, expand, finish_batch, reason_of
 
     if not args.mu > 0:
         raise ValueError(f"--mu must be positive, got {args.mu}")
     read = {"mapping": args.mapping} if args.mapping is not None else {}
+    skeleton = load(read_subject(args.subject)[0]) if args.subject is not None else None
     skipped: list = []
     results = []
     for p in expand(args.paths, AUDITED, skipped):
         try:
-            results.append(audit_path(p, mu=args.mu, **read))
+            results.append(audit_path(p, mu=args.mu, skeleton=skeleton, **read))
         except BATCH_ERRORS as e:
             skipped.append((str(p), reason_of(e, p)))
     check_usable(skipped, len(results) + len(skipped))

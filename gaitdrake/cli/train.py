@@ -60,6 +60,7 @@ def register(sub) -> None:
                      help="each whole trial, first to last frame, as one window")
     e.add_argument("--stride-s", type=float, metavar="S",
                    help="seconds between window starts (default: the window length)")
+    e.add_argument("--strict", action="store_true", help="exit 2 when any data file is unusable")
     e.add_argument("--json", action="store_true", help="print JSON (keys below)")
     e.add_argument("--out", type=Path, help="also write the JSON result here")
     e.set_defaults(func=_evaluate)
@@ -106,7 +107,7 @@ def _evaluate(args) -> int:
     from gaitdrake.vae.evaluate import evaluate_run  # heavy: when the command runs
 
     res = evaluate_run(args.run_dir, args.data, window_s=args.window_s, stride_s=args.stride_s,
-                       whole=args.whole)
+                       whole=args.whole, strict=args.strict)
     if args.out:
         args.out.write_text(json.dumps(res, indent=2))
     if args.json:

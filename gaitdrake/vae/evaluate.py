@@ -303,21 +303,22 @@ def plot_markers(path: Path, recon, dt: float) -> None:
 
 def evaluate_run(run_dir, paths: list, *, window_s: float | None = None,
                  stride_s: float | None = None, whole: bool = False, physics=None,
-                 progress: bool = True) -> dict:
+                 progress: bool = True, strict: bool = False) -> dict:
     """`gaitdrake evaluate`: RMSE of a trained run on the trials in `paths` (any format
     gaitdrake.io.mocap reads), resampled to the run's dt.
 
     Windows: by default the run's eval_length frames (shorter trials: every window as long as
     the shortest trial); window_s: round(window_s / dt) frames, trials shorter than that giving
     none; whole: each trial from its first to its last frame as one window. Consecutive windows
-    start stride_s apart (default: one window length, no overlap; not with whole).
+    start stride_s apart (default: one window length, no overlap; not with whole). Unusable
+    files among `paths` are reported on stderr and skipped (strict: a DataError instead).
     Returns summary() (its keys documented there; NaN as None) plus window_frames (None with whole), dt (s),
     per_sequence: [{source, start, frames, rmse_cm (None if diverged), rmse_to_divergence_cm,
     diverged_step (None if not)}] and divergences: [{source, start, frames, step, time_s
     (simulated before the divergence), reason}]. A diverged window is counted, never raised.
     """
     model, cfg, _ = load_model(run_dir)
-    trials = read_batch(paths).trials  # unusable files: reported on stderr, skipped
+    trials = read_batch(paths, strict=strict).trials
     prepared = prepare(trials, dt=cfg.model.dt)
     ds, length = _evaluation_windows(prepared, cfg, paths, window_s, stride_s, whole)
     own = physics is None
