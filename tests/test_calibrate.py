@@ -131,7 +131,7 @@ def test_subject_toml_round_trip(tmp_path):
     ("[subject]\nheight_m = 1.6\nmass_kg = 60\n[scales]\nthigh_l = 1.6\n", "outside 0.7-1.3"),
     ("[subject]\nheight_m = 1.6\nmass_kg = 60\n[offsets_m]\nLASI = [0, 0]\n", "LASI"),
     ("[subject]\nheight_m = 1.6\nmass_kg = 60\n[offsets_m]\nLASI = [0, 0, 0.5]\n", "LASI"),
-    ("[subject\n", "not valid TOML"),
+    ("[subject\n", "not a valid TOML subject file"),
 ])
 def test_subject_toml_rejects_bad_files(tmp_path, text, message):
     path = tmp_path / "bad.toml"

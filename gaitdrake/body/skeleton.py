@@ -160,21 +160,21 @@ class StateLayout:
 
     def q_index(self, name: str) -> int:
         """Index in q of a joint (`JOINTS` name) or a base coordinate (`BASE_Q` name)."""
-        if name in BASE_Q:
-            i = BASE_Q.index(name)
-            return int(self.base_rpy_q[i] if i < 3 else self.base_xyz_q[i - 3])
-        if name in JOINTS:
-            return int(self.joint_q[JOINTS.index(name)])
-        raise KeyError(f"unknown coordinate {name!r}; known: {BASE_Q + JOINTS}")
+        return _index(name, self.base_rpy_q, self.base_xyz_q, self.joint_q)
 
     def v_index(self, name: str) -> int:
         """Index in v of a joint's rate; base names map to ω (for r*) or linear velocity."""
-        if name in BASE_Q:
-            i = BASE_Q.index(name)
-            return int(self.base_w_v[i] if i < 3 else self.base_v_v[i - 3])
-        if name in JOINTS:
-            return int(self.joint_v[JOINTS.index(name)])
-        raise KeyError(f"unknown coordinate {name!r}")
+        return _index(name, self.base_w_v, self.base_v_v, self.joint_v)
+
+
+def _index(name: str, base_angular, base_linear, joints) -> int:
+    """The entry of `name` (BASE_Q or JOINTS) among a state half's index arrays."""
+    if name in BASE_Q:
+        i = BASE_Q.index(name)
+        return int(base_angular[i] if i < 3 else base_linear[i - 3])
+    if name in JOINTS:
+        return int(joints[JOINTS.index(name)])
+    raise KeyError(f"unknown coordinate {name!r}; known: {BASE_Q + JOINTS}")
 
 
 def add_skeleton(plant, subject: Subject, *, ground: bool = True):

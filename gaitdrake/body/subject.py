@@ -15,11 +15,11 @@
 from __future__ import annotations
 
 import math
-import tomllib
 from pathlib import Path
 
 from gaitdrake.body.skeleton import Subject
 from gaitdrake.errors import DataError
+from gaitdrake.io.tomlfile import read_toml
 
 
 def _number(x: float) -> str:
@@ -62,12 +62,7 @@ def read_subject(path: str | Path) -> tuple[Subject, dict]:
     """subject.toml -> (Subject, {"protocol": str, "sources": [str]}). DataError (one line
     naming the file and field) on a missing file, bad TOML, unknown or out-of-range values."""
     path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: no such subject file")
-    try:
-        doc = tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise DataError(f"{path}: not valid TOML ({e})") from None
+    doc = read_toml(path, "subject file")
     head = _table(doc, "subject", path)
     for key in ("height_m", "mass_kg"):
         if key not in head:

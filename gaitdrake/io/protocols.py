@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import functools
 import re
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -27,6 +26,7 @@ from gaitdrake import resources
 from gaitdrake.errors import DataError
 from gaitdrake.io.c3d import strip_prefix
 from gaitdrake.io.markers import MARKERS
+from gaitdrake.io.tomlfile import read_toml
 
 BUILTIN_TABLES = ("pig_mapping.toml", "isb_mapping.toml", "gait2392_mapping.toml")
 _MIDPOINT = re.compile(r"^\s*midpoint\(\s*([^,()]+?)\s*,\s*([^,()]+?)\s*\)\s*$", re.IGNORECASE)
@@ -98,13 +98,7 @@ def load_protocol(mapping: dict | str | Path, name: str = "custom") -> Protocol:
     if not isinstance(mapping, (str, Path)):
         return parse_table(dict(mapping), "mapping", name)
     p = Path(mapping)
-    if not p.is_file():
-        raise DataError(f"{p}: no such mapping file")
-    try:
-        table = tomllib.loads(p.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise DataError(f"{p}: not a valid TOML mapping ({e})") from None
-    return parse_table(table, str(p), name)
+    return parse_table(read_toml(p, "mapping file"), str(p), name)
 
 
 @functools.cache
