@@ -38,6 +38,7 @@ if not REAL.is_dir():
 MAX_IK_RMSE_CM = 6.0
 MIN_CONVERGED_PCT = 90.0
 MIN_VGRF_CORRELATION = 0.5
+WALK_PEAK_BW = (1.0, 1.5)  # peak vertical force of one walking stance, body weights
 # file -> (force plates in the trial, walking (False: standing))
 EXPECTED = {
     "PiG_Motion-FlatFoot-Full.c3d": (2, True),
@@ -94,7 +95,7 @@ def test_force_plates_compared(name):
     peaks = g["plate_peak_vgrf_bw"]
     assert m["measured_peak_vgrf_bw"] == max(peaks)
     if walking:
-        assert 1.0 <= m["measured_peak_vgrf_bw"] <= 1.5
+        assert WALK_PEAK_BW[0] <= m["measured_peak_vgrf_bw"] <= WALK_PEAK_BW[1]
         assert g["correlation"]["z"] > MIN_VGRF_CORRELATION
     else:  # quiet standing on two plates: each foot about half the body weight
         assert sum(peaks) == pytest.approx(1.0, abs=0.15)
@@ -136,5 +137,6 @@ def test_sacr_trial_with_gaps_at_the_start_and_in_the_middle(tmp_path):
     assert m["ik_marker_rmse_cm"] < full["ik_marker_rmse_cm"] + 0.5
     assert m["ik_converged_pct"] >= MIN_CONVERGED_PCT
     assert "LPSI" not in m["ik_markers_missing"]  # derived from SACR by the reader
-    assert 1.0 <= m["measured_peak_vgrf_bw"] <= 1.5 and "rmse_pct_bw" in m["grf_vs_plates"]
+    assert WALK_PEAK_BW[0] <= m["measured_peak_vgrf_bw"] <= WALK_PEAK_BW[1]
+    assert "rmse_pct_bw" in m["grf_vs_plates"]
 

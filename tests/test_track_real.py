@@ -79,7 +79,8 @@ def test_short_real_track_uses_only_measured_markers():
     g = grf_vs_plates(ro, trial.force_plates, ro.meta["t0_s"], ro.mass_kg * GRAVITY)
     assert g["samples"] > 0
     assert all(math.isfinite(v) for v in g["rmse_pct_bw"].values())
-    assert 1.0 < g["measured_peak_vgrf_bw"] < 1.6
+    lo, hi = 1.0, 1.6  # a walking stance's peak (body weights), with room for the 2.2 m/s trial
+    assert lo < g["measured_peak_vgrf_bw"] < hi
 
 
 def _rollout(force: np.ndarray, point: np.ndarray, dt: float) -> Rollout:
