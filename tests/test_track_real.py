@@ -8,12 +8,14 @@ test: it takes minutes.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 
 import numpy as np
 import pytest
 
 from gaitdrake.body.skeleton import GRAVITY, MARKERS
+from gaitdrake.cli.main import main
 from gaitdrake.data.cycles import resample
 from gaitdrake.errors import DataError
 from gaitdrake.io.mocap import read_trial
@@ -87,6 +89,24 @@ def _rollout(force: np.ndarray, point: np.ndarray, dt: float) -> Rollout:
     T = force.shape[0]
     return Rollout(x=np.zeros((T + 1, 42)), u=np.zeros((T, 15)), contact_force=force,
                    contact_point=point, markers=np.zeros((T + 1, 0, 3)), dt=dt)
+
+
+def test_track_on_the_calibrated_subject(tmp_path, capsys):
+    """`gaitdrake track --subject`: one real PiG cycle on the body `gaitdrake calibrate` fitted
+    to the subject's static trial. Even a short fit (2 LM iterations a window, 1 refinement
+    step) reaches 1.25 cm here, against 4.4 cm for the full preset on the height-and-mass body
+    (docs/results.md); the bound leaves room for other CPUs' rounding."""
+    subject = tmp_path / "subject.toml"
+    assert main(["calibrate", str(PIG), "--static", str(REAL / "PiG_Calibration-FlatFoot-Full.c3d"),
+                 "--out", str(subject)]) == 0
+    capsys.readouterr()
+    assert main(["track", str(PIG), "--subject", str(subject), "--cycles", "1", "--single-start",
+                 "--iterations", "2", "--refine-iterations", "1", "--polish-iterations", "0",
+                 "--out", str(tmp_path / "tracked"), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["preset"] == "own-body" and info["markers_missing"] == []
+    assert info["marker_rmse_cm"] < 2.0
+    assert info["grf_vs_plates"]["samples"] > 0
 
 
 def test_grf_vs_plates_against_references():

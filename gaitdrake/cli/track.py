@@ -46,6 +46,9 @@ def register(sub) -> None:
     p.add_argument("--scaling-after", action="store_true",
                    help="optimise the raw markers and fit the scaling only to the result "
                         "(more robust for a trial on its own body; see TrackConfig)")
+    p.add_argument("--subject", type=Path, metavar="subject.toml",
+                   help="track on the calibrated body written by `gaitdrake calibrate` "
+                        "(default: the skeleton scaled by the trial's height and mass)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=_track)
 
@@ -121,11 +124,15 @@ def _count_cycles(trial) -> int | None:
 
 
 def _track(args) -> int:
+    from gaitdrake.body.subject import read_subject
+    from gaitdrake.physics import Physics
     from gaitdrake.track.presets import preset_starts, track_best
     from gaitdrake.viz.recording import record_rollouts
 
+    subject = read_subject(args.subject)[0] if args.subject is not None else None
     trial = read_input(args.file)
-    preset = args.preset or ("own-body" if trial.height_m and trial.mass_kg else "generic")
+    own_body = subject is not None or (trial.height_m and trial.mass_kg)
+    preset = args.preset or ("own-body" if own_body else "generic")
     changes = {}
     if args.iterations is not None:
         changes["iterations"] = args.iterations
@@ -141,7 +148,11 @@ def _track(args) -> int:
     configs = [dataclasses.replace(c, **changes) for c in starts]
     if args.out.exists() and not args.out.is_dir():
         raise DataError(f"{args.out}: exists and is not a directory")
-    result = track_best(trial, configs, cycles=args.cycles, progress=True)
+    if subject is None:
+        result = track_best(trial, configs, cycles=args.cycles, progress=True)
+    else:
+        with Physics(subject, workers=0) as physics:
+            result = track_best(trial, configs, physics=physics, cycles=args.cycles, progress=True)
     args.out.mkdir(parents=True, exist_ok=True)
     result.rollout.save(args.out / "tracked.npz")
     cycles = args.cycles if args.cycles is not None else _count_cycles(trial)
