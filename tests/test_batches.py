@@ -239,3 +239,12 @@ def test_training_on_a_folder_with_a_damaged_file(train_folder, tmp_path, capsys
     assert len(err.strip().splitlines()) == 1
     rc, out, err = run(capsys, "evaluate", tmp_path / "run", "--data", train_folder, "--strict")
     assert rc == 2 and out == "" and "bad.c3d" in err
+
+
+def test_train_strict_refuses_a_folder_with_a_damaged_file(train_folder, tmp_path, capsys):
+    """`gaitdrake train --strict`: any unusable data file ends the command before training."""
+    cfg_file = tmp_path / "run.toml"
+    cfg_file.write_text(C.dumps(_files_cfg([train_folder])))
+    rc, out, err = run(capsys, "train", "--config", cfg_file, "--out", tmp_path / "run", "--strict")
+    assert rc == 2 and out == "" and "bad.c3d" in err
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()

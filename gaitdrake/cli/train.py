@@ -47,6 +47,7 @@ def register(sub) -> None:
     p.add_argument("--config", type=Path, help="run config (TOML); not needed with --resume")
     p.add_argument("--out", type=Path, required=True, help="run folder")
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
+    p.add_argument("--strict", action="store_true", help="exit 2 when any data file is unusable")
     p.set_defaults(func=_train)
 
     e = sub.add_parser("evaluate", help="marker RMSE (cm) of a trained run on trial files",
@@ -82,9 +83,14 @@ def _train(args) -> int:
     if args.config is None and not args.resume:
         raise ValueError("--config is required (or --resume an existing run)")
     cfg = config.load(args.config) if args.config is not None else None
-    from gaitdrake.vae.train import train  # heavy: after the config has been checked
+    from gaitdrake.vae.run import load_data  # heavy: after the config has been checked
+    from gaitdrake.vae.train import train
 
-    result = train(cfg, args.out, resume=args.resume)
+    data = None
+    if args.strict:  # check every data file before training starts (resume: the run's config)
+        data = load_data(cfg if cfg is not None else config.load(args.out / "config.toml"),
+                         strict=True)
+    result = train(cfg, args.out, resume=args.resume, data=data)
     keys = ("test_rmse_cm_mean", "test_rmse_cm_sd", "best_val_rmse_cm")
     print(json.dumps({k: result[k] for k in keys if k in result}))
     return 0

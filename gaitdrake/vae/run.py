@@ -51,12 +51,14 @@ def init_distributed() -> Dist:
     return Dist(tdist.get_rank(), tdist.get_world_size())
 
 
-def load_data(cfg) -> tuple[list, list, list]:
-    """The run's data: (train, val, test) lists of gaitdrake.data.dataset.Prepared, split by subject."""
+def load_data(cfg, strict: bool = False) -> tuple[list, list, list]:
+    """The run's data: (train, val, test) lists of gaitdrake.data.dataset.Prepared, split by
+    subject. Unusable files among cfg.data.paths are reported on stderr and skipped (strict:
+    a DataError instead)."""
     if cfg.data.source == "synth":
         trials = default_corpus(cfg.data.cache_dir or None)
     else:
-        trials = read_batch(cfg.data.paths).trials  # unusable files: reported on stderr, skipped
+        trials = read_batch(cfg.data.paths, strict=strict).trials
     prepared = prepare(trials, dt=cfg.model.dt)
     return split_by_subject(prepared, cfg.data.split, cfg.data.split_seed)
 
