@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -82,7 +83,8 @@ def test_trial_marks_exactly_the_absent_markers(name):
 def test_evaluate_scores_only_the_present_markers(run_dir, name, capsys, monkeypatch):
     """`gaitdrake evaluate RUN --data FILE --json`: finite RMSE over windows; the encoder sees
     the trial's mask; absent markers get no per-marker score; each window's RMSE is the RMSE
-    over the present markers recomputed here from the model's reconstruction."""
+    over the present markers recomputed here from the model's reconstruction; no
+    RuntimeWarning (an absent marker is no empty-slice accident)."""
     seen = []
     encode = GaitVAE.encode
 
@@ -91,7 +93,12 @@ def test_evaluate_scores_only_the_present_markers(run_dir, name, capsys, monkeyp
         return encode(self, x, xdot, mask, c)
 
     monkeypatch.setattr(GaitVAE, "encode", spy)
-    rc = cli.main(["evaluate", str(run_dir), "--data", str(REAL / name), "--json"])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        rc = cli.main(["evaluate", str(run_dir), "--data", str(REAL / name), "--json"])
+    # an absent marker is an expected input, not a numerical accident: no warning on stderr
+    assert not [w for w in caught if issubclass(w.category, RuntimeWarning)], \
+        [str(w.message) for w in caught]
     out = capsys.readouterr()
     assert rc == 0, out.err
     s = json.loads(out.out)

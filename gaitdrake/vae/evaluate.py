@@ -184,8 +184,11 @@ def summary(ev: dict) -> dict:
     n_windows / failed_windows: the windows that simulated / diverged (the older names).
     """
     pm = np.asarray(ev["per_marker_cm"], float).reshape(-1, len(MARKERS))
-    with np.errstate(all="ignore"):
-        per_marker = np.nanmean(pm, axis=0) if len(pm) else np.full(len(MARKERS), np.nan)
+    # mean over the windows that measured each marker; NaN for a marker absent from all of them
+    # (counted by hand: np.nanmean warns on stderr for a marker the trials lack)
+    seen = np.isfinite(pm)
+    n = seen.sum(axis=0)
+    per_marker = np.where(n > 0, np.where(seen, pm, 0.0).sum(axis=0) / np.maximum(n, 1), np.nan)
     mean, sd = _stats(ev["rmse_cm"])
     mean_div, sd_div = _stats(ev["rmse_to_divergence_cm"])
     frames = sum(ev["frames"])
