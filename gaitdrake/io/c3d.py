@@ -13,7 +13,6 @@ Analog samples come from ezc3d already in physical units,
 from __future__ import annotations
 
 import re
-import struct
 from pathlib import Path
 
 import ezc3d
@@ -21,7 +20,7 @@ import numpy as np
 from ezc3d import ezc3d as swig
 
 from gaitdrake.errors import DataError
-from gaitdrake.io.c3d_check import check_c3d
+from gaitdrake.io.c3d_check import Header, check_c3d_header
 from gaitdrake.io.events import read_events
 from gaitdrake.io.lab import LabPlates, LabRecording, blank_gaps
 from gaitdrake.io.plates import (CHANNELS, MIN_COP_FORCE_N, SUPPORTED_TYPES, decode_plate,
@@ -96,27 +95,20 @@ def _add_int(c, group: str, name: str, values, description: str = "") -> None:
     c["parameters"].add_parameter(group, param)
 
 
-def _header_frames(path: Path) -> int | None:
-    """Frame count from the C3D header words 4-5 (first, last; 16-bit, 1-based), read from the
-    file itself: ezc3d shortens its own header and POINT:FRAMES to what it could read."""
-    with open(path, "rb") as fh:
-        head = fh.read(512)
-        if len(head) < 10 or head[0] < 1:
-            return None
-        fh.seek((head[0] - 1) * 512)
-        ph = fh.read(4)
-    endian = ">" if len(ph) == 4 and ph[3] - 83 == 3 else "<"  # processor 3 = MIPS (big-endian)
-    first, last = struct.unpack(endian + "HH", head[6:10])
+def _header_frames(header: Header) -> int | None:
+    """Frame count from the C3D header words 4-5 (first, last; 16-bit, 1-based) as the file holds
+    them: ezc3d shortens its own header and POINT:FRAMES to what it could read."""
+    first, last = header.frame_words
     if last == 65535 or last < first:  # saturated (> 65535 frames) or unset: unknown
         return None
     return last - first + 1
 
 
-def _check_size(path: Path, c) -> None:
+def _check_size(path: Path, c, header: Header) -> None:
     """A file cut inside its data block reads without complaint in ezc3d (it stops at EOF); compare
     the frame count the file's header announces, and the bytes that needs, with what is there."""
     got = np.asarray(c["data"]["points"]).shape[2]
-    frames = _header_frames(path)
+    frames = _header_frames(header)
     if frames is None:
         return
     if frames > got:
@@ -161,7 +153,7 @@ def read_c3d(path: str | Path) -> LabRecording:
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: no such file")
-    check_c3d(path)  # header and parameter section, before the C library sees them
+    header, _ = check_c3d_header(path)  # header and parameters, before the C library sees them
     try:
         c = ezc3d.c3d(str(path))
     except Exception as e:  # ezc3d raises OSError/RuntimeError with its own wording
@@ -176,7 +168,7 @@ def read_c3d(path: str | Path) -> LabRecording:
     if not rate > 0:
         raise DataError(f"{path}: POINT:RATE is {rate} Hz (must be positive)")
     _analog_rate(path, c, rate)  # before the size check: a bad ratio misleads ezc3d
-    _check_size(path, c)
+    _check_size(path, c, header)
     units, k = _point_units(path, c, notes)
     labels, xyz = _points(path, c, k)
     output_labels = {}

@@ -94,10 +94,17 @@ class Header:
     data_block: int
     analog_ratio: int
     rate: float
+    frame_words: tuple[int, int] = (0, 0)  # header words 4-5 as written (first, last; 1-based)
 
 
 def check_c3d(path: str | Path) -> dict[tuple[str, str], Parameter]:
-    """Validate `path`'s header and parameter section; -> {(GROUP, NAME): Parameter}.
+    """Validate `path`'s header and parameter section; -> {(GROUP, NAME): Parameter}
+    (see `check_c3d_header`)."""
+    return check_c3d_header(path)[1]
+
+
+def check_c3d_header(path: str | Path) -> tuple[Header, dict[tuple[str, str], Parameter]]:
+    """Validate `path`'s header and parameter section; -> (Header, {(GROUP, NAME): Parameter}).
 
     Raises DataError naming the file and the field for: a file shorter than its header or
     parameter section, a wrong key byte or processor type, a malformed parameter record (name,
@@ -118,7 +125,7 @@ def check_c3d(path: str | Path) -> dict[tuple[str, str], Parameter]:
     params = _parameters(path, section, header)
     _check_kinds(path, params)
     _check_sizes(path, header, params, size)
-    return params
+    return header, params
 
 
 def _bad(path: Path, what: str) -> DataError:
@@ -152,7 +159,8 @@ def _header(path: Path, head: bytes, fh, size: int) -> Header:
     last0 = last - 1 if last and first else last
     return Header(param_block=head[0], processor=proc, points=words[1], analog_samples=words[2],
                   first_frame=first0, last_frame=last0, scale=_float(head[12:16], proc),
-                  data_block=words[8], analog_ratio=words[9], rate=_float(head[20:24], proc))
+                  data_block=words[8], analog_ratio=words[9], rate=_float(head[20:24], proc),
+                  frame_words=(first, last))
 
 
 def _float(b: bytes, proc: int) -> float:
