@@ -13,7 +13,7 @@ from gaitdrake.body.skeleton import subject_of
 from gaitdrake.errors import ConfigError
 from gaitdrake.io.records import Trial
 from gaitdrake.physics.bridge import Physics
-from gaitdrake.track.shooting import TrackConfig, TrackResult, track_trial
+from gaitdrake.track.shooting import TrackConfig, TrackResult, prepare_trial, track_prepared
 
 PRESETS = ("own-body", "generic")
 
@@ -43,7 +43,8 @@ def preset_starts(name: str) -> tuple[TrackConfig, ...]:
 
 def track_best(trial: Trial, configs, *, physics=None, cycles: int | None = None,
                progress: bool = False) -> TrackResult:
-    """Track `trial` once per config (gaitdrake.track.shooting.track_trial) and return the result of least
+    """Track `trial` once per config (gaitdrake.track.shooting.track_prepared, on one prepare_trial:
+    the resampling and IK are shared) and return the result of least
     marker RMSE. Its rollout.meta gains "start" (the index of the config kept) and
     "starts_rmse_cm" (every start's RMSE); its seconds are the total over the starts.
 
@@ -53,12 +54,13 @@ def track_best(trial: Trial, configs, *, physics=None, cycles: int | None = None
     configs = tuple(configs)
     if not configs:
         raise ConfigError("track_best: no configs given")
-    own = physics is None and len(configs) > 1
+    own = physics is None
     if own:
         physics = Physics(subject_of(trial), workers=0)
     try:
-        results = [track_trial(trial, physics=physics, config=c, cycles=cycles,
-                               progress=progress) for c in configs]
+        prep = prepare_trial(trial, physics)  # resampling and IK: the same for every start
+        results = [track_prepared(prep, physics=physics, config=c, cycles=cycles,
+                                  progress=progress) for c in configs]
     finally:
         if own:
             physics.close()

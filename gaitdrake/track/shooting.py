@@ -391,51 +391,77 @@ def track_markers(p_WM: np.ndarray, mask: np.ndarray, marker_names, *, physics=N
             physics.close()
 
 
-def track_trial(trial: Trial, *, physics=None, config: TrackConfig = TrackConfig(),
-                cycles: int | None = None, progress: bool = False) -> TrackResult:
-    """Track a measured Trial: resample to the physics time step, solve the IK over the whole
-    trial (gaitdrake.body.ik: analysed segments between long marker gaps), keep the first
-    `cycles` gait cycles that lie inside one analysed segment (the longest segment when cycles is
-    None; up to `config.lead_in` frames before and `config.overlap` after them, within the
-    segment, are tracked as lead-in and look-ahead but neither returned nor scored), and fit.
-    Only the trial's own markers, where measured (trial.mask), enter the fit.
+@dataclass(frozen=True)
+class PreparedTrial:
+    """A trial at the physics rate with its inverse kinematics: what every tracking start of it
+    shares. x_ik [T, 42] (NaN outside the analysed segments); segments: (start, stop) frames."""
 
-    physics: a gaitdrake.physics.bridge.Physics for the trial's subject (built from trial.height_m /
-    trial.mass_kg, or the reference subject, when None); progress: show a progress bar. The
-    result's rollout.meta records the frame range used ("first_frame", "last_frame", at the
-    physics rate, and "t0_s", the time of the first returned frame), "segments" (the IK's, in
-    physics-rate frames) and "source". Raises DataError (one line) when no cycle fits in a segment.
-    """
+    trial: Trial
+    x_ik: np.ndarray
+    segments: tuple
+
+
+def prepare_trial(trial: Trial, physics) -> PreparedTrial:
+    """Resample `trial` to the physics time step and solve its IK over the whole trial
+    (gaitdrake.body.ik: analysed segments between long marker gaps)."""
     if trial.num_frames == 0:
         raise DataError(f"{trial.source or 'trial'}: no frames")
+    dt = physics.skeleton.dt
+    if abs(trial.rate_hz * dt - 1.0) > 1e-9:
+        trial = resample(trial, dt)
+    x_ik, segments = ik_segments(physics.skeleton, trial.p_WM, trial.mask, trial.marker_names)
+    return PreparedTrial(trial, x_ik, segments)
+
+
+def track_trial(trial: Trial, *, physics=None, config: TrackConfig = TrackConfig(),
+                cycles: int | None = None, progress: bool = False) -> TrackResult:
+    """Track a measured Trial: prepare_trial (resampling, IK), then track_prepared.
+
+    physics: a gaitdrake.physics.bridge.Physics for the trial's subject (built from trial.height_m /
+    trial.mass_kg, or the reference subject, when None); progress: show a progress bar.
+    """
     own = physics is None
     if own:
         physics = Physics(subject_of(trial), workers=0)
     try:
-        dt = physics.skeleton.dt
-        if abs(trial.rate_hz * dt - 1.0) > 1e-9:
-            trial = resample(trial, dt)
-        x_ik, segments = ik_segments(physics.skeleton, trial.p_WM, trial.mask, trial.marker_names)
-        if cycles is not None:
-            (first, last), (seg_a, seg_b) = cycle_frames(trial, cycles, segments)
-        else:
-            seg_a, seg_b = max(segments, key=lambda ab: ab[1] - ab[0])
-            first, last = seg_a, seg_b - 1
-        # frames around the cycles, when the segment has them, give the first window a lead-in
-        # and the last one its look-ahead; neither is returned nor scored
-        start = max(seg_a, first - config.lead_in)
-        end = min(seg_b - 1, last + config.overlap)
-        sl = slice(start, end + 1)
-        result = track_markers(trial.p_WM[sl], trial.mask[sl], trial.marker_names,
-                               physics=physics, config=config, x_ik=x_ik[sl], keep=last - first,
-                               skip=first - start, progress=progress)
-        result.rollout.meta.update({"first_frame": first, "last_frame": last, "t0_s": first * dt,
-                                    "segments": [list(ab) for ab in segments],
-                                    "source": trial.source})
-        return result
+        return track_prepared(prepare_trial(trial, physics), physics=physics, config=config,
+                              cycles=cycles, progress=progress)
     finally:
         if own:
             physics.close()
+
+
+def track_prepared(prep: PreparedTrial, *, physics, config: TrackConfig = TrackConfig(),
+                   cycles: int | None = None, progress: bool = False) -> TrackResult:
+    """Keep the first `cycles` gait cycles of a prepared trial that lie inside one analysed
+    segment (the longest segment when cycles is None; up to `config.lead_in` frames before and
+    `config.overlap` after them, within the segment, are tracked as lead-in and look-ahead but
+    neither returned nor scored), and fit. Only the trial's own markers, where measured
+    (trial.mask), enter the fit.
+
+    The result's rollout.meta records the frame range used ("first_frame", "last_frame", at the
+    physics rate, and "t0_s", the time of the first returned frame), "segments" (the IK's, in
+    physics-rate frames) and "source". Raises DataError (one line) when no cycle fits in a segment.
+    """
+    trial, x_ik, segments = prep.trial, prep.x_ik, prep.segments
+    if cycles is not None:
+        (first, last), (seg_a, seg_b) = cycle_frames(trial, cycles, segments)
+    else:
+        seg_a, seg_b = max(segments, key=lambda ab: ab[1] - ab[0])
+        first, last = seg_a, seg_b - 1
+    # frames around the cycles, when the segment has them, give the first window a lead-in
+    # and the last one its look-ahead; neither is returned nor scored
+    start = max(seg_a, first - config.lead_in)
+    end = min(seg_b - 1, last + config.overlap)
+    sl = slice(start, end + 1)
+    result = track_markers(trial.p_WM[sl], trial.mask[sl], trial.marker_names,
+                           physics=physics, config=config, x_ik=x_ik[sl], keep=last - first,
+                           skip=first - start, progress=progress)
+    result.rollout.meta.update({"first_frame": first, "last_frame": last,
+                                "t0_s": first * physics.skeleton.dt,
+                                "segments": [list(ab) for ab in segments],
+                                "source": trial.source})
+    return result
 
 
 def _stride_runs(trial: Trial, cycles: int) -> list[tuple[int, int]]:
