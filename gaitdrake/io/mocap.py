@@ -36,7 +36,8 @@ from gaitdrake.io.lencioni import read_lencioni
 from gaitdrake.io.markers import MARKERS, PELVIS_MARKERS
 from gaitdrake.io.mot import grf_beside, read_mot_plates, subject_beside
 from gaitdrake.io.plates import to_model
-from gaitdrake.io.protocols import MarkerSelection, load_protocol, recognise, select_markers
+from gaitdrake.io.protocols import (MarkerSelection, file_markers, load_protocol, recognise,
+                                    select_markers)
 from gaitdrake.io.records import Trial
 from gaitdrake.io.sanity import mask_impossible
 from gaitdrake.io.trc import read_trc
@@ -255,10 +256,8 @@ def select(rec: LabRecording, mapping=None) -> MarkerSelection:
         return recognise(rec.labels, kinds, rec.p_LM, src)
     sel = select_markers(rec.labels, kinds, rec.p_LM, proto, src)
     if not sel.names:
-        markers = [lab for lab, k in zip(rec.labels, kinds) if k is None]
         raise DataError(f"{src}: no marker maps to the model's markers ({' '.join(MARKERS)}) with "
-                        f"the mapping {proto.source}; file markers: "
-                        f"{' '.join(markers[:40]) or '(none)'}{' ...' if len(markers) > 40 else ''}")
+                        f"the mapping {proto.source}; file markers: {file_markers(rec.labels, kinds)}")
     return sel
 
 

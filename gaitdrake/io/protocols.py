@@ -257,6 +257,12 @@ def select_markers(labels: Sequence[str], kinds: Sequence[str | None], p_LM: np.
                            approximate=tuple(approx))
 
 
+def file_markers(labels: Sequence[str], kinds: Sequence[str | None], limit: int = 40) -> str:
+    """The recording's marker labels (kinds None) for an error message: the first `limit`."""
+    markers = [lab for lab, k in zip(labels, kinds) if k is None]
+    return f"{' '.join(markers[:limit]) or '(none)'}{' ...' if len(markers) > limit else ''}"
+
+
 def recognise(labels: Sequence[str], kinds: Sequence[str | None], p_LM: np.ndarray,
               source: str) -> MarkerSelection:
     """The built-in protocol mapping the most measured model markers (then the most present
@@ -268,10 +274,8 @@ def recognise(labels: Sequence[str], kinds: Sequence[str | None], p_LM: np.ndarr
         if best is None or score > best[0]:
             best = (score, sel)
     if best[0] == (0, 0):
-        markers = [lab for lab, k in zip(labels, kinds) if k is None]
         names = ", ".join(p.title for p in builtin_protocols())
         raise DataError(f"{source}: no marker maps to the model's markers ({' '.join(MARKERS)}) "
                         f"in any known protocol ({names}); file markers: "
-                        f"{' '.join(markers[:40]) or '(none)'}{' ...' if len(markers) > 40 else ''}"
-                        "; give a TOML mapping file (--mapping)")
+                        f"{file_markers(labels, kinds)}; give a TOML mapping file (--mapping)")
     return best[1]
