@@ -111,8 +111,9 @@ def read_mot_plates(path: str | Path, frames: int, frame_rate: float, t0: float,
     def col(i):
         return np.interp(grid, t, data[:, i])
 
+    columns = plate_columns(names, path)
     grfs, cops, frees = [], [], []
-    for pre, f, p, tq in plate_columns(names, path):
+    for pre, f, p, tq in columns:
         force = np.column_stack([col(i) for i in f])
         ok = inside & (np.linalg.norm(force, axis=1) >= MIN_COP_FORCE_N)
         grfs.append(np.where(ok[:, None], force, 0.0))
@@ -122,7 +123,7 @@ def read_mot_plates(path: str | Path, frames: int, frame_rate: float, t0: float,
         free = np.zeros((n, 3)) if tq is None else np.column_stack([col(i) for i in tq])
         frees.append(np.where(ok[:, None], free, 0.0))
     notes.append(f"ground reactions from {path.name}: {len(grfs)} plate(s) "
-                 f"({', '.join((pre or '(no prefix)').rstrip('_') for pre, *_ in plate_columns(names, path))}), "
+                 f"({', '.join((pre or '(no prefix)').rstrip('_') for pre, *_ in columns)}), "
                  f"{rate:g} Hz, N and m in the TRC's lab axes")
     if (~inside).any():
         notes.append(f"{path.name}: {int((~inside).sum())} sample(s) of the trial's span outside "
