@@ -481,18 +481,9 @@ def supported_files(directory: Path, suffixes: Sequence[str] = SUPPORTED) -> lis
 def convert_all(path: Path, grf: str | Path | None = None, **kw) -> list[tuple[Trial, Conversion]]:
     """(Trial, Conversion) for a file or every supported file of a directory; keywords as
     read_trial. The first unusable file raises DataError naming it."""
-    if path.is_dir():
-        if grf is not None:
-            raise DataError(f"{path}: --grf goes with one .trc file, not a directory")
-        files = supported_files(path)
-    elif path.exists():
-        files = [path]
-    else:
-        raise DataError(f"{path}: no such file or directory")
-    out = []
-    for f in files:
-        out += [to_trial(rec, **kw) for rec in _recordings(f, grf)]
-    return out
+    if path.is_dir() and grf is not None:
+        raise DataError(f"{path}: --grf goes with one .trc file, not a directory")
+    return [to_trial(rec, **kw) for f in expand([path]) for rec in _recordings(f, grf)]
 
 
 # ----------------------------------------------------------------------------- batches
