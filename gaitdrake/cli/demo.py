@@ -28,6 +28,7 @@ from gaitdrake.errors import GaitdrakeError
 from gaitdrake.io.records import Rollout
 from gaitdrake.vae import config
 from gaitdrake.vae.evaluate import add_length_metrics, synthesize_samples
+from gaitdrake.vae.run import Dist, load_data, make_physics
 from gaitdrake.vae.train import train
 from gaitdrake.viz.stickfigure import stick_figure_png
 
@@ -74,20 +75,30 @@ def run(cfg, out: Path, *, resume: bool = False, samples: int = 2) -> dict:
     if not resume:
         for name in RUN_FILES:
             (out / name).unlink(missing_ok=True)
-    metrics = train(cfg, out, resume=resume)
-    metrics |= add_length_metrics(out, seconds=(2.0,), whole=True)
-    recon = out / "reconstructions" / "test_00.npz"
-    if recon.exists() and cfg.model.kind == "physics":
-        stick_figure_png(out / "reconstruction.png", Rollout.load(recon))
-    if samples and cfg.model.kind == "physics":
-        cond = None
-        if cfg.model.condition:
-            cond = dict(zip(cfg.model.condition, cfg.model.condition_mean))
-        rep = synthesize_samples(out, samples, out / "samples", condition=cond)
-        for s in rep["samples"]:  # the trained run and its evaluation stand
-            if s["diverged"]:
-                print(f"warning: {s['name']} diverged ({s['reason']}); {s['frames']} frames written")
+    data = load_data(cfg)  # read and prepared once: training and the longer evaluations share it
+    physics = make_physics(cfg, Dist())  # one physics (and worker pool) for every stage
+    try:
+        metrics = train(cfg, out, resume=resume, data=data, physics=physics)
+        metrics |= add_length_metrics(out, seconds=(2.0,), whole=True, data=data, physics=physics)
+        recon = out / "reconstructions" / "test_00.npz"
+        if recon.exists() and cfg.model.kind == "physics":
+            stick_figure_png(out / "reconstruction.png", Rollout.load(recon))
+        if samples and cfg.model.kind == "physics":
+            _samples(cfg, out, samples, physics)
+    finally:
+        if physics is not None:
+            physics.close()
     return metrics
+
+
+def _samples(cfg, out: Path, n: int, physics) -> None:
+    """`n` prior samples (conditioned on the mean of cfg.model.condition) into OUT/samples/;
+    a diverged one is a warning: the trained run and its evaluation stand."""
+    cond = dict(zip(cfg.model.condition, cfg.model.condition_mean)) if cfg.model.condition else None
+    rep = synthesize_samples(out, n, out / "samples", condition=cond, physics=physics)
+    for s in rep["samples"]:
+        if s["diverged"]:
+            print(f"warning: {s['name']} diverged ({s['reason']}); {s['frames']} frames written")
 
 
 def main(argv=None) -> int:
